@@ -1,0 +1,39 @@
+//! The library's one error type. Messages name the thing and the numbers.
+
+/// Every fallible call in otdrive returns this.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// No adapter matched the request (`OTDRIVE_ADAPTER`, `WGPU_BACKEND`).
+    #[error("gpu: {0}")]
+    NoAdapter(String),
+    /// The adapter lacks a feature the engine cannot run without.
+    #[error("gpu: adapter `{adapter}` lacks {feature}, which otdrive requires ({why})")]
+    MissingFeature {
+        adapter: String,
+        feature: &'static str,
+        why: &'static str,
+    },
+    /// The device could not be created, or a command failed validation.
+    #[error("gpu: {0}")]
+    Gpu(String),
+    /// A shader failed to parse or validate.
+    #[error("shader `{name}`: {message}")]
+    Shader { name: String, message: String },
+    /// An op was given tensors whose shapes or dtypes it cannot take.
+    #[error("{op}: {detail}")]
+    Shape { op: &'static str, detail: String },
+    /// A plan was used in a way its construction does not allow.
+    #[error("plan: {0}")]
+    Plan(String),
+}
+
+/// Short for `std::result::Result<T, otdrive::Error>`.
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Builds an [`Error::Shape`] for `op` from a formatted detail.
+pub(crate) fn shape_err(op: &'static str, detail: impl Into<String>) -> Error {
+    Error::Shape {
+        op,
+        detail: detail.into(),
+    }
+}

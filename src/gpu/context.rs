@@ -1,0 +1,211 @@
+//! The GPU context: adapter choice, device with the features otdrive uses, and buffer accounting.
+
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+
+use super::pipeline::PipelineCache;
+use crate::error::{Error, Result};
+
+/// Environment variable that picks an adapter by a substring of its name.
+pub const ADAPTER_ENV: &str = "OTDRIVE_ADAPTER";
+
+/// A wgpu device chosen for otdrive, with the optional features it could turn on.
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    /// The limits requested from the adapter: its real ones, not wgpu's defaults.
+    pub limits: wgpu::Limits,
+    /// Features enabled on the device.
+    pub features: wgpu::Features,
+    /// Compiled pipelines, shared by every plan on this context.
+    pub pipelines: PipelineCache,
+    buffers_created: AtomicUsize,
+    bytes_created: AtomicU64,
+}
+
+/// Ranks adapter types: discrete first, CPU last.
+fn performance_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 4,
+        wgpu::DeviceType::IntegratedGpu => 3,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Cpu => 1,
+        wgpu::DeviceType::Other => 0,
+    }
+}
+
+impl GpuContext {
+    /// Picks the adapter and creates the device.
+    ///
+    /// `WGPU_BACKEND` restricts the backends (wgpu's own variable). `OTDRIVE_ADAPTER`, when
+    /// set, picks the first adapter whose name contains it (case-insensitive); otherwise the
+    /// highest-performance adapter wins.
+    pub fn new() -> Result<Self> {
+        let filter = std::env::var(ADAPTER_ENV).ok().filter(|s| !s.is_empty());
+        pollster::block_on(Self::create(filter.as_deref()))
+    }
+
+    async fn create(filter: Option<&str>) -> Result<Self> {
+        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let backends = desc.backends;
+        let instance = wgpu::Instance::new(desc);
+        let adapters = instance.enumerate_adapters(backends).await;
+        let names: Vec<String> = adapters
+            .iter()
+            .map(|a| {
+                let i = a.get_info();
+                format!("{} ({:?})", i.name, i.backend)
+            })
+            .collect();
+        let adapter = match filter {
+            Some(f) => {
+                let needle = f.to_lowercase();
+                adapters
+                    .into_iter()
+                    .find(|a| a.get_info().name.to_lowercase().contains(&needle))
+                    .ok_or_else(|| {
+                        Error::NoAdapter(format!(
+                            "{ADAPTER_ENV}={f:?} matches none of the adapters: [{}]",
+                            names.join(", ")
+                        ))
+                    })?
+            }
+            None => adapters
+                .into_iter()
+                .max_by_key(|a| performance_rank(a.get_info().device_type))
+                .ok_or_else(|| {
+                    Error::NoAdapter(
+                        "no adapter found (is a Vulkan, Metal or DX12 driver installed? \
+                         on Debian: apt-get install mesa-vulkan-drivers libvulkan1)"
+                            .into(),
+                    )
+                })?,
+        };
+        let info = adapter.get_info();
+        let offered = adapter.features();
+        if !offered.contains(wgpu::Features::SHADER_F16) {
+            return Err(Error::MissingFeature {
+                adapter: info.name,
+                feature: "SHADER_F16",
+                why: "weights and activations are stored as f16",
+            });
+        }
+        let optional = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
+        let features = wgpu::Features::SHADER_F16 | (offered & optional);
+        let limits = adapter.limits();
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("otdrive"),
+                required_features: features,
+                required_limits: limits.clone(),
+                ..Default::default()
+            })
+            .await
+            .map_err(|e| Error::Gpu(format!("request_device on `{}`: {e}", info.name)))?;
+        Ok(GpuContext {
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            pipelines: PipelineCache::default(),
+            buffers_created: AtomicUsize::new(0),
+            bytes_created: AtomicU64::new(0),
+        })
+    }
+
+    /// Whether the device can record GPU timestamps.
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// Whether subgroup builtins may be used in shaders.
+    pub fn has_subgroups(&self) -> bool {
+        self.features.contains(wgpu::Features::SUBGROUP)
+    }
+
+    /// Creates a buffer and counts it; every otdrive buffer goes through here.
+    pub fn create_buffer(&self, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
+        // Storage bindings must be a multiple of 4 bytes; round up so f16 tensors of odd
+        // length can still be bound whole.
+        let size = size.max(4).div_ceil(4) * 4;
+        self.buffers_created.fetch_add(1, Ordering::Relaxed);
+        self.bytes_created.fetch_add(size, Ordering::Relaxed);
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// How many buffers this context has created so far.
+    pub fn buffers_created(&self) -> usize {
+        self.buffers_created.load(Ordering::Relaxed)
+    }
+
+    /// Total bytes of the buffers this context has created so far.
+    pub fn bytes_created(&self) -> u64 {
+        self.bytes_created.load(Ordering::Relaxed)
+    }
+
+    /// Runs `f` inside a validation error scope and turns any wgpu error into [`Error::Gpu`].
+    pub fn checked<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let value = f();
+        match pollster::block_on(scope.pop()) {
+            None => Ok(value),
+            Some(e) => Err(Error::Gpu(format!("{what}: {e}"))),
+        }
+    }
+
+    /// Blocks until all submitted work is done.
+    pub fn wait(&self) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map(|_| ())
+            .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
+    }
+
+    /// A human-readable report of the adapter, driver, backend, features and key limits.
+    pub fn describe(&self) -> String {
+        let i = &self.info;
+        let l = &self.limits;
+        let yes_no = |b: bool| if b { "yes" } else { "no" };
+        let mut s = String::new();
+        s += &format!("adapter:   {} ({:?})\n", i.name, i.device_type);
+        s += &format!("driver:    {} {}\n", i.driver, i.driver_info);
+        s += &format!("backend:   {:?}\n", i.backend);
+        s += "features:  SHADER_F16 yes\n";
+        s += &format!(
+            "           SUBGROUP {} (sizes {}..{})\n",
+            yes_no(self.has_subgroups()),
+            i.subgroup_min_size,
+            i.subgroup_max_size
+        );
+        s += &format!("           TIMESTAMP_QUERY {}\n", yes_no(self.has_timestamps()));
+        s += "limits:\n";
+        s += &format!(
+            "  max_storage_buffer_binding_size      {}\n",
+            l.max_storage_buffer_binding_size
+        );
+        s += &format!("  max_buffer_size                      {}\n", l.max_buffer_size);
+        s += &format!(
+            "  max_storage_buffers_per_shader_stage {}\n",
+            l.max_storage_buffers_per_shader_stage
+        );
+        s += &format!(
+            "  max_compute_workgroup_storage_size   {}\n",
+            l.max_compute_workgroup_storage_size
+        );
+        s += &format!(
+            "  max_compute_invocations_per_workgroup {}\n",
+            l.max_compute_invocations_per_workgroup
+        );
+        s += &format!(
+            "  max_compute_workgroups_per_dimension {}\n",
+            l.max_compute_workgroups_per_dimension
+        );
+        s
+    }
+}

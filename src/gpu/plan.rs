@@ -1,0 +1,452 @@
+//! Plans: a static graph of dispatches, recorded once per model configuration and input
+//! size. Building one makes every buffer, pipeline and bind group; running it only encodes
+//! the dispatches into one compute pass and submits once.
+
+use std::num::NonZeroU64;
+use std::sync::Arc;
+
+use super::arena::{self, Assignment, Lifetime};
+use super::context::GpuContext;
+use super::pipeline::{BindKind, Pipeline};
+use super::shader::ShaderSource;
+use super::tensor::{padded_bytes, GpuTensor, TENSOR_USAGE};
+use super::timing::Timer;
+use crate::error::{Error, Result};
+use crate::tensor::{numel, DType, HostTensor};
+
+/// Names a tensor of a plan under construction, and of the plan built from it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct TensorId(usize);
+
+/// What one binding slot of a dispatch holds; slot i is `@binding(i)`.
+#[derive(Clone, Debug)]
+pub enum Bind {
+    /// A tensor bound `var<storage, read>`.
+    Read(TensorId),
+    /// A tensor bound `var<storage, read_write>`; only the plan's own tensors can be written.
+    Write(TensorId),
+    /// A uniform block of 32-bit words (u32, or f32 by `to_bits`), padded to 16 bytes.
+    Params(Vec<u32>),
+    /// An optional input the variant does not read; a small placeholder is bound.
+    Unused,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum Kind {
+    /// Written by the host before each run; lives for the whole plan.
+    Input,
+    /// Weights and tables uploaded once; never written by a dispatch.
+    Constant,
+    /// Written by a dispatch; memory comes from the arena.
+    Temp,
+}
+
+struct Desc {
+    label: String,
+    shape: Vec<usize>,
+    dtype: DType,
+    kind: Kind,
+    /// Kept to the end of the run so the host can read it.
+    keep: bool,
+    constant: Option<GpuTensor>,
+}
+
+struct Pending {
+    label: String,
+    src: ShaderSource,
+    binds: Vec<Bind>,
+    groups: [u32; 3],
+}
+
+/// Records tensors and dispatches; [`PlanBuilder::finish`] turns them into a [`Plan`].
+pub struct PlanBuilder<'c> {
+    ctx: &'c GpuContext,
+    tensors: Vec<Desc>,
+    pending: Vec<Pending>,
+}
+
+impl<'c> PlanBuilder<'c> {
+    pub fn new(ctx: &'c GpuContext) -> Self {
+        PlanBuilder {
+            ctx,
+            tensors: Vec::new(),
+            pending: Vec::new(),
+        }
+    }
+
+    /// The context the plan is built for (limits, features).
+    pub fn ctx(&self) -> &'c GpuContext {
+        self.ctx
+    }
+
+    fn add(&mut self, label: &str, shape: &[usize], dtype: DType, kind: Kind, constant: Option<GpuTensor>) -> TensorId {
+        self.tensors.push(Desc {
+            label: label.into(),
+            shape: shape.to_vec(),
+            dtype,
+            kind,
+            keep: false,
+            constant,
+        });
+        TensorId(self.tensors.len() - 1)
+    }
+
+    /// A tensor the host writes before each run (an image, a token batch).
+    pub fn input(&mut self, label: &str, shape: &[usize], dtype: DType) -> TensorId {
+        self.add(label, shape, dtype, Kind::Input, None)
+    }
+
+    /// A constant (weights, tables), uploaded now and never written by a dispatch.
+    pub fn constant(&mut self, label: &str, host: &HostTensor, dtype: DType) -> TensorId {
+        let t = GpuTensor::upload(self.ctx, label, host, dtype);
+        self.import(label, t)
+    }
+
+    /// An already uploaded tensor used as a constant (weights shared between plans).
+    pub fn import(&mut self, label: &str, t: GpuTensor) -> TensorId {
+        let (shape, dtype) = (t.shape.clone(), t.dtype);
+        self.add(label, &shape, dtype, Kind::Constant, Some(t))
+    }
+
+    /// An intermediate written by a dispatch; its memory comes from the arena.
+    pub fn temp(&mut self, label: &str, shape: &[usize], dtype: DType) -> TensorId {
+        self.add(label, shape, dtype, Kind::Temp, None)
+    }
+
+    /// Keeps `id` alive to the end of the run, so the host can read it afterwards.
+    pub fn keep(&mut self, id: TensorId) {
+        self.tensors[id.0].keep = true;
+    }
+
+    /// Shape of a recorded tensor.
+    pub fn shape(&self, id: TensorId) -> &[usize] {
+        &self.tensors[id.0].shape
+    }
+
+    /// Element type of a recorded tensor.
+    pub fn dtype(&self, id: TensorId) -> DType {
+        self.tensors[id.0].dtype
+    }
+
+    /// Label of a recorded tensor.
+    pub fn label(&self, id: TensorId) -> &str {
+        &self.tensors[id.0].label
+    }
+
+    /// Number of dispatches recorded so far.
+    pub fn len(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Whether no dispatch has been recorded.
+    pub fn is_empty(&self) -> bool {
+        self.pending.is_empty()
+    }
+
+    /// Records a dispatch of `src` over `groups` workgroups.
+    ///
+    /// Fails if a tensor is both read and written (wgpu forbids one buffer bound read-only
+    /// and read-write in one dispatch), if an input or constant is written, or if the grid
+    /// exceeds the adapter's limit.
+    pub fn dispatch(&mut self, label: &str, src: ShaderSource, binds: Vec<Bind>, groups: [u32; 3]) -> Result<()> {
+        let max = self.ctx.limits.max_compute_workgroups_per_dimension;
+        if groups.iter().any(|&g| g > max) || groups.contains(&0) {
+            return Err(Error::Plan(format!(
+                "dispatch `{label}`: grid {groups:?} is empty or exceeds the adapter's {max} per dimension"
+            )));
+        }
+        for b in &binds {
+            let Bind::Write(w) = b else { continue };
+            if self.tensors[w.0].kind != Kind::Temp {
+                return Err(Error::Plan(format!(
+                    "dispatch `{label}` writes `{}`, which is an input or constant",
+                    self.tensors[w.0].label
+                )));
+            }
+            if binds.iter().any(|r| matches!(r, Bind::Read(x) if x == w)) {
+                return Err(Error::Plan(format!(
+                    "dispatch `{label}` binds `{}` both read-only and read-write",
+                    self.tensors[w.0].label
+                )));
+            }
+        }
+        self.pending.push(Pending {
+            label: label.into(),
+            src,
+            binds,
+            groups,
+        });
+        Ok(())
+    }
+
+    /// Lifetimes of the temporaries, in dispatch indices; `None` for unused ones.
+    fn lifetimes(&self) -> Result<Vec<Option<Lifetime>>> {
+        let n = self.pending.len();
+        let mut life: Vec<Option<Lifetime>> = vec![None; self.tensors.len()];
+        for (i, p) in self.pending.iter().enumerate() {
+            for b in &p.binds {
+                let (id, writes) = match b {
+                    Bind::Read(id) => (id, false),
+                    Bind::Write(id) => (id, true),
+                    _ => continue,
+                };
+                let d = &self.tensors[id.0];
+                if d.kind != Kind::Temp {
+                    continue;
+                }
+                match &mut life[id.0] {
+                    Some(l) => l.last = i,
+                    None if writes => {
+                        life[id.0] = Some(Lifetime {
+                            bytes: padded_bytes(&d.shape, d.dtype),
+                            first: i,
+                            last: i,
+                        })
+                    }
+                    None => {
+                        return Err(Error::Plan(format!(
+                            "dispatch `{}` reads `{}` before any dispatch writes it",
+                            p.label, d.label
+                        )))
+                    }
+                }
+            }
+        }
+        for (d, l) in self.tensors.iter().zip(life.iter_mut()) {
+            if d.keep && d.kind == Kind::Temp {
+                let l = l.as_mut().ok_or_else(|| {
+                    Error::Plan(format!("`{}` is kept but no dispatch writes it", d.label))
+                })?;
+                l.last = n;
+            }
+        }
+        Ok(life)
+    }
+
+    /// Allocates the arena, compiles the pipelines and creates every bind group.
+    pub fn finish(self) -> Result<Plan> {
+        let ctx = self.ctx;
+        let life = self.lifetimes()?;
+        let temps: Vec<usize> = (0..life.len()).filter(|&i| life[i].is_some()).collect();
+        let arena = arena::assign(&temps.iter().map(|&i| life[i].unwrap()).collect::<Vec<_>>());
+        let slots: Vec<Arc<wgpu::Buffer>> = arena
+            .slot_bytes
+            .iter()
+            .enumerate()
+            .map(|(s, &b)| Arc::new(ctx.create_buffer(&format!("arena slot {s}"), b, TENSOR_USAGE)))
+            .collect();
+        let mut tensors: Vec<Option<GpuTensor>> = vec![None; self.tensors.len()];
+        for (k, &i) in temps.iter().enumerate() {
+            let d = &self.tensors[i];
+            tensors[i] = Some(GpuTensor {
+                buffer: slots[arena.slot_of[k]].clone(),
+                shape: d.shape.clone(),
+                dtype: d.dtype,
+            });
+        }
+        for (i, d) in self.tensors.iter().enumerate() {
+            match d.kind {
+                Kind::Input => tensors[i] = Some(GpuTensor::empty(ctx, &d.label, &d.shape, d.dtype)),
+                Kind::Constant => tensors[i] = d.constant.clone(),
+                Kind::Temp => {}
+            }
+        }
+        let needs_placeholder = self.pending.iter().any(|p| p.binds.iter().any(|b| matches!(b, Bind::Unused)));
+        let placeholder = needs_placeholder.then(|| ctx.create_buffer("unused binding", 16, TENSOR_USAGE));
+        let mut steps = Vec::with_capacity(self.pending.len());
+        for p in &self.pending {
+            steps.push(self.build_step(p, &tensors, placeholder.as_ref())?);
+        }
+        let timer = ctx.has_timestamps().then(|| Timer::new(ctx, steps.len()));
+        Ok(Plan {
+            descs: self.tensors,
+            tensors,
+            steps,
+            arena,
+            slots,
+            timer,
+        })
+    }
+
+    fn build_step(&self, p: &Pending, tensors: &[Option<GpuTensor>], placeholder: Option<&wgpu::Buffer>) -> Result<Step> {
+        let ctx = self.ctx;
+        let kinds: Vec<BindKind> = p
+            .binds
+            .iter()
+            .map(|b| match b {
+                Bind::Read(_) | Bind::Unused => BindKind::Read,
+                Bind::Write(_) => BindKind::Write,
+                Bind::Params(_) => BindKind::Uniform,
+            })
+            .collect();
+        let pipeline = ctx.pipelines.get(ctx, &p.src, &kinds)?;
+        let uniforms: Vec<Option<wgpu::Buffer>> = p
+            .binds
+            .iter()
+            .map(|b| match b {
+                Bind::Params(words) => {
+                    let mut w = words.clone();
+                    w.resize(words.len().div_ceil(4).max(1) * 4, 0);
+                    let buf = ctx.create_buffer(
+                        &format!("{} params", p.label),
+                        (w.len() * 4) as u64,
+                        wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+                    );
+                    ctx.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&w));
+                    Some(buf)
+                }
+                _ => None,
+            })
+            .collect();
+        let mut entries = Vec::with_capacity(p.binds.len());
+        for (i, b) in p.binds.iter().enumerate() {
+            let resource = match b {
+                Bind::Read(id) | Bind::Write(id) => {
+                    let t = tensors[id.0].as_ref().ok_or_else(|| {
+                        Error::Plan(format!("`{}` has no buffer", self.tensors[id.0].label))
+                    })?;
+                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &t.buffer,
+                        offset: 0,
+                        size: NonZeroU64::new(t.bytes()),
+                    })
+                }
+                // Both were created above for exactly these cases.
+                Bind::Params(_) => uniforms[i].as_ref().expect("uniform made above").as_entire_binding(),
+                Bind::Unused => placeholder.expect("placeholder made above").as_entire_binding(),
+            };
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource,
+            });
+        }
+        let bind_group = ctx.checked(&format!("binding `{}`", p.label), || {
+            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(&p.label),
+                layout: &pipeline.layout,
+                entries: &entries,
+            })
+        })?;
+        Ok(Step {
+            label: p.label.clone(),
+            pipeline,
+            bind_group,
+            groups: p.groups,
+        })
+    }
+}
+
+/// One recorded dispatch.
+pub(crate) struct Step {
+    pub label: String,
+    pipeline: Arc<Pipeline>,
+    bind_group: wgpu::BindGroup,
+    groups: [u32; 3],
+}
+
+impl Step {
+    pub(crate) fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
+        pass.set_pipeline(&self.pipeline.pipeline);
+        pass.set_bind_group(0, &self.bind_group, &[]);
+        pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
+    }
+}
+
+/// A built plan: run it as often as needed; nothing is allocated per run.
+pub struct Plan {
+    descs: Vec<Desc>,
+    tensors: Vec<Option<GpuTensor>>,
+    steps: Vec<Step>,
+    arena: Assignment,
+    slots: Vec<Arc<wgpu::Buffer>>,
+    timer: Option<Timer>,
+}
+
+impl Plan {
+    /// The GPU tensor behind `id`, for binding it elsewhere.
+    pub fn tensor(&self, id: TensorId) -> Result<&GpuTensor> {
+        self.tensors[id.0]
+            .as_ref()
+            .ok_or_else(|| Error::Plan(format!("`{}` is never used, so it has no buffer", self.descs[id.0].label)))
+    }
+
+    /// Writes an input for the next run.
+    pub fn write(&self, ctx: &GpuContext, id: TensorId, values: &[f32]) -> Result<()> {
+        let d = &self.descs[id.0];
+        if d.kind != Kind::Input {
+            return Err(Error::Plan(format!("`{}` is not an input of the plan", d.label)));
+        }
+        self.tensor(id)?.write(ctx, values)
+    }
+
+    /// Reads an input, a constant or a kept tensor after a run.
+    pub fn read(&self, ctx: &GpuContext, id: TensorId) -> Result<HostTensor> {
+        let d = &self.descs[id.0];
+        if d.kind == Kind::Temp && !d.keep {
+            return Err(Error::Plan(format!(
+                "`{}` was not kept, so its memory may hold another tensor",
+                d.label
+            )));
+        }
+        self.tensor(id)?.download(ctx)
+    }
+
+    /// Fills every arena buffer with 0xFF bytes (NaN in f16 and f32), so a kernel that
+    /// leaves an output element unwritten shows up as NaN.
+    pub fn poison(&self, ctx: &GpuContext) {
+        for s in &self.slots {
+            ctx.queue.write_buffer(s, 0, &vec![0xFF; s.size() as usize]);
+        }
+    }
+
+    /// Encodes every dispatch into one compute pass and submits once. Does not wait.
+    pub fn run(&self, ctx: &GpuContext) -> Result<()> {
+        ctx.checked("running the plan", || {
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                for s in &self.steps {
+                    s.encode(&mut pass);
+                }
+            }
+            ctx.queue.submit([enc.finish()]);
+        })
+    }
+
+    /// Runs once with a timestamp around every dispatch and returns (label, milliseconds)
+    /// per dispatch. Fails when the adapter has no timestamp queries.
+    pub fn run_profiled(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
+        let timer = self
+            .timer
+            .as_ref()
+            .ok_or_else(|| Error::Plan("the adapter has no TIMESTAMP_QUERY; cannot profile".into()))?;
+        let ms = timer.run(ctx, &self.steps)?;
+        Ok(self.steps.iter().map(|s| s.label.clone()).zip(ms).collect())
+    }
+
+    /// Number of dispatches per run.
+    pub fn dispatches(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// Bytes of the arena's buffers (intermediates only).
+    pub fn arena_bytes(&self) -> u64 {
+        self.arena.total_bytes()
+    }
+
+    /// Bytes of every buffer the plan holds: arena, inputs and constants.
+    pub fn total_bytes(&self) -> u64 {
+        let own: u64 = self
+            .descs
+            .iter()
+            .filter(|d| d.kind != Kind::Temp)
+            .map(|d| padded_bytes(&d.shape, d.dtype))
+            .sum();
+        own + self.arena_bytes()
+    }
+
+    /// Number of elements of `id`.
+    pub fn numel(&self, id: TensorId) -> usize {
+        numel(&self.descs[id.0].shape)
+    }
+}

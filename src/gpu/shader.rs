@@ -1,0 +1,89 @@
+//! WGSL sources and their variants.
+//!
+//! A kernel is one file in `shaders/`, optionally preceded by shared parts (the common
+//! prelude, the GEMM core). Variants come from a small define step: constant and alias
+//! declarations written ahead of the file, so no shader is ever copied to change a number.
+
+use crate::error::{Error, Result};
+
+/// Activation helpers, `erf`, dispatch-grid helpers; prepended to every kernel.
+pub const COMMON: &str = include_str!("../../shaders/common.wgsl");
+
+/// One shader variant: its parts, its defines and its entry point.
+#[derive(Clone, Debug, PartialEq, Eq, Hash)]
+pub struct ShaderSource {
+    /// Kernel name used in labels and errors (the file stem).
+    pub name: &'static str,
+    /// Entry point to run.
+    pub entry: &'static str,
+    parts: Vec<&'static str>,
+    defines: Vec<String>,
+}
+
+impl ShaderSource {
+    /// A kernel made of `parts` (each a whole WGSL file), in order, after the common prelude.
+    pub fn new(name: &'static str, entry: &'static str, parts: &[&'static str]) -> Self {
+        ShaderSource {
+            name,
+            entry,
+            parts: parts.to_vec(),
+            defines: Vec::new(),
+        }
+    }
+
+    /// Declares `const NAME: u32 = value;`.
+    pub fn u32(mut self, name: &str, value: u32) -> Self {
+        self.defines.push(format!("const {name}: u32 = {value}u;"));
+        self
+    }
+
+    /// Declares `const NAME: bool = value;`.
+    pub fn bool(mut self, name: &str, value: bool) -> Self {
+        self.defines.push(format!("const {name}: bool = {value};"));
+        self
+    }
+
+    /// Declares `alias NAME = ty;` (used for element types: `alias T = f16;`).
+    pub fn alias(mut self, name: &str, ty: &str) -> Self {
+        self.defines.push(format!("alias {name} = {ty};"));
+        self
+    }
+
+    /// The full WGSL text handed to the compiler.
+    pub fn render(&self) -> String {
+        let mut s = String::from("enable f16;\n");
+        for d in &self.defines {
+            s += d;
+            s.push('\n');
+        }
+        s += COMMON;
+        for p in &self.parts {
+            s.push('\n');
+            s += p;
+        }
+        s
+    }
+
+    /// Parses and validates the rendered source with naga, with f16 and subgroups enabled.
+    pub fn validate(&self) -> Result<()> {
+        let text = self.render();
+        let module = naga::front::wgsl::parse_str(&text).map_err(|e| Error::Shader {
+            name: self.name.into(),
+            message: e.emit_to_string(&text),
+        })?;
+        let caps = naga::valid::Capabilities::SHADER_FLOAT16 | naga::valid::Capabilities::SUBGROUP;
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
+            .validate(&module)
+            .map_err(|e| Error::Shader {
+                name: self.name.into(),
+                message: e.emit_to_string(&text),
+            })?;
+        if !module.entry_points.iter().any(|e| e.name == self.entry) {
+            return Err(Error::Shader {
+                name: self.name.into(),
+                message: format!("no entry point `{}`", self.entry),
+            });
+        }
+        Ok(())
+    }
+}

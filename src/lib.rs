@@ -1,0 +1,15 @@
+//! otdrive: OT-Drive traversable-area segmentation on any GPU through wgpu and
+//! hand-written WGSL kernels, in FP16.
+//!
+//! - [`gpu`]: device, tensors, memory arena, pipelines, plans.
+//! - [`ops`]: one file per kernel, each with its CPU reference and tests.
+
+pub mod error;
+pub mod gpu;
+pub mod ops;
+pub mod tensor;
+pub mod testing;
+
+pub use error::{Error, Result};
+pub use gpu::GpuContext;
+pub use tensor::{DType, HostTensor};

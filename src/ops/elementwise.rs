@@ -1,0 +1,213 @@
+//! Elementwise ops: GELU, sigmoid, SiLU, scale and cast on one tensor; add, multiply and
+//! the SiLU-gated product (SwiGLU) on two. Math in f32.
+//!
+//! - unary: `x` any shape → `y` same shape, dtype chosen by the caller.
+//! - binary: `a` any shape, `b` of a trailing sub-shape of `a` (repeated over the leading
+//!   dims, e.g. a bias row) → `y` of `a`'s shape and dtype.
+
+use super::activation::{gelu, sigmoid, silu};
+use crate::error::{shape_err, Result};
+use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
+use crate::tensor::{numel, DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/elementwise.wgsl");
+
+/// One-input ops.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Unary {
+    /// Change of dtype only.
+    Cast,
+    Gelu,
+    Sigmoid,
+    Silu,
+    /// x * s.
+    Scale(f32),
+}
+
+/// Two-input ops; `b` repeats over `a`'s leading dims.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Binary {
+    Add,
+    Mul,
+    /// silu(a) * b: the gate of EVA02's SwiGLU MLP.
+    SwiGlu,
+}
+
+impl Unary {
+    fn code(self) -> u32 {
+        match self {
+            Unary::Cast => 0,
+            Unary::Gelu => 1,
+            Unary::Sigmoid => 2,
+            Unary::Silu => 3,
+            Unary::Scale(_) => 4,
+        }
+    }
+
+    /// CPU reference of one element.
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Unary::Cast => x,
+            Unary::Gelu => gelu(x),
+            Unary::Sigmoid => sigmoid(x),
+            Unary::Silu => silu(x),
+            Unary::Scale(s) => x * s,
+        }
+    }
+}
+
+impl Binary {
+    fn code(self) -> u32 {
+        match self {
+            Binary::Add => 16,
+            Binary::Mul => 17,
+            Binary::SwiGlu => 18,
+        }
+    }
+
+    /// CPU reference of one element.
+    pub fn apply(self, a: f32, b: f32) -> f32 {
+        match self {
+            Binary::Add => a + b,
+            Binary::Mul => a * b,
+            Binary::SwiGlu => silu(a) * b,
+        }
+    }
+}
+
+fn source(code: u32, ta: DType, tb: DType, ty: DType) -> ShaderSource {
+    ShaderSource::new("elementwise", "main", &[SHADER])
+        .u32("OP", code)
+        .alias("TA", ta.wgsl())
+        .alias("TB", tb.wgsl())
+        .alias("TY", ty.wgsl())
+}
+
+/// Every variant the ops below can create, for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let mut v = Vec::new();
+    for code in [0, 1, 2, 3, 4, 16, 17, 18] {
+        for (ta, ty) in [(DType::F16, DType::F16), (DType::F16, DType::F32), (DType::F32, DType::F16), (DType::F32, DType::F32)] {
+            v.push(source(code, ta, ta, ty));
+        }
+    }
+    v
+}
+
+fn record(b: &mut PlanBuilder, label: &str, src: ShaderSource, binds: [Bind; 3], n: usize, nb: usize, scale: f32) -> Result<()> {
+    let groups = grid_1d(b.ctx(), (n as u32).div_ceil(WG_1D));
+    let [x, y, z] = binds;
+    let params = Bind::Params(vec![n as u32, nb as u32, scale.to_bits()]);
+    b.dispatch(label, src, vec![params, x, y, z], groups)
+}
+
+/// `y = op(x)`, with `y` of dtype `out`.
+pub fn unary(b: &mut PlanBuilder, x: TensorId, op: Unary, out: DType) -> Result<TensorId> {
+    let shape = b.shape(x).to_vec();
+    let n = numel(&shape);
+    let label = format!("{op:?}({})", b.label(x));
+    let y = b.temp(&label, &shape, out);
+    let scale = if let Unary::Scale(s) = op { s } else { 1.0 };
+    let src = source(op.code(), b.dtype(x), b.dtype(x), out);
+    record(b, &label, src, [Bind::Read(x), Bind::Unused, Bind::Write(y)], n, 0, scale)?;
+    Ok(y)
+}
+
+/// `y = op(a, b)`, `b` repeated over `a`'s leading dims.
+pub fn binary(pb: &mut PlanBuilder, a: TensorId, b: TensorId, op: Binary) -> Result<TensorId> {
+    let (sa, sb) = (pb.shape(a).to_vec(), pb.shape(b).to_vec());
+    if sb.len() > sa.len() || sa[sa.len() - sb.len()..] != sb[..] || numel(&sb) == 0 {
+        return Err(shape_err(
+            "elementwise",
+            format!("{op:?}: b {sb:?} is not a trailing sub-shape of a {sa:?}"),
+        ));
+    }
+    let label = format!("{op:?}({}, {})", pb.label(a), pb.label(b));
+    let y = pb.temp(&label, &sa, pb.dtype(a));
+    let src = source(op.code(), pb.dtype(a), pb.dtype(b), pb.dtype(a));
+    record(pb, &label, src, [Bind::Read(a), Bind::Read(b), Bind::Write(y)], numel(&sa), numel(&sb), 1.0)?;
+    Ok(y)
+}
+
+/// CPU reference of [`unary`].
+pub fn unary_ref(x: &HostTensor, op: Unary) -> HostTensor {
+    HostTensor::new(&x.shape, x.data.iter().map(|&v| op.apply(v)).collect())
+}
+
+/// CPU reference of [`binary`].
+pub fn binary_ref(a: &HostTensor, b: &HostTensor, op: Binary) -> HostTensor {
+    let nb = b.numel();
+    let data = a.data.iter().enumerate().map(|(i, &v)| op.apply(v, b.data[i % nb])).collect();
+    HostTensor::new(&a.shape, data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+
+    // f16 output: one rounding of a value computed in f32, relative error <= 2^-11.
+    const F16_REL: f64 = 1e-3;
+
+    fn check_unary(op: Unary, shape: &[usize], out: DType, rng: &mut Rng) {
+        let x = rng.tensor(shape, 3.0, DType::F16);
+        let mut b = PlanBuilder::new(gpu());
+        let xi = b.input("x", shape, DType::F16);
+        let y = unary(&mut b, xi, op, out).unwrap();
+        b.keep(y);
+        let plan = b.finish().unwrap();
+        let got = run_plan(&plan, &[(xi, &x)], y);
+        let want = unary_ref(&x, op);
+        let abs = 1e-3 * 3.0 * 6.0; // f16 rounding at the largest |y| (about 6 sigma * 3)
+        assert_close(&format!("{op:?} {shape:?}"), &got, &want, F16_REL, abs);
+    }
+
+    #[test]
+    fn unary_ops_match_reference_on_odd_lengths() {
+        let mut rng = Rng::new(seed());
+        for op in [Unary::Gelu, Unary::Sigmoid, Unary::Silu, Unary::Scale(0.125), Unary::Cast] {
+            check_unary(op, &[1000, 37], DType::F16, &mut rng);
+        }
+        check_unary(Unary::Gelu, &[5], DType::F32, &mut rng);
+    }
+
+    #[test]
+    fn swiglu_at_eva02_mlp_size() {
+        // EVA02-B: 1025 tokens, hidden 2048.
+        let mut rng = Rng::new(seed());
+        let shape = [1025, 2048];
+        let (a, g) = (rng.tensor(&shape, 2.0, DType::F16), rng.tensor(&shape, 2.0, DType::F16));
+        let mut b = PlanBuilder::new(gpu());
+        let (ai, gi) = (b.input("a", &shape, DType::F16), b.input("g", &shape, DType::F16));
+        let y = binary(&mut b, ai, gi, Binary::SwiGlu).unwrap();
+        b.keep(y);
+        let plan = b.finish().unwrap();
+        let got = run_plan(&plan, &[(ai, &a), (gi, &g)], y);
+        assert_close("swiglu", &got, &binary_ref(&a, &g, Binary::SwiGlu), F16_REL, 0.1);
+    }
+
+    #[test]
+    fn add_and_mul_broadcast_a_row() {
+        let mut rng = Rng::new(seed());
+        for op in [Binary::Add, Binary::Mul] {
+            let (a, r) = (rng.tensor(&[33, 7, 5], 1.0, DType::F16), rng.tensor(&[7, 5], 1.0, DType::F32));
+            let mut b = PlanBuilder::new(gpu());
+            let ai = b.input("a", &a.shape, DType::F16);
+            let ri = b.constant("row", &r, DType::F32);
+            let y = binary(&mut b, ai, ri, op).unwrap();
+            b.keep(y);
+            let plan = b.finish().unwrap();
+            let got = run_plan(&plan, &[(ai, &a)], y);
+            assert_close(&format!("{op:?}"), &got, &binary_ref(&a, &r, op), F16_REL, 0.02);
+        }
+    }
+
+    #[test]
+    fn mismatched_broadcast_is_an_error_naming_the_shapes() {
+        let mut b = PlanBuilder::new(gpu());
+        let a = b.input("a", &[4, 6], DType::F16);
+        let c = b.input("c", &[4], DType::F16);
+        let e = binary(&mut b, a, c, Binary::Add).unwrap_err().to_string();
+        assert!(e.contains("elementwise") && e.contains("[4]") && e.contains("[4, 6]"), "{e}");
+    }
+}

@@ -1,0 +1,29 @@
+//! One file per op: shape checks, the dispatch it records into a plan, its CPU reference
+//! (f32, plain loops) and its tests against that reference on the GPU.
+
+pub mod activation;
+pub mod elementwise;
+
+use crate::gpu::ShaderSource;
+
+/// Every shader variant the ops can create; a test validates each one with naga.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let mut v = Vec::new();
+    v.extend(elementwise::shader_variants());
+    v
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn every_shader_variant_validates_with_naga() {
+        let variants = super::shader_variants();
+        assert!(!variants.is_empty());
+        for v in &variants {
+            if let Err(e) = v.validate() {
+                panic!("{e}");
+            }
+        }
+        eprintln!("{} shader variants validated", variants.len());
+    }
+}

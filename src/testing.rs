@@ -1,0 +1,133 @@
+//! Support for tests and benchmarks: a seeded generator, one shared GPU context, and
+//! comparisons of GPU output against the CPU reference.
+
+use std::sync::OnceLock;
+
+use crate::gpu::{GpuContext, Plan, TensorId};
+use crate::tensor::{numel, DType, HostTensor};
+
+/// Environment variable that fixes the seed of every test's random inputs.
+pub const SEED_ENV: &str = "OTDRIVE_SEED";
+
+/// A fresh seed per run, or `OTDRIVE_SEED` when set. Printed so a failure can be rerun.
+pub fn seed() -> u64 {
+    let s = std::env::var(SEED_ENV)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| {
+            let t = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0);
+            t ^ (std::process::id() as u64).rotate_left(32)
+        });
+    eprintln!("seed = {s} (rerun with {SEED_ENV}={s})");
+    s
+}
+
+/// SplitMix64: small, fast, and good enough for test data.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    /// Uniform in [0, n).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n.max(1) as u64) as usize
+    }
+
+    /// Standard normal (Box-Muller).
+    pub fn normal(&mut self) -> f32 {
+        let u1 = self.uniform().max(1e-7);
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+    }
+
+    /// A tensor of normal values times `scale`, rounded to `dtype` so that the CPU
+    /// reference sees exactly what the GPU stores.
+    pub fn tensor(&mut self, shape: &[usize], scale: f32, dtype: DType) -> HostTensor {
+        let v: Vec<f32> = (0..numel(shape)).map(|_| self.normal() * scale).collect();
+        HostTensor::new(shape, dtype.round(&v))
+    }
+}
+
+/// The context every test in a process shares (lavapipe in CI).
+pub fn gpu() -> &'static GpuContext {
+    static CTX: OnceLock<GpuContext> = OnceLock::new();
+    CTX.get_or_init(|| {
+        GpuContext::new().unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"))
+    })
+}
+
+/// Error of `got` against `want`.
+#[derive(Clone, Copy, Debug)]
+pub struct Stats {
+    /// ||got - want||_2 / ||want||_2
+    pub rel_l2: f64,
+    /// max |got - want|
+    pub max_abs: f64,
+    /// Elements of `got` that are NaN or infinite.
+    pub non_finite: usize,
+}
+
+/// Compares two equally long arrays.
+pub fn stats(got: &[f32], want: &[f32]) -> Stats {
+    assert_eq!(got.len(), want.len(), "compared arrays differ in length");
+    let (mut num, mut den, mut max_abs, mut non_finite) = (0f64, 0f64, 0f64, 0);
+    for (&g, &w) in got.iter().zip(want) {
+        if !g.is_finite() {
+            non_finite += 1;
+            continue;
+        }
+        let d = (g as f64 - w as f64).abs();
+        num += d * d;
+        den += (w as f64) * (w as f64);
+        max_abs = max_abs.max(d);
+    }
+    Stats {
+        rel_l2: num.sqrt() / den.sqrt().max(1e-30),
+        max_abs,
+        non_finite,
+    }
+}
+
+/// Asserts `got` matches `want` within relative L2 `rel_l2` and absolute `max_abs`, with
+/// no NaN (poisoned outputs left unwritten show up as NaN). Returns the stats.
+pub fn assert_close(what: &str, got: &HostTensor, want: &HostTensor, rel_l2: f64, max_abs: f64) -> Stats {
+    assert_eq!(got.shape, want.shape, "{what}: shapes differ");
+    let s = stats(&got.data, &want.data);
+    eprintln!(
+        "{what}: rel_l2 {:.3e} (tol {rel_l2:.0e}), max_abs {:.3e} (tol {max_abs:.0e})",
+        s.rel_l2, s.max_abs
+    );
+    assert_eq!(s.non_finite, 0, "{what}: {} non-finite outputs", s.non_finite);
+    assert!(s.rel_l2 <= rel_l2, "{what}: rel_l2 {:.3e} > {rel_l2:.0e}", s.rel_l2);
+    assert!(s.max_abs <= max_abs, "{what}: max_abs {:.3e} > {max_abs:.0e}", s.max_abs);
+    s
+}
+
+/// Poisons the plan's memory, writes the inputs, runs once and reads `out`.
+pub fn run_plan(plan: &Plan, inputs: &[(TensorId, &HostTensor)], out: TensorId) -> HostTensor {
+    let ctx = gpu();
+    plan.poison(ctx);
+    for (id, t) in inputs {
+        plan.write(ctx, *id, &t.data).expect("writing a test input");
+    }
+    plan.run(ctx).expect("running the plan");
+    plan.read(ctx, out).expect("reading the output")
+}
