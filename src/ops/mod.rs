@@ -3,6 +3,8 @@
 
 pub mod activation;
 pub mod elementwise;
+pub mod gemm;
+pub mod matmul;
 
 use crate::gpu::ShaderSource;
 
@@ -10,6 +12,7 @@ use crate::gpu::ShaderSource;
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     v.extend(elementwise::shader_variants());
+    v.extend(matmul::shader_variants());
     v
 }
 

@@ -1,0 +1,87 @@
+//! What matmul, conv2d and conv_transpose share: the GEMM core (`shaders/gemm.wgsl`),
+//! its two variants, and the fused epilogue.
+
+use super::activation::Activation;
+use crate::gpu::{ShaderSource, TensorId};
+
+pub(crate) const CORE: &str = include_str!("../../shaders/gemm.wgsl");
+
+/// Which GEMM core runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum Variant {
+    /// One invocation per output: simple enough to trust, the baseline for benchmarks.
+    Plain,
+    /// 64x64 workgroup tiles, 4x4 register blocks, K through workgroup memory.
+    #[default]
+    Tiled,
+}
+
+impl Variant {
+    pub fn entry(self) -> &'static str {
+        match self {
+            Variant::Plain => "gemm_plain",
+            Variant::Tiled => "gemm_tiled",
+        }
+    }
+
+    /// Workgroup grid for an M x N output, `batch` times.
+    pub fn groups(self, m: usize, n: usize, batch: usize) -> [u32; 3] {
+        let tile = match self {
+            Variant::Plain => 16,
+            Variant::Tiled => 64,
+        };
+        [n.div_ceil(tile) as u32, m.div_ceil(tile) as u32, batch as u32]
+    }
+
+    /// A kernel file on top of this variant's core.
+    pub fn source(self, name: &'static str, kernel: &'static str) -> ShaderSource {
+        ShaderSource::new(name, self.entry(), &[kernel, CORE])
+    }
+}
+
+/// What a GEMM kernel applies to each accumulated output: `act(acc + bias) + residual`.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Epilogue {
+    /// One value per output column (matmul) or output channel (convolutions).
+    pub bias: Option<TensorId>,
+    pub act: Activation,
+    /// A tensor of the output's shape, added after the activation.
+    pub residual: Option<TensorId>,
+}
+
+impl Epilogue {
+    /// Declares `HAS_BIAS`, `HAS_RES` and `ACT` for the shader.
+    pub(crate) fn define(&self, src: ShaderSource) -> ShaderSource {
+        define(src, self.bias.is_some(), self.residual.is_some(), self.act)
+    }
+
+    /// CPU reference of the epilogue on one output.
+    pub fn apply(act: Activation, acc: f32, bias: Option<f32>, residual: Option<f32>) -> f32 {
+        act.apply(acc + bias.unwrap_or(0.0)) + residual.unwrap_or(0.0)
+    }
+}
+
+fn define(src: ShaderSource, bias: bool, res: bool, act: Activation) -> ShaderSource {
+    src.bool("HAS_BIAS", bias).bool("HAS_RES", res).u32("ACT", act.code())
+}
+
+/// `src` under every epilogue: each flag combination and activation, for validation.
+pub(crate) fn with_every_epilogue(src: ShaderSource) -> Vec<ShaderSource> {
+    epilogue_variants()
+        .into_iter()
+        .map(|(b, r, a)| define(src.clone(), b, r, a))
+        .collect()
+}
+
+/// Epilogue variants worth validating: every flag combination and activation.
+fn epilogue_variants() -> Vec<(bool, bool, Activation)> {
+    let mut v = Vec::new();
+    for bias in [false, true] {
+        for res in [false, true] {
+            for act in [Activation::None, Activation::Gelu, Activation::Silu, Activation::Relu] {
+                v.push((bias, res, act));
+            }
+        }
+    }
+    v
+}

@@ -1,0 +1,232 @@
+//! Matmul: `C = act(A @ B + bias) + R`, f16 (or f32) in and out, f32 accumulation.
+//!
+//! - `a`: [..., M, K]; the leading dims are the batch.
+//! - `b`: [K, N] shared by every batch, or [batch, K, N]; with `trans_b`, [N, K] or
+//!   [batch, N, K] (PyTorch's Linear weight layout).
+//! - `bias`: [N]. `residual`: the output's shape. Output: [..., M, N].
+
+use super::activation::Activation;
+use super::gemm::{self, Epilogue, Variant};
+use crate::error::{shape_err, Result};
+use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::tensor::{numel, DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/matmul.wgsl");
+
+/// Options of [`matmul`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Matmul {
+    /// `b` is stored [N, K].
+    pub trans_b: bool,
+    pub epilogue: Epilogue,
+    /// Output dtype; `None` keeps `a`'s.
+    pub out: Option<DType>,
+    pub variant: Variant,
+}
+
+fn source(v: Variant, trans_b: bool, ta: DType, tb: DType, ty: DType) -> ShaderSource {
+    v.source("matmul", SHADER)
+        .bool("TRANS_B", trans_b)
+        .alias("TA", ta.wgsl())
+        .alias("TB", tb.wgsl())
+        .alias("TY", ty.wgsl())
+}
+
+/// Every variant [`matmul`] can create, for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let mut out = Vec::new();
+    for v in [Variant::Plain, Variant::Tiled] {
+        for t in [false, true] {
+            for (ta, ty) in [(DType::F16, DType::F16), (DType::F32, DType::F32), (DType::F16, DType::F32)] {
+                out.extend(gemm::with_every_epilogue(source(v, t, ta, DType::F16, ty)));
+            }
+        }
+    }
+    out
+}
+
+/// Dimensions of a matmul: (batch, M, N, K, whether `b` is batched).
+fn dims(sa: &[usize], sb: &[usize], trans_b: bool) -> std::result::Result<(usize, usize, usize, usize, bool), String> {
+    if sa.len() < 2 || !(2..=3).contains(&sb.len()) {
+        return Err(format!("a {sa:?} needs rank >= 2 and b {sb:?} rank 2 or 3"));
+    }
+    let (m, k) = (sa[sa.len() - 2], sa[sa.len() - 1]);
+    let batch = numel(&sa[..sa.len() - 2]);
+    let (kb, n) = match trans_b {
+        false => (sb[sb.len() - 2], sb[sb.len() - 1]),
+        true => (sb[sb.len() - 1], sb[sb.len() - 2]),
+    };
+    if kb != k {
+        let layout = if trans_b { "[N, K]" } else { "[K, N]" };
+        return Err(format!("a {sa:?} has K = {k}, but b {sb:?} (as {layout}) has K = {kb}"));
+    }
+    let batched = sb.len() == 3;
+    if batched && sb[0] != batch {
+        return Err(format!("a {sa:?} has batch {batch}, but b {sb:?} has batch {}", sb[0]));
+    }
+    Ok((batch, m, n, k, batched))
+}
+
+/// Records `act(a @ b + bias) + residual`. See the module doc for shapes.
+pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> Result<TensorId> {
+    let (sa, sb) = (pb.shape(a).to_vec(), pb.shape(b).to_vec());
+    let (batch, m, n, k, batched) = dims(&sa, &sb, opt.trans_b).map_err(|e| shape_err("matmul", e))?;
+    let mut out_shape = sa.clone();
+    *out_shape.last_mut().unwrap() = n; // rank >= 2 was checked above
+    let ep = &opt.epilogue;
+    if let Some(bias) = ep.bias {
+        if pb.shape(bias) != [n] || pb.dtype(bias) != pb.dtype(b) {
+            return Err(shape_err(
+                "matmul",
+                format!("bias {:?} {:?} must be [{n}] of b's dtype {:?}", pb.shape(bias), pb.dtype(bias), pb.dtype(b)),
+            ));
+        }
+    }
+    let ty = opt.out.unwrap_or(pb.dtype(a));
+    if let Some(r) = ep.residual {
+        if pb.shape(r) != out_shape || pb.dtype(r) != ty {
+            return Err(shape_err(
+                "matmul",
+                format!("residual {:?} {:?} must be the output's {out_shape:?} {ty:?}", pb.shape(r), pb.dtype(r)),
+            ));
+        }
+    }
+    let label = format!("matmul({}, {})", pb.label(a), pb.label(b));
+    let c = pb.temp(&label, &out_shape, ty);
+    let src = ep.define(source(opt.variant, opt.trans_b, pb.dtype(a), pb.dtype(b), ty));
+    let params = vec![m, n, k, m * k, if batched { k * n } else { 0 }, m * n];
+    let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
+    let binds = vec![
+        Bind::Params(params.into_iter().map(|x| x as u32).collect()),
+        Bind::Read(a),
+        Bind::Read(b),
+        opt_bind(ep.bias),
+        opt_bind(ep.residual),
+        Bind::Write(c),
+    ];
+    pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
+    Ok(c)
+}
+
+/// CPU reference of [`matmul`], plain loops in f32.
+pub fn matmul_ref(
+    a: &HostTensor,
+    b: &HostTensor,
+    trans_b: bool,
+    bias: Option<&HostTensor>,
+    act: Activation,
+    residual: Option<&HostTensor>,
+) -> HostTensor {
+    let (batch, m, n, k, batched) = dims(&a.shape, &b.shape, trans_b).expect("matmul_ref: bad shapes");
+    let mut out_shape = a.shape.clone();
+    *out_shape.last_mut().unwrap() = n;
+    let mut c = vec![0f32; batch * m * n];
+    for bt in 0..batch {
+        let ab = &a.data[bt * m * k..][..m * k];
+        let bb = &b.data[if batched { bt * k * n } else { 0 }..][..k * n];
+        for i in 0..m {
+            let row = &mut c[(bt * m + i) * n..][..n];
+            for kk in 0..k {
+                let av = ab[i * k + kk];
+                for (j, out) in row.iter_mut().enumerate() {
+                    let bv = if trans_b { bb[j * k + kk] } else { bb[kk * n + j] };
+                    *out += av * bv;
+                }
+            }
+            for (j, out) in row.iter_mut().enumerate() {
+                let r = residual.map(|r| r.data[(bt * m + i) * n + j]);
+                *out = Epilogue::apply(act, *out, bias.map(|b| b.data[j]), r);
+            }
+        }
+    }
+    HostTensor::new(&out_shape, c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+
+    /// Records, runs and compares one matmul; returns (rel_l2, max_abs).
+    #[allow(clippy::too_many_arguments)]
+    fn check(v: Variant, sa: &[usize], sb: &[usize], trans_b: bool, bias: bool, act: Activation, res: bool, rel: f64, rng: &mut Rng) {
+        let n = if trans_b { sb[sb.len() - 2] } else { sb[sb.len() - 1] };
+        let k = sa[sa.len() - 1];
+        let a = rng.tensor(sa, 1.0, DType::F16);
+        // Weights scaled by 1/sqrt(K) as a trained layer's, so outputs are O(1).
+        let w = rng.tensor(sb, 1.0 / (k as f32).sqrt(), DType::F16);
+        let bt = rng.tensor(&[n], 0.5, DType::F16);
+        let mut out_shape = sa.to_vec();
+        *out_shape.last_mut().unwrap() = n;
+        let r = rng.tensor(&out_shape, 1.0, DType::F16);
+        let mut pb = PlanBuilder::new(gpu());
+        let ai = pb.input("a", sa, DType::F16);
+        let wi = pb.constant("w", &w, DType::F16);
+        let bi = bias.then(|| pb.constant("bias", &bt, DType::F16));
+        let ri = res.then(|| pb.input("res", &out_shape, DType::F16));
+        let epilogue = Epilogue { bias: bi, act, residual: ri };
+        let c = matmul(&mut pb, ai, wi, &Matmul { trans_b, epilogue, out: None, variant: v }).unwrap();
+        pb.keep(c);
+        let plan = pb.finish().unwrap();
+        let mut inputs = vec![(ai, &a)];
+        if let Some(ri) = ri {
+            inputs.push((ri, &r));
+        }
+        let got = run_plan(&plan, &inputs, c);
+        let want = matmul_ref(&a, &w, trans_b, bias.then_some(&bt), act, res.then_some(&r));
+        let what = format!("{v:?} {sa:?}@{sb:?} trans_b={trans_b} bias={bias} {act:?} res={res}");
+        // max-abs: f16 output rounding of values up to ~6, plus accumulation order.
+        assert_close(&what, &got, &want, rel, 2e-2);
+    }
+
+    // f16 output rounding (rel 2^-11 per element) dominates; f32 accumulation adds ~1e-6.
+    const REL: f64 = 2e-3;
+
+    #[test]
+    fn plain_matches_reference_on_odd_shapes_with_every_epilogue() {
+        let mut rng = Rng::new(seed());
+        for (bias, act, res) in [(true, Activation::Gelu, true), (false, Activation::None, false), (true, Activation::Silu, false), (false, Activation::Relu, true)] {
+            check(Variant::Plain, &[37, 29], &[29, 53], false, bias, act, res, REL, &mut rng);
+            check(Variant::Plain, &[3, 19, 45], &[3, 31, 45], true, bias, act, res, REL, &mut rng);
+        }
+    }
+
+    #[test]
+    fn tiled_matches_reference_on_odd_shapes_with_every_epilogue() {
+        let mut rng = Rng::new(seed());
+        for (bias, act, res) in [(true, Activation::Gelu, true), (false, Activation::None, false), (true, Activation::Silu, false), (false, Activation::Relu, true)] {
+            check(Variant::Tiled, &[67, 45], &[45, 130], false, bias, act, res, REL, &mut rng);
+            check(Variant::Tiled, &[2, 65, 17], &[63, 17], true, bias, act, res, REL, &mut rng);
+            check(Variant::Tiled, &[3, 5, 129], &[3, 129, 7], false, bias, act, res, REL, &mut rng);
+        }
+    }
+
+    #[test]
+    fn tiled_at_eva02_mlp_size_1025x768_by_768x2048() {
+        // Acceptance: rel-L2 <= 2e-3 against the f32 reference.
+        let mut rng = Rng::new(seed());
+        check(Variant::Tiled, &[1025, 768], &[2048, 768], true, true, Activation::None, false, 2e-3, &mut rng);
+    }
+
+    #[test]
+    fn tiled_at_pixel_decoder_ffn_size_5376_tokens() {
+        // 64x64 + 32x32 + 16x16 = 5376 tokens, width 256, FFN 1024 (ReLU).
+        let mut rng = Rng::new(seed());
+        check(Variant::Tiled, &[5376, 256], &[1024, 256], true, true, Activation::Relu, false, REL, &mut rng);
+    }
+
+    #[test]
+    fn mismatched_inner_dims_are_an_error_naming_op_and_shapes() {
+        let mut pb = PlanBuilder::new(gpu());
+        let a = pb.input("a", &[4, 6], DType::F16);
+        let b = pb.input("b", &[5, 3], DType::F16);
+        let e = matmul(&mut pb, a, b, &Matmul::default()).unwrap_err().to_string();
+        assert!(e.starts_with("matmul:") && e.contains("[4, 6]") && e.contains("[5, 3]"), "{e}");
+        let bias = pb.input("bias", &[4], DType::F16);
+        let b2 = pb.input("b2", &[6, 3], DType::F16);
+        let opt = Matmul { epilogue: Epilogue { bias: Some(bias), ..Default::default() }, ..Default::default() };
+        let e = matmul(&mut pb, a, b2, &opt).unwrap_err().to_string();
+        assert!(e.contains("bias [4]") && e.contains("[3]"), "{e}");
+        assert_eq!(pb.len(), 0, "no dispatch may be recorded for a rejected matmul");
+    }
+}
