@@ -2,6 +2,8 @@
 //! (f32, plain loops) and its tests against that reference on the GPU.
 
 pub mod activation;
+pub mod conv2d;
+pub mod conv_transpose;
 pub mod elementwise;
 pub mod gemm;
 pub mod matmul;
@@ -13,6 +15,8 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     v.extend(elementwise::shader_variants());
     v.extend(matmul::shader_variants());
+    v.extend(conv2d::shader_variants());
+    v.extend(conv_transpose::shader_variants());
     v
 }
 

@@ -1,0 +1,62 @@
+// Implicit-GEMM 2-D convolution on the GEMM core, batch 1.
+// C[co, p] = sum_k W[co, k] * im2col(x)[k, p], k = (ci, ky, kx), p = (oy, ox).
+// Defines: HAS_BIAS, HAS_RES, OUT_TOKENS: bool; ACT: u32; T: element type.
+
+struct Params {
+    cin: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    ho: u32,
+    wo: u32,
+    kh: u32,
+    kw: u32,
+    stride: u32,
+    pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<T>;         // [Cin, H, W]
+@group(0) @binding(2) var<storage, read> wt: array<T>;        // [Cout, Cin, kh, kw]
+@group(0) @binding(3) var<storage, read> bias: array<T>;      // [Cout]
+@group(0) @binding(4) var<storage, read> res: array<T>;       // the output's layout
+@group(0) @binding(5) var<storage, read_write> y: array<T>;   // [Cout, Ho, Wo], or [Ho*Wo, Cout] if OUT_TOKENS
+
+const B_ALONG_K: bool = false;
+
+fn dims() -> vec3<u32> {
+    return vec3<u32>(p.cout, p.ho * p.wo, p.cin * p.kh * p.kw);
+}
+
+fn load_a(batch: u32, m: u32, k: u32) -> f32 {
+    return f32(wt[m * p.cin * p.kh * p.kw + k]);
+}
+
+fn load_b(batch: u32, k: u32, n: u32) -> f32 {
+    let taps = p.kh * p.kw;
+    let ci = k / taps;
+    let ky = (k % taps) / p.kw;
+    let kx = k % p.kw;
+    let iy = i32((n / p.wo) * p.stride + ky) - i32(p.pad);
+    let ix = i32((n % p.wo) * p.stride + kx) - i32(p.pad);
+    if (iy < 0 || ix < 0 || iy >= i32(p.h) || ix >= i32(p.w)) {
+        return 0.0;
+    }
+    return f32(x[(ci * p.h + u32(iy)) * p.w + u32(ix)]);
+}
+
+fn store_c(batch: u32, m: u32, n: u32, acc: f32) {
+    var i = m * p.ho * p.wo + n;
+    if (OUT_TOKENS) {
+        i = n * p.cout + m;
+    }
+    var v = acc;
+    if (HAS_BIAS) {
+        v += f32(bias[m]);
+    }
+    v = activate(v, ACT);
+    if (HAS_RES) {
+        v += f32(res[i]);
+    }
+    y[i] = T(v);
+}

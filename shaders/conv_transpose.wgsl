@@ -1,0 +1,51 @@
+// Transposed convolution with kernel == stride (no overlap; 2x2 stride 2 in OT-Drive),
+// batch 1, on the GEMM core:
+// C[(co, dy, dx), p] = sum_ci W[ci, (co, dy, dx)] * x[ci, p], scattered to
+// y[co, iy*s + dy, ix*s + dx] for p = (iy, ix).
+// Defines: HAS_BIAS, HAS_RES: bool; ACT: u32; T: element type.
+
+struct Params {
+    cin: u32,
+    h: u32,
+    w: u32,
+    cout: u32,
+    s: u32,  // kernel size and stride
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<T>;         // [Cin, H, W]
+@group(0) @binding(2) var<storage, read> wt: array<T>;        // [Cin, Cout, s, s]
+@group(0) @binding(3) var<storage, read> bias: array<T>;      // [Cout]
+@group(0) @binding(4) var<storage, read> res: array<T>;       // [Cout, H*s, W*s]
+@group(0) @binding(5) var<storage, read_write> y: array<T>;   // [Cout, H*s, W*s]
+
+const B_ALONG_K: bool = false;
+
+fn dims() -> vec3<u32> {
+    return vec3<u32>(p.cout * p.s * p.s, p.h * p.w, p.cin);
+}
+
+fn load_a(batch: u32, m: u32, k: u32) -> f32 {
+    return f32(wt[k * p.cout * p.s * p.s + m]);
+}
+
+fn load_b(batch: u32, k: u32, n: u32) -> f32 {
+    return f32(x[k * p.h * p.w + n]);
+}
+
+fn store_c(batch: u32, m: u32, n: u32, acc: f32) {
+    let taps = p.s * p.s;
+    let co = m / taps;
+    let oy = (n / p.w) * p.s + (m % taps) / p.s;
+    let ox = (n % p.w) * p.s + m % p.s;
+    let i = (co * p.h * p.s + oy) * p.w * p.s + ox;
+    var v = acc;
+    if (HAS_BIAS) {
+        v += f32(bias[co]);
+    }
+    v = activate(v, ACT);
+    if (HAS_RES) {
+        v += f32(res[i]);
+    }
+    y[i] = T(v);
+}

@@ -1,0 +1,138 @@
+//! Transposed convolution whose kernel equals its stride (OT-Drive's 2x2 stride 2
+//! patch_expand), batch 1, as a GEMM scattered into the upsampled output.
+//!
+//! - `x`: [Cin, H, W]. `w`: [Cin, Cout, s, s] (PyTorch's ConvTranspose2d layout).
+//! - `bias`: [Cout]. Output: [Cout, H*s, W*s].
+
+use super::activation::Activation;
+use super::gemm::{self, Epilogue, Variant};
+use crate::error::{shape_err, Result};
+use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::tensor::{DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/conv_transpose.wgsl");
+
+fn source(v: Variant, t: DType) -> ShaderSource {
+    v.source("conv_transpose", SHADER).alias("T", t.wgsl())
+}
+
+/// Every variant [`conv_transpose`] can create, for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let mut out = Vec::new();
+    for v in [Variant::Plain, Variant::Tiled] {
+        for t in [DType::F16, DType::F32] {
+            out.extend(gemm::with_every_epilogue(source(v, t)));
+        }
+    }
+    out
+}
+
+fn check_shapes(sx: &[usize], sw: &[usize]) -> std::result::Result<usize, String> {
+    if sx.len() != 3 || sw.len() != 4 || sw[0] != sx[0] || sw[2] != sw[3] || sw[2] == 0 {
+        return Err(format!(
+            "x {sx:?} must be [Cin, H, W] and w {sw:?} [Cin, Cout, s, s] with the same Cin and a square kernel"
+        ));
+    }
+    Ok(sw[2])
+}
+
+/// Records the transposed convolution (stride = kernel size). See the module doc.
+pub fn conv_transpose(pb: &mut PlanBuilder, x: TensorId, w: TensorId, epilogue: &Epilogue, variant: Variant) -> Result<TensorId> {
+    let (sx, sw) = (pb.shape(x).to_vec(), pb.shape(w).to_vec());
+    let s = check_shapes(&sx, &sw).map_err(|e| shape_err("conv_transpose", e))?;
+    let (cin, h, wd, cout, t) = (sx[0], sx[1], sx[2], sw[1], pb.dtype(x));
+    let out_shape = vec![cout, h * s, wd * s];
+    for (what, id, want) in [("w", Some(w), sw.clone()), ("bias", epilogue.bias, vec![cout]), ("residual", epilogue.residual, out_shape.clone())] {
+        let Some(id) = id else { continue };
+        if pb.shape(id) != want || pb.dtype(id) != t {
+            return Err(shape_err(
+                "conv_transpose",
+                format!("{what} {:?} {:?} must be {want:?} {t:?}", pb.shape(id), pb.dtype(id)),
+            ));
+        }
+    }
+    let label = format!("conv_transpose({}, {})", pb.label(x), pb.label(w));
+    let y = pb.temp(&label, &out_shape, t);
+    let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
+    let binds = vec![
+        Bind::Params([cin, h, wd, cout, s].iter().map(|&v| v as u32).collect()),
+        Bind::Read(x),
+        Bind::Read(w),
+        opt_bind(epilogue.bias),
+        opt_bind(epilogue.residual),
+        Bind::Write(y),
+    ];
+    let src = epilogue.define(source(variant, t));
+    pb.dispatch(&label, src, binds, variant.groups(cout * s * s, h * wd, 1))?;
+    Ok(y)
+}
+
+/// CPU reference of [`conv_transpose`]: every input pixel paints an s x s block.
+pub fn conv_transpose_ref(x: &HostTensor, w: &HostTensor, bias: Option<&HostTensor>, act: Activation) -> HostTensor {
+    let s = check_shapes(&x.shape, &w.shape).expect("conv_transpose_ref: bad shapes");
+    let (cin, h, wd, cout) = (x.shape[0], x.shape[1], x.shape[2], w.shape[1]);
+    let (ho, wo) = (h * s, wd * s);
+    let mut y = vec![0f32; cout * ho * wo];
+    for co in 0..cout {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                let (iy, ix, dy, dx) = (oy / s, ox / s, oy % s, ox % s);
+                let mut acc = 0f32;
+                for ci in 0..cin {
+                    acc += x.data[(ci * h + iy) * wd + ix] * w.data[((ci * cout + co) * s + dy) * s + dx];
+                }
+                y[(co * ho + oy) * wo + ox] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
+            }
+        }
+    }
+    HostTensor::new(&[cout, ho, wo], y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+
+    fn check(v: Variant, sx: [usize; 3], sw: [usize; 4], act: Activation, rng: &mut Rng) {
+        let x = rng.tensor(&sx, 1.0, DType::F16);
+        let w = rng.tensor(&sw, 1.0 / (sw[0] as f32).sqrt(), DType::F16);
+        let b = rng.tensor(&[sw[1]], 0.5, DType::F16);
+        let mut pb = PlanBuilder::new(gpu());
+        let xi = pb.input("x", &sx, DType::F16);
+        let wi = pb.constant("w", &w, DType::F16);
+        let bi = pb.constant("b", &b, DType::F16);
+        let ep = Epilogue { bias: Some(bi), act, residual: None };
+        let y = conv_transpose(&mut pb, xi, wi, &ep, v).unwrap();
+        pb.keep(y);
+        let plan = pb.finish().unwrap();
+        let got = run_plan(&plan, &[(xi, &x)], y);
+        let want = conv_transpose_ref(&x, &w, Some(&b), act);
+        // f16 output rounding (2^-11 relative) dominates.
+        assert_close(&format!("{v:?} convT {sx:?} * {sw:?} {act:?}"), &got, &want, 2e-3, 2e-2);
+    }
+
+    #[test]
+    fn both_variants_match_reference_on_odd_shapes() {
+        let mut rng = Rng::new(seed());
+        for v in [Variant::Plain, Variant::Tiled] {
+            check(v, [7, 9, 13], [7, 11, 2, 2], Activation::Gelu, &mut rng);
+            check(v, [5, 3, 4], [5, 3, 3, 3], Activation::None, &mut rng);
+        }
+    }
+
+    #[test]
+    fn patch_expand_2x2_stride_2_at_32x32x768() {
+        // patch_expand1: 768 x 32x32 -> 768 x 64x64, BN folded, GELU.
+        let mut rng = Rng::new(seed());
+        check(Variant::Tiled, [768, 32, 32], [768, 768, 2, 2], Activation::Gelu, &mut rng);
+    }
+
+    #[test]
+    fn mismatched_channels_are_an_error() {
+        let mut pb = PlanBuilder::new(gpu());
+        let x = pb.input("x", &[3, 8, 8], DType::F16);
+        let w = pb.input("w", &[4, 5, 2, 2], DType::F16);
+        let e = conv_transpose(&mut pb, x, w, &Epilogue::default(), Variant::Tiled).unwrap_err().to_string();
+        assert!(e.starts_with("conv_transpose:") && e.contains("[3, 8, 8]"), "{e}");
+    }
+}
