@@ -3,10 +3,14 @@
 
 pub mod activation;
 pub mod conv2d;
+pub mod cosine;
 pub mod conv_transpose;
 pub mod elementwise;
 pub mod gemm;
+pub mod group_norm;
+pub mod layer_norm;
 pub mod matmul;
+pub mod softmax;
 
 use crate::gpu::ShaderSource;
 
@@ -17,6 +21,10 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(matmul::shader_variants());
     v.extend(conv2d::shader_variants());
     v.extend(conv_transpose::shader_variants());
+    v.extend(layer_norm::shader_variants());
+    v.extend(group_norm::shader_variants());
+    v.extend(softmax::shader_variants());
+    v.extend(cosine::shader_variants());
     v
 }
 
