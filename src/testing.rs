@@ -123,7 +123,11 @@ pub fn assert_close(what: &str, got: &HostTensor, want: &HostTensor, rel_l2: f64
 
 /// Poisons the plan's memory, writes the inputs, runs once and reads `out`.
 pub fn run_plan(plan: &Plan, inputs: &[(TensorId, &HostTensor)], out: TensorId) -> HostTensor {
-    let ctx = gpu();
+    run_plan_on(gpu(), plan, inputs, out)
+}
+
+/// [`run_plan`] on a context of the caller's (one whose buffer counters it reads).
+pub fn run_plan_on(ctx: &GpuContext, plan: &Plan, inputs: &[(TensorId, &HostTensor)], out: TensorId) -> HostTensor {
     plan.poison(ctx);
     for (id, t) in inputs {
         plan.write(ctx, *id, &t.data).expect("writing a test input");

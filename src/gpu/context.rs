@@ -21,6 +21,7 @@ pub struct GpuContext {
     pub pipelines: PipelineCache,
     buffers_created: AtomicUsize,
     bytes_created: AtomicU64,
+    largest_buffer: AtomicU64,
 }
 
 /// Ranks adapter types: discrete first, CPU last.
@@ -111,6 +112,7 @@ impl GpuContext {
             pipelines: PipelineCache::default(),
             buffers_created: AtomicUsize::new(0),
             bytes_created: AtomicU64::new(0),
+            largest_buffer: AtomicU64::new(0),
         })
     }
 
@@ -131,6 +133,7 @@ impl GpuContext {
         let size = size.max(4).div_ceil(4) * 4;
         self.buffers_created.fetch_add(1, Ordering::Relaxed);
         self.bytes_created.fetch_add(size, Ordering::Relaxed);
+        self.largest_buffer.fetch_max(size, Ordering::Relaxed);
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size,
@@ -147,6 +150,11 @@ impl GpuContext {
     /// Total bytes of the buffers this context has created so far.
     pub fn bytes_created(&self) -> u64 {
         self.bytes_created.load(Ordering::Relaxed)
+    }
+
+    /// Size in bytes of the largest buffer this context has created so far.
+    pub fn largest_buffer(&self) -> u64 {
+        self.largest_buffer.load(Ordering::Relaxed)
     }
 
     /// Runs `f` inside a validation error scope and turns any wgpu error into [`Error::Gpu`].

@@ -9,10 +9,10 @@ use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/group_norm.wgsl");
-const REDUCE: &str = include_str!("../../shaders/reduce.wgsl");
+
 
 fn source(t: DType, tw: DType, act: Activation) -> ShaderSource {
-    ShaderSource::new("group_norm", "main", &[REDUCE, SHADER])
+    ShaderSource::new("group_norm", "main", &[super::reduce_shader(), SHADER])
         .alias("T", t.wgsl())
         .alias("TW", tw.wgsl())
         .u32("ACT", act.code())

@@ -7,10 +7,10 @@ use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
-const REDUCE: &str = include_str!("../../shaders/reduce.wgsl");
+
 
 fn source(t: DType, tw: DType) -> ShaderSource {
-    ShaderSource::new("layer_norm", "main", &[REDUCE, SHADER]).alias("T", t.wgsl()).alias("TW", tw.wgsl())
+    ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER]).alias("T", t.wgsl()).alias("TW", tw.wgsl())
 }
 
 /// Every variant [`layer_norm`] can create, for shader validation.

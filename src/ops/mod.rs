@@ -2,6 +2,7 @@
 //! (f32, plain loops) and its tests against that reference on the GPU.
 
 pub mod activation;
+pub mod attention;
 pub mod conv2d;
 pub mod cosine;
 pub mod conv_transpose;
@@ -10,9 +11,16 @@ pub mod gemm;
 pub mod group_norm;
 pub mod layer_norm;
 pub mod matmul;
+pub mod rope;
 pub mod softmax;
 
 use crate::gpu::ShaderSource;
+
+/// Workgroup sum and max over 256 invocations (`shaders/reduce.wgsl`), a part that
+/// reduction kernels put before their own file.
+pub(crate) fn reduce_shader() -> &'static str {
+    include_str!("../../shaders/reduce.wgsl")
+}
 
 /// Every shader variant the ops can create; a test validates each one with naga.
 pub fn shader_variants() -> Vec<ShaderSource> {
@@ -25,6 +33,8 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(group_norm::shader_variants());
     v.extend(softmax::shader_variants());
     v.extend(cosine::shader_variants());
+    v.extend(rope::shader_variants());
+    v.extend(attention::shader_variants());
     v
 }
 

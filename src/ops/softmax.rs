@@ -6,10 +6,10 @@ use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/softmax.wgsl");
-const REDUCE: &str = include_str!("../../shaders/reduce.wgsl");
+
 
 fn source(t: DType, ty: DType) -> ShaderSource {
-    ShaderSource::new("softmax", "main", &[REDUCE, SHADER]).alias("T", t.wgsl()).alias("TY", ty.wgsl())
+    ShaderSource::new("softmax", "main", &[super::reduce_shader(), SHADER]).alias("T", t.wgsl()).alias("TY", ty.wgsl())
 }
 
 /// Every variant [`softmax`] can create, for shader validation.

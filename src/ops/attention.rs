@@ -1,0 +1,274 @@
+//! Fused multi-head attention with online softmax; the [Nq, Nk] scores never exist in
+//! memory.
+//!
+//! - `q`: [Nq, heads * head_dim]; `k`, `v`: [Nk, heads * head_dim]; output like `q`.
+//!   Head h is columns `h * head_dim ..`, as the projections write them.
+//! - `mask` (optional): [Nq, Nk], a value > 0.5 hides the key, as PyTorch's boolean
+//!   `attn_mask` (True = not allowed). A query whose keys are all hidden attends to every
+//!   key: Mask2Former's rule for empty predicted masks.
+//! - Two kernels: `Rows` (one query per invocation; many queries) and `Split` (one query
+//!   per workgroup, keys shared out; few queries against many keys, as the mask decoder's
+//!   2 queries against 16384 keys).
+
+use super::reduce_shader;
+use crate::error::{shape_err, Result};
+use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::tensor::{DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/attention.wgsl");
+
+/// Largest head dimension the kernels hold in registers.
+pub const MAX_HEAD_DIM: usize = 128;
+
+/// Which attention kernel runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Kernel {
+    /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries, else `Rows`.
+    #[default]
+    Auto,
+    Rows,
+    Split,
+}
+
+/// Up to this many queries, `Auto` picks the split kernel.
+pub const SPLIT_MAX_QUERIES: usize = 16;
+
+/// Options of [`attention`].
+#[derive(Clone, Copy, Debug)]
+pub struct Attention {
+    pub heads: usize,
+    /// Multiplies q . k; usually head_dim^-0.5.
+    pub scale: f32,
+    pub mask: Option<TensorId>,
+    pub kernel: Kernel,
+}
+
+fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: DType, tm: DType) -> ShaderSource {
+    let entry = if kernel == Kernel::Split { "attn_split" } else { "attn_rows" };
+    ShaderSource::new("attention", entry, &[reduce_shader(), SHADER])
+        .u32("HEAD_DIM", head_dim as u32)
+        .bool("HAS_MASK", has_mask)
+        .alias("T", t.wgsl())
+        .alias("TM", tm.wgsl())
+}
+
+/// Every variant the model uses (head dims 16, 32, 64), for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let mut v = Vec::new();
+    for kernel in [Kernel::Rows, Kernel::Split] {
+        for hd in [16, 32, 48, 64, MAX_HEAD_DIM] {
+            for mask in [false, true] {
+                v.push(source(kernel, hd, mask, DType::F16, DType::F16));
+            }
+        }
+    }
+    v
+}
+
+/// Records `softmax(q k^T * scale, mask) v` for every head. See the module doc.
+pub fn attention(pb: &mut PlanBuilder, q: TensorId, k: TensorId, v: TensorId, opt: &Attention) -> Result<TensorId> {
+    let (sq, sk, sv) = (pb.shape(q).to_vec(), pb.shape(k).to_vec(), pb.shape(v).to_vec());
+    let h = opt.heads;
+    let bad = |d: String| shape_err("attention", format!("q {sq:?}, k {sk:?}, v {sv:?}, {h} heads: {d}"));
+    if sq.len() != 2 || sk.len() != 2 || sv != sk || sq[1] != sk[1] || h == 0 || sq[1] % h != 0 {
+        return Err(bad("need q [Nq, heads*head_dim] and k, v [Nk, heads*head_dim]".into()));
+    }
+    let head_dim = sq[1] / h;
+    if head_dim > MAX_HEAD_DIM || head_dim % 4 != 0 || sk[0] == 0 || sq[0] == 0 {
+        return Err(bad(format!("head_dim {head_dim} must be a multiple of 4 up to {MAX_HEAD_DIM}, and Nq, Nk nonzero")));
+    }
+    let t = pb.dtype(q);
+    if pb.dtype(k) != t || pb.dtype(v) != t {
+        return Err(bad("q, k and v must share a dtype".into()));
+    }
+    if let Some(m) = opt.mask {
+        if pb.shape(m) != [sq[0], sk[0]] {
+            return Err(bad(format!("mask {:?} must be [{}, {}]", pb.shape(m), sq[0], sk[0])));
+        }
+    }
+    let kernel = match opt.kernel {
+        Kernel::Auto if sq[0] <= SPLIT_MAX_QUERIES => Kernel::Split,
+        Kernel::Auto => Kernel::Rows,
+        k => k,
+    };
+    let label = format!("attention({}, {}, {})", pb.label(q), pb.label(k), pb.label(v));
+    let o = pb.temp(&label, &sq, t);
+    let tm = opt.mask.map_or(DType::F16, |m| pb.dtype(m));
+    let src = source(kernel, head_dim, opt.mask.is_some(), t, tm);
+    let params = vec![sq[0] as u32, sk[0] as u32, h as u32, opt.scale.to_bits()];
+    let binds = vec![
+        Bind::Params(params),
+        Bind::Read(q),
+        Bind::Read(k),
+        Bind::Read(v),
+        opt.mask.map_or(Bind::Unused, Bind::Read),
+        Bind::Write(o),
+    ];
+    let groups = match kernel {
+        Kernel::Split => [sq[0] as u32, h as u32, 1],
+        _ => [sq[0].div_ceil(64) as u32, h as u32, 1],
+    };
+    pb.dispatch(&label, src, binds, groups)?;
+    Ok(o)
+}
+
+/// CPU reference of [`attention`]: scores, mask (with the fully-masked-row rule),
+/// softmax and weighted sum, one query at a time.
+pub fn attention_ref(q: &HostTensor, k: &HostTensor, v: &HostTensor, heads: usize, scale: f32, mask: Option<&HostTensor>) -> HostTensor {
+    let (nq, nk, width) = (q.shape[0], k.shape[0], q.shape[1]);
+    let hd = width / heads;
+    let mut o = vec![0f32; nq * width];
+    let mut scores = vec![0f32; nk];
+    for i in 0..nq {
+        let hidden = |j: usize| mask.is_some_and(|m| m.data[i * nk + j] > 0.5);
+        let row_masked = (0..nk).any(|j| !hidden(j));
+        for h in 0..heads {
+            let qi = &q.data[i * width + h * hd..][..hd];
+            for (j, s) in scores.iter_mut().enumerate() {
+                let kj = &k.data[j * width + h * hd..][..hd];
+                *s = if row_masked && hidden(j) {
+                    f32::NEG_INFINITY
+                } else {
+                    qi.iter().zip(kj).map(|(a, b)| a * b).sum::<f32>() * scale
+                };
+            }
+            let m = scores.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let e: Vec<f32> = scores.iter().map(|s| (s - m).exp()).collect();
+            let sum: f32 = e.iter().sum();
+            for d in 0..hd {
+                let acc: f32 = (0..nk).map(|j| e[j] * v.data[j * width + h * hd + d]).sum();
+                o[i * width + h * hd + d] = acc / sum;
+            }
+        }
+    }
+    HostTensor::new(&q.shape, o)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpu::GpuContext;
+    use crate::testing::{assert_close, gpu, run_plan_on, seed, Rng};
+
+    struct Case {
+        nq: usize,
+        nk: usize,
+        heads: usize,
+        head_dim: usize,
+        kernel: Kernel,
+    }
+
+    /// A mask hiding about 70% of keys, with row 0 fully hidden and row 1 open at one key.
+    fn random_mask(nq: usize, nk: usize, rng: &mut Rng) -> HostTensor {
+        let mut m: Vec<f32> = (0..nq * nk).map(|_| if rng.uniform() < 0.7 { 1.0 } else { 0.0 }).collect();
+        m[..nk].iter_mut().for_each(|x| *x = 1.0);
+        if nq > 1 {
+            m[nk..2 * nk].iter_mut().for_each(|x| *x = 1.0);
+            m[nk + rng.below(nk)] = 0.0;
+        }
+        HostTensor::new(&[nq, nk], m)
+    }
+
+    fn check(ctx: &GpuContext, c: &Case, mask: bool, rng: &mut Rng) -> HostTensor {
+        let width = c.heads * c.head_dim;
+        let q = rng.tensor(&[c.nq, width], 1.0, DType::F16);
+        let k = rng.tensor(&[c.nk, width], 1.0, DType::F16);
+        let v = rng.tensor(&[c.nk, width], 1.0, DType::F16);
+        let m = mask.then(|| random_mask(c.nq, c.nk, rng));
+        let mut pb = PlanBuilder::new(ctx);
+        let (qi, ki, vi) = (pb.input("q", &q.shape, DType::F16), pb.input("k", &k.shape, DType::F16), pb.input("v", &v.shape, DType::F16));
+        let mi = m.as_ref().map(|m| pb.input("mask", &m.shape, DType::F16));
+        let scale = (c.head_dim as f32).powf(-0.5);
+        let o = attention(&mut pb, qi, ki, vi, &Attention { heads: c.heads, scale, mask: mi, kernel: c.kernel }).unwrap();
+        pb.keep(o);
+        let plan = pb.finish().unwrap();
+        let mut inputs = vec![(qi, &q), (ki, &k), (vi, &v)];
+        if let (Some(mi), Some(m)) = (mi, m.as_ref()) {
+            inputs.push((mi, m));
+        }
+        let got = run_plan_on(ctx, &plan, &inputs, o);
+        let want = attention_ref(&q, &k, &v, c.heads, scale, m.as_ref());
+        let what = format!("{:?} attention {}q x {}k, {}x{} mask={mask}", c.kernel, c.nq, c.nk, c.heads, c.head_dim);
+        // Outputs are convex combinations of f16 values: f16 rounding of O(1) results.
+        assert_close(&what, &got, &want, 2e-3, 1e-2);
+        got
+    }
+
+    #[test]
+    fn both_kernels_match_reference_on_odd_shapes_with_masks() {
+        let mut rng = Rng::new(seed());
+        for kernel in [Kernel::Rows, Kernel::Split] {
+            for (nq, nk, heads, head_dim) in [(70, 45, 3, 16), (5, 100, 2, 32), (1, 1, 1, 64), (3, 600, 1, 48)] {
+                for mask in [false, true] {
+                    check(gpu(), &Case { nq, nk, heads, head_dim, kernel }, mask, &mut rng);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn eva02_self_attention_1025_tokens_12_heads_allocates_no_nxn_buffer() {
+        // Acceptance: rel-L2 <= 2e-3; and no buffer of N x N elements exists. A context of
+        // its own, so its largest-buffer counter sees only this plan.
+        let ctx = GpuContext::new().unwrap();
+        let mut rng = Rng::new(seed());
+        let n = 1025;
+        check(&ctx, &Case { nq: n, nk: n, heads: 12, head_dim: 64, kernel: Kernel::Auto }, false, &mut rng);
+        let nxn_bytes = (n * n * DType::F16.size()) as u64;
+        assert!(
+            ctx.largest_buffer() < nxn_bytes,
+            "largest buffer {} B is not below one N x N f16 matrix ({nxn_bytes} B)",
+            ctx.largest_buffer()
+        );
+    }
+
+    #[test]
+    fn mask_decoder_2_queries_against_16384_keys() {
+        // Masked cross-attention at the 128x128 level: 8 heads x 32.
+        let mut rng = Rng::new(seed());
+        for mask in [false, true] {
+            check(gpu(), &Case { nq: 2, nk: 16384, heads: 8, head_dim: 32, kernel: Kernel::Auto }, mask, &mut rng);
+        }
+    }
+
+    #[test]
+    fn fully_masked_rows_attend_everywhere() {
+        // A mask hiding every key must give exactly the unmasked result.
+        let mut rng = Rng::new(seed());
+        for kernel in [Kernel::Rows, Kernel::Split] {
+            let (nq, nk, width) = (3, 40, 32);
+            let q = rng.tensor(&[nq, width], 1.0, DType::F16);
+            let k = rng.tensor(&[nk, width], 1.0, DType::F16);
+            let v = rng.tensor(&[nk, width], 1.0, DType::F16);
+            let all = HostTensor::new(&[nq, nk], vec![1.0; nq * nk]);
+            let run = |mask: bool| {
+                let mut pb = PlanBuilder::new(gpu());
+                let (qi, ki, vi) = (pb.input("q", &[nq, width], DType::F16), pb.input("k", &[nk, width], DType::F16), pb.input("v", &[nk, width], DType::F16));
+                let mi = mask.then(|| pb.input("mask", &[nq, nk], DType::F16));
+                let o = attention(&mut pb, qi, ki, vi, &Attention { heads: 2, scale: 0.25, mask: mi, kernel }).unwrap();
+                pb.keep(o);
+                let plan = pb.finish().unwrap();
+                let mut inputs = vec![(qi, &q), (ki, &k), (vi, &v)];
+                if let Some(mi) = mi {
+                    inputs.push((mi, &all));
+                }
+                run_plan_on(gpu(), &plan, &inputs, o)
+            };
+            assert_eq!(run(true).data, run(false).data, "{kernel:?}");
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_errors_naming_the_op() {
+        let mut pb = PlanBuilder::new(gpu());
+        let q = pb.input("q", &[4, 64], DType::F16);
+        let k = pb.input("k", &[9, 48], DType::F16);
+        let opt = Attention { heads: 2, scale: 1.0, mask: None, kernel: Kernel::Auto };
+        let e = attention(&mut pb, q, k, k, &opt).unwrap_err().to_string();
+        assert!(e.starts_with("attention:") && e.contains("[4, 64]") && e.contains("[9, 48]"), "{e}");
+        let k = pb.input("k2", &[9, 64], DType::F16);
+        let m = pb.input("m", &[4, 8], DType::F16);
+        let e = attention(&mut pb, q, k, k, &Attention { mask: Some(m), ..opt }).unwrap_err().to_string();
+        assert!(e.contains("mask [4, 8] must be [4, 9]"), "{e}");
+    }
+}
