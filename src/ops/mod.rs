@@ -11,6 +11,7 @@ pub mod gemm;
 pub mod group_norm;
 pub mod layer_norm;
 pub mod matmul;
+pub mod resize;
 pub mod rope;
 pub mod softmax;
 
@@ -35,6 +36,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(cosine::shader_variants());
     v.extend(rope::shader_variants());
     v.extend(attention::shader_variants());
+    v.extend(resize::shader_variants());
     v
 }
 

@@ -1,0 +1,54 @@
+// Resize of a [C, H, W] map to [C, Ho, Wo], PyTorch's F.interpolate semantics:
+// - bilinear, align_corners=False: src = max((dst + 0.5) * in/out - 0.5, 0), clamped taps;
+// - nearest: src = min(floor(dst * in/out), in - 1).
+// One invocation per output element. Defines: BILINEAR: bool, T (x), TY (y).
+
+struct Params {
+    c: u32,
+    h: u32,
+    w: u32,
+    ho: u32,
+    wo: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<T>;         // [C, H, W]
+@group(0) @binding(2) var<storage, read_write> y: array<TY>;  // [C, Ho, Wo]
+
+// Source coordinate and the two taps with the weight of the second, along one axis.
+fn taps(dst: u32, n_in: u32, n_out: u32) -> vec3<f32> {
+    let scale = f32(n_in) / f32(n_out);
+    let src = max((f32(dst) + 0.5) * scale - 0.5, 0.0);
+    let i0 = min(u32(floor(src)), n_in - 1u);
+    let i1 = min(i0 + 1u, n_in - 1u);
+    return vec3<f32>(f32(i0), f32(i1), src - f32(i0));
+}
+
+fn nearest(dst: u32, n_in: u32, n_out: u32) -> u32 {
+    let scale = f32(n_in) / f32(n_out);
+    return min(u32(floor(f32(dst) * scale)), n_in - 1u);
+}
+
+@compute @workgroup_size(256)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= p.c * p.ho * p.wo) {
+        return;
+    }
+    let ox = i % p.wo;
+    let oy = (i / p.wo) % p.ho;
+    let ch = i / (p.wo * p.ho);
+    let base = ch * p.h * p.w;
+    if (BILINEAR) {
+        let ty = taps(oy, p.h, p.ho);
+        let tx = taps(ox, p.w, p.wo);
+        let r0 = base + u32(ty.x) * p.w;
+        let r1 = base + u32(ty.y) * p.w;
+        let top = mix(f32(x[r0 + u32(tx.x)]), f32(x[r0 + u32(tx.y)]), tx.z);
+        let bottom = mix(f32(x[r1 + u32(tx.x)]), f32(x[r1 + u32(tx.y)]), tx.z);
+        y[i] = TY(mix(top, bottom, ty.z));
+    } else {
+        y[i] = TY(f32(x[base + nearest(oy, p.h, p.ho) * p.w + nearest(ox, p.w, p.wo)]));
+    }
+}

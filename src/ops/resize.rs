@@ -1,0 +1,139 @@
+//! Resize of a [C, H, W] map to [C, Ho, Wo], as PyTorch's `F.interpolate` with a target
+//! size: bilinear with `align_corners=False`, or nearest. Math in f32.
+
+use crate::error::{shape_err, Result};
+use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
+use crate::tensor::{DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/resize.wgsl");
+
+/// Interpolation mode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Half-pixel centres, no antialiasing (`align_corners=False`).
+    Bilinear,
+    /// `floor(dst * in / out)`, PyTorch's legacy `nearest`.
+    Nearest,
+}
+
+fn source(mode: Mode, t: DType, ty: DType) -> ShaderSource {
+    ShaderSource::new("resize", "main", &[SHADER])
+        .bool("BILINEAR", mode == Mode::Bilinear)
+        .alias("T", t.wgsl())
+        .alias("TY", ty.wgsl())
+}
+
+/// Every variant [`resize`] can create, for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let ts = [DType::F16, DType::F32];
+    let mut v = Vec::new();
+    for mode in [Mode::Bilinear, Mode::Nearest] {
+        for t in ts {
+            for ty in ts {
+                v.push(source(mode, t, ty));
+            }
+        }
+    }
+    v
+}
+
+/// Records the resize of `x` [C, H, W] to [C, size.0, size.1], output dtype `out`.
+pub fn resize(pb: &mut PlanBuilder, x: TensorId, size: (usize, usize), mode: Mode, out: DType) -> Result<TensorId> {
+    let sx = pb.shape(x).to_vec();
+    if sx.len() != 3 || sx.contains(&0) || size.0 == 0 || size.1 == 0 {
+        return Err(shape_err("resize", format!("x {sx:?} must be a non-empty [C, H, W] and the size {size:?} non-zero")));
+    }
+    let (c, ho, wo) = (sx[0], size.0, size.1);
+    let label = format!("resize({})", pb.label(x));
+    let y = pb.temp(&label, &[c, ho, wo], out);
+    let params = [c, sx[1], sx[2], ho, wo].iter().map(|&v| v as u32).collect();
+    let binds = vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)];
+    let groups = grid_1d(pb.ctx(), ((c * ho * wo) as u32).div_ceil(WG_1D));
+    pb.dispatch(&label, source(mode, pb.dtype(x), out), binds, groups)?;
+    Ok(y)
+}
+
+/// Source taps along one axis for bilinear: (i0, i1, weight of i1).
+fn bilinear_taps(dst: usize, n_in: usize, n_out: usize) -> (usize, usize, f32) {
+    let scale = n_in as f32 / n_out as f32;
+    let src = ((dst as f32 + 0.5) * scale - 0.5).max(0.0);
+    let i0 = (src.floor() as usize).min(n_in - 1);
+    (i0, (i0 + 1).min(n_in - 1), src - i0 as f32)
+}
+
+fn nearest_tap(dst: usize, n_in: usize, n_out: usize) -> usize {
+    (((dst as f32) * (n_in as f32 / n_out as f32)).floor() as usize).min(n_in - 1)
+}
+
+/// CPU reference of [`resize`].
+pub fn resize_ref(x: &HostTensor, size: (usize, usize), mode: Mode) -> HostTensor {
+    let (c, h, w) = (x.shape[0], x.shape[1], x.shape[2]);
+    let (ho, wo) = size;
+    let at = |ch: usize, yy: usize, xx: usize| x.data[(ch * h + yy) * w + xx];
+    let mut y = Vec::with_capacity(c * ho * wo);
+    for ch in 0..c {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                y.push(match mode {
+                    Mode::Nearest => at(ch, nearest_tap(oy, h, ho), nearest_tap(ox, w, wo)),
+                    Mode::Bilinear => {
+                        let (y0, y1, fy) = bilinear_taps(oy, h, ho);
+                        let (x0, x1, fx) = bilinear_taps(ox, w, wo);
+                        let top = at(ch, y0, x0) * (1.0 - fx) + at(ch, y0, x1) * fx;
+                        let bottom = at(ch, y1, x0) * (1.0 - fx) + at(ch, y1, x1) * fx;
+                        top * (1.0 - fy) + bottom * fy
+                    }
+                });
+            }
+        }
+    }
+    HostTensor::new(&[c, ho, wo], y)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+
+    fn check(shape: [usize; 3], size: (usize, usize), mode: Mode, out: DType, rng: &mut Rng) -> HostTensor {
+        let x = rng.tensor(&shape, 1.0, DType::F16);
+        let mut pb = PlanBuilder::new(gpu());
+        let xi = pb.input("x", &shape, DType::F16);
+        let y = resize(&mut pb, xi, size, mode, out).unwrap();
+        pb.keep(y);
+        let plan = pb.finish().unwrap();
+        let got = run_plan(&plan, &[(xi, &x)], y);
+        let want = resize_ref(&x, size, mode);
+        // f32 output: only the order of the lerps differs; f16: one rounding.
+        let (rel, abs) = if out == DType::F32 { (1e-6, 1e-5) } else { (1e-3, 4e-3) };
+        assert_close(&format!("{mode:?} {shape:?} -> {size:?} {out:?}"), &got, &want, rel, abs);
+        x
+    }
+
+    #[test]
+    fn bilinear_and_nearest_match_reference_up_and_down() {
+        let mut rng = Rng::new(seed());
+        for mode in [Mode::Bilinear, Mode::Nearest] {
+            check([3, 7, 11], (19, 5), mode, DType::F32, &mut rng);
+            check([2, 720, 1280], (512, 512), mode, DType::F16, &mut rng); // ORFD frame -> 512
+        }
+        check([2, 32, 32], (128, 128), Mode::Bilinear, DType::F32, &mut rng); // score maps -> p1
+        check([2, 128, 128], (720, 1280), Mode::Bilinear, DType::F32, &mut rng); // logits -> frame
+    }
+
+    #[test]
+    fn nearest_at_equal_size_is_identity() {
+        let mut rng = Rng::new(seed());
+        let x = check([3, 9, 14], (9, 14), Mode::Nearest, DType::F32, &mut rng);
+        assert_eq!(resize_ref(&x, (9, 14), Mode::Nearest), x);
+    }
+
+    #[test]
+    fn bilinear_reference_matches_pytorch_on_a_known_case() {
+        // F.interpolate(torch.arange(4.).view(1,1,1,4), size=(1,8), mode="bilinear",
+        // align_corners=False) = [0, .25, .75, 1.25, 1.75, 2.25, 2.75, 3].
+        let x = HostTensor::new(&[1, 1, 4], vec![0.0, 1.0, 2.0, 3.0]);
+        let y = resize_ref(&x, (1, 8), Mode::Bilinear);
+        assert_eq!(y.data, vec![0.0, 0.25, 0.75, 1.25, 1.75, 2.25, 2.75, 3.0]);
+    }
+}
