@@ -23,15 +23,16 @@ fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>) {
     store_c(gid.z, m, n, acc);
 }
 
-// Tiled: a 64x64 block of C per workgroup of 16x16 invocations, each holding a 4x4
-// register block (rows ly + 16i, columns lx + 16j); K advances 16 at a time through
-// workgroup memory. Grid: (ceil(N/64), ceil(M/64), batch).
+// Tiled: a 64x64 block of C per workgroup of 16x16 invocations. Invocation (lx, ly) holds
+// the 4x4 register block at rows 4 ly + i, columns 4 lx + j, as four vec4 rows; K advances
+// 16 at a time through workgroup memory, where both tiles are stored k-major as vec4 so
+// each k step is two vec4 loads and four vec4 FMAs. Grid: (ceil(N/64), ceil(M/64), batch).
 const TILE_M: u32 = 64u;
 const TILE_N: u32 = 64u;
 const TILE_K: u32 = 16u;
 
-var<workgroup> tile_a: array<f32, 1024>; // [TILE_K][TILE_M]
-var<workgroup> tile_b: array<f32, 1024>; // [TILE_K][TILE_N]
+var<workgroup> tile_a: array<vec4<f32>, 256>; // [TILE_K][TILE_M / 4]
+var<workgroup> tile_b: array<vec4<f32>, 256>; // [TILE_K][TILE_N / 4]
 
 @compute @workgroup_size(16, 16)
 fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -40,52 +41,49 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let m0 = wid.y * TILE_M;
     let n0 = wid.x * TILE_N;
     let t = lid.y * 16u + lid.x;
-    var acc: array<f32, 16>;
+    var acc: array<vec4<f32>, 4>;
     for (var k0 = 0u; k0 < d.z; k0 += TILE_K) {
+        // Each invocation fills one vec4 of each tile: 4 consecutive m (or n) at one k.
+        // A rows are contiguous along k, so neighbouring invocations take neighbouring k.
+        let ak = t % TILE_K;
+        let am = (t / TILE_K) * 4u;
+        var va = vec4<f32>();
         for (var i = 0u; i < 4u; i++) {
-            let e = t + i * 256u;
-            // A rows are contiguous along k: neighbouring invocations read neighbouring k.
-            let am = e / TILE_K;
-            let ak = e % TILE_K;
-            var va = 0.0;
-            if (m0 + am < d.x && k0 + ak < d.z) {
-                va = load_a(batch, m0 + am, k0 + ak);
+            if (m0 + am + i < d.x && k0 + ak < d.z) {
+                va[i] = load_a(batch, m0 + am + i, k0 + ak);
             }
-            tile_a[ak * TILE_M + am] = va;
-            var bk = e / TILE_N;
-            var bn = e % TILE_N;
-            if (B_ALONG_K) {
-                bn = e / TILE_K;
-                bk = e % TILE_K;
-            }
-            var vb = 0.0;
-            if (k0 + bk < d.z && n0 + bn < d.y) {
-                vb = load_b(batch, k0 + bk, n0 + bn);
-            }
-            tile_b[bk * TILE_N + bn] = vb;
         }
+        tile_a[ak * 16u + am / 4u] = va;
+        var bk = t / 16u;
+        var bn = (t % 16u) * 4u;
+        if (B_ALONG_K) {
+            bk = t % TILE_K;
+            bn = (t / TILE_K) * 4u;
+        }
+        var vb = vec4<f32>();
+        for (var j = 0u; j < 4u; j++) {
+            if (k0 + bk < d.z && n0 + bn + j < d.y) {
+                vb[j] = load_b(batch, k0 + bk, n0 + bn + j);
+            }
+        }
+        tile_b[bk * 16u + bn / 4u] = vb;
         workgroupBarrier();
         for (var kk = 0u; kk < TILE_K; kk++) {
-            var ra: array<f32, 4>;
-            var rb: array<f32, 4>;
-            for (var i = 0u; i < 4u; i++) {
-                ra[i] = tile_a[kk * TILE_M + lid.y + 16u * i];
-                rb[i] = tile_b[kk * TILE_N + lid.x + 16u * i];
-            }
-            for (var i = 0u; i < 4u; i++) {
-                for (var j = 0u; j < 4u; j++) {
-                    acc[i * 4u + j] = fma(ra[i], rb[j], acc[i * 4u + j]);
-                }
-            }
+            let a4 = tile_a[kk * 16u + lid.y];
+            let b4 = tile_b[kk * 16u + lid.x];
+            acc[0] = fma(vec4<f32>(a4.x), b4, acc[0]);
+            acc[1] = fma(vec4<f32>(a4.y), b4, acc[1]);
+            acc[2] = fma(vec4<f32>(a4.z), b4, acc[2]);
+            acc[3] = fma(vec4<f32>(a4.w), b4, acc[3]);
         }
         workgroupBarrier();
     }
     for (var i = 0u; i < 4u; i++) {
-        let m = m0 + lid.y + 16u * i;
+        let m = m0 + 4u * lid.y + i;
         for (var j = 0u; j < 4u; j++) {
-            let n = n0 + lid.x + 16u * j;
+            let n = n0 + 4u * lid.x + j;
             if (m < d.x && n < d.y) {
-                store_c(batch, m, n, acc[i * 4u + j]);
+                store_c(batch, m, n, acc[i][j]);
             }
         }
     }
