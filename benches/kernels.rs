@@ -1,1 +1,153 @@
-fn main(){}
+//! Kernel micro-benchmark: GFLOPS (and GB/s where memory-bound) per kernel and shape on
+//! the current adapter, with the plain and tiled matmul side by side in one run.
+//!
+//!     cargo bench --bench kernels                 # every case
+//!     cargo bench --bench kernels -- matmul       # cases whose name contains "matmul"
+//!     cargo bench --bench kernels -- --iters 10   # more timed runs per case (default 3)
+//!
+//! The best matmul rate printed last is this adapter's roofline for the model's figures.
+
+use otdrive::gpu::timing::{measure, Clock};
+use otdrive::gpu::{GpuContext, PlanBuilder, TensorId};
+use otdrive::ops::activation::Activation;
+use otdrive::ops::attention::{attention, Attention, Kernel};
+use otdrive::ops::conv2d::{conv2d, Conv2d};
+use otdrive::ops::conv_transpose::conv_transpose;
+use otdrive::ops::elementwise::{binary, Binary};
+use otdrive::ops::gemm::{Epilogue, Variant};
+use otdrive::ops::group_norm::group_norm;
+use otdrive::ops::layer_norm::layer_norm;
+use otdrive::ops::matmul::{matmul, Matmul};
+use otdrive::ops::resize::{resize, Mode};
+use otdrive::ops::softmax::softmax;
+use otdrive::testing::Rng;
+use otdrive::DType::F16;
+
+/// One benchmark: a name, a shape description, work counts, and how to record it.
+struct Case {
+    name: &'static str,
+    shape: &'static str,
+    flops: f64,
+    bytes: f64,
+    build: fn(&mut PlanBuilder, &mut Rng) -> TensorId,
+}
+
+fn input(pb: &mut PlanBuilder, shape: &[usize]) -> TensorId {
+    pb.input("x", shape, F16)
+}
+
+fn weight(pb: &mut PlanBuilder, rng: &mut Rng, shape: &[usize]) -> TensorId {
+    let t = rng.tensor(shape, 0.05, F16);
+    pb.constant("w", &t, F16)
+}
+
+fn mm(v: Variant) -> Matmul {
+    Matmul { trans_b: true, variant: v, ..Default::default() }
+}
+
+fn cases() -> Vec<Case> {
+    let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
+    vec![
+        Case { name: "matmul plain", shape: "1025x768 @ 768x2048", flops: 2.0 * 1025.0 * 768.0 * 2048.0, bytes: 0.0, build: |pb, r| {
+            let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
+            matmul(pb, x, w, &mm(Variant::Plain)).unwrap()
+        } },
+        Case { name: "matmul tiled", shape: "1025x768 @ 768x2048", flops: 2.0 * 1025.0 * 768.0 * 2048.0, bytes: 0.0, build: |pb, r| {
+            let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
+            matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
+        } },
+        Case { name: "matmul tiled", shape: "5376x256 @ 256x1024", flops: 2.0 * 5376.0 * 256.0 * 1024.0, bytes: 0.0, build: |pb, r| {
+            let (x, w) = (input(pb, &[5376, 256]), weight(pb, r, &[1024, 256]));
+            matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
+        } },
+        Case { name: "conv2d patch16", shape: "3x512x512 -> 768x32x32", flops: 2.0 * 768.0 * 1024.0 * 768.0, bytes: 0.0, build: |pb, r| {
+            let (x, w) = (input(pb, &[3, 512, 512]), weight(pb, r, &[768, 3, 16, 16]));
+            conv2d(pb, x, w, &Conv2d { stride: 16, out_tokens: true, ..Default::default() }).unwrap()
+        } },
+        Case { name: "conv2d 3x3 s2", shape: "768x32x32 -> 768x16x16", flops: 2.0 * 768.0 * 256.0 * 6912.0, bytes: 0.0, build: |pb, r| {
+            let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 3, 3]));
+            conv2d(pb, x, w, &Conv2d { stride: 2, pad: 1, ..Default::default() }).unwrap()
+        } },
+        Case { name: "conv_transpose 2x2", shape: "768x32x32 -> 768x64x64", flops: 2.0 * 3072.0 * 1024.0 * 768.0, bytes: 0.0, build: |pb, r| {
+            let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 2, 2]));
+            conv_transpose(pb, x, w, &Epilogue { act: Activation::Gelu, ..Default::default() }, Variant::Tiled).unwrap()
+        } },
+        Case { name: "attention rows", shape: "1025x1025, 12x64", flops: attn(1025, 1025, 12, 64), bytes: 0.0, build: |pb, _| {
+            let (q, k, v) = (input(pb, &[1025, 768]), input(pb, &[1025, 768]), input(pb, &[1025, 768]));
+            attention(pb, q, k, v, &Attention { heads: 12, scale: 0.125, mask: None, kernel: Kernel::Rows }).unwrap()
+        } },
+        Case { name: "attention split", shape: "2x16384, 8x32", flops: attn(2, 16384, 8, 32), bytes: 2.0 * 2.0 * 16384.0 * 256.0, build: |pb, _| {
+            let (q, k, v) = (input(pb, &[2, 256]), input(pb, &[16384, 256]), input(pb, &[16384, 256]));
+            attention(pb, q, k, v, &Attention { heads: 8, scale: 32f32.powf(-0.5), mask: None, kernel: Kernel::Split }).unwrap()
+        } },
+        Case { name: "layer_norm", shape: "5376x256", flops: 0.0, bytes: 2.0 * 2.0 * 5376.0 * 256.0, build: |pb, r| {
+            let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
+            layer_norm(pb, x, g, g, 1e-5).unwrap()
+        } },
+        Case { name: "group_norm relu", shape: "256x128x128, G32", flops: 0.0, bytes: 2.0 * 2.0 * 256.0 * 16384.0, build: |pb, r| {
+            let (x, g) = (input(pb, &[256, 128, 128]), weight(pb, r, &[256]));
+            group_norm(pb, x, g, g, 32, 1e-5, Activation::Relu).unwrap()
+        } },
+        Case { name: "softmax", shape: "12300x1025", flops: 0.0, bytes: 2.0 * 2.0 * 12300.0 * 1025.0, build: |pb, _| {
+            let x = input(pb, &[12300, 1025]);
+            softmax(pb, x, 0.125, F16).unwrap()
+        } },
+        Case { name: "swiglu", shape: "1025x2048", flops: 0.0, bytes: 3.0 * 2.0 * 1025.0 * 2048.0, build: |pb, _| {
+            let (a, b) = (input(pb, &[1025, 2048]), input(pb, &[1025, 2048]));
+            binary(pb, a, b, Binary::SwiGlu).unwrap()
+        } },
+        Case { name: "resize bilinear", shape: "3x720x1280 -> 3x512x512", flops: 0.0, bytes: 2.0 * 3.0 * (720.0 * 1280.0 + 512.0 * 512.0), build: |pb, _| {
+            let x = input(pb, &[3, 720, 1280]);
+            resize(pb, x, (512, 512), Mode::Bilinear, F16).unwrap()
+        } },
+    ]
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut iters = 3;
+    let mut filter: Option<String> = None;
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--iters" => iters = it.next().and_then(|v| v.parse().ok()).unwrap_or(iters),
+            "--bench" => {} // cargo bench passes this
+            other => filter = Some(other.to_string()),
+        }
+    }
+    let ctx = match GpuContext::new() {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    };
+    println!("adapter: {} ({:?}, {})", ctx.info.name, ctx.info.backend, ctx.info.driver_info);
+    println!("timed runs per case: {iters} (median)\n");
+    println!("{:<20} {:<26} {:>11} {:>9} {:>9}", "kernel", "shape", "ms", "GFLOPS", "GB/s");
+    let mut rng = Rng::new(1);
+    let mut best: Option<(f64, String)> = None;
+    let mut clock = Clock::Wall;
+    for c in cases().iter().filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str()))) {
+        let mut pb = PlanBuilder::new(&ctx);
+        let out = (c.build)(&mut pb, &mut rng);
+        pb.keep(out);
+        let plan = pb.finish().unwrap_or_else(|e| panic!("{}: {e}", c.name));
+        let m = measure(&ctx, &plan, 1, iters).unwrap_or_else(|e| panic!("{}: {e}", c.name));
+        clock = m.clock;
+        let s = m.median_ms / 1e3;
+        let gflops = (c.flops > 0.0).then(|| c.flops / s / 1e9);
+        let gbs = (c.bytes > 0.0).then(|| c.bytes / s / 1e9);
+        let show = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
+        println!("{:<20} {:<26} {:>11.3} {:>9} {:>9}", c.name, c.shape, m.median_ms, show(gflops), show(gbs));
+        if let (Some(g), true) = (gflops, c.name.starts_with("matmul")) {
+            if best.as_ref().is_none_or(|(b, _)| g > *b) {
+                best = Some((g, format!("{} {}", c.name, c.shape)));
+            }
+        }
+    }
+    println!("\nclock: {clock:?}");
+    if let Some((g, what)) = best {
+        println!("best matmul: {g:.2} GFLOPS ({what})");
+    }
+}

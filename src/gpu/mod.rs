@@ -7,7 +7,7 @@ pub mod pipeline;
 pub mod plan;
 pub mod shader;
 pub mod tensor;
-mod timing;
+pub mod timing;
 
 pub use context::GpuContext;
 pub use plan::{Bind, Plan, PlanBuilder, TensorId};

@@ -91,3 +91,47 @@ impl Timer {
         Ok(ms)
     }
 }
+
+/// Where a time came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Clock {
+    /// GPU timestamp queries around each dispatch, summed.
+    Timestamps,
+    /// Host wall clock from submit to completion.
+    Wall,
+}
+
+/// Median time of one run of a plan.
+#[derive(Clone, Copy, Debug)]
+pub struct Measurement {
+    pub median_ms: f64,
+    pub clock: Clock,
+}
+
+/// Runs `plan` `warmup` times untimed, then `iters` times, and returns the median. Uses
+/// timestamps where the adapter has them, else the wall clock around submit and wait.
+pub fn measure(ctx: &GpuContext, plan: &super::Plan, warmup: usize, iters: usize) -> Result<Measurement> {
+    for _ in 0..warmup {
+        plan.run(ctx)?;
+    }
+    ctx.wait()?;
+    let mut times = Vec::with_capacity(iters.max(1));
+    let clock = if ctx.has_timestamps() { Clock::Timestamps } else { Clock::Wall };
+    for _ in 0..iters.max(1) {
+        let ms = match clock {
+            Clock::Timestamps => plan.run_profiled(ctx)?.iter().map(|(_, ms)| ms).sum(),
+            Clock::Wall => {
+                let t = std::time::Instant::now();
+                plan.run(ctx)?;
+                ctx.wait()?;
+                t.elapsed().as_secs_f64() * 1e3
+            }
+        };
+        times.push(ms);
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(Measurement {
+        median_ms: times[times.len() / 2],
+        clock,
+    })
+}
