@@ -42,64 +42,208 @@ fn weight(pb: &mut PlanBuilder, rng: &mut Rng, shape: &[usize]) -> TensorId {
 }
 
 fn mm(v: Variant) -> Matmul {
-    Matmul { trans_b: true, variant: v, ..Default::default() }
+    Matmul {
+        trans_b: true,
+        variant: v,
+        ..Default::default()
+    }
 }
 
 fn cases() -> Vec<Case> {
     let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
     vec![
-        Case { name: "matmul plain", shape: "1025x768 @ 768x2048", flops: 2.0 * 1025.0 * 768.0 * 2048.0, bytes: 0.0, build: |pb, r| {
-            let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
-            matmul(pb, x, w, &mm(Variant::Plain)).unwrap()
-        } },
-        Case { name: "matmul tiled", shape: "1025x768 @ 768x2048", flops: 2.0 * 1025.0 * 768.0 * 2048.0, bytes: 0.0, build: |pb, r| {
-            let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
-            matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
-        } },
-        Case { name: "matmul tiled", shape: "5376x256 @ 256x1024", flops: 2.0 * 5376.0 * 256.0 * 1024.0, bytes: 0.0, build: |pb, r| {
-            let (x, w) = (input(pb, &[5376, 256]), weight(pb, r, &[1024, 256]));
-            matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
-        } },
-        Case { name: "conv2d patch16", shape: "3x512x512 -> 768x32x32", flops: 2.0 * 768.0 * 1024.0 * 768.0, bytes: 0.0, build: |pb, r| {
-            let (x, w) = (input(pb, &[3, 512, 512]), weight(pb, r, &[768, 3, 16, 16]));
-            conv2d(pb, x, w, &Conv2d { stride: 16, out_tokens: true, ..Default::default() }).unwrap()
-        } },
-        Case { name: "conv2d 3x3 s2", shape: "768x32x32 -> 768x16x16", flops: 2.0 * 768.0 * 256.0 * 6912.0, bytes: 0.0, build: |pb, r| {
-            let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 3, 3]));
-            conv2d(pb, x, w, &Conv2d { stride: 2, pad: 1, ..Default::default() }).unwrap()
-        } },
-        Case { name: "conv_transpose 2x2", shape: "768x32x32 -> 768x64x64", flops: 2.0 * 3072.0 * 1024.0 * 768.0, bytes: 0.0, build: |pb, r| {
-            let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 2, 2]));
-            conv_transpose(pb, x, w, &Epilogue { act: Activation::Gelu, ..Default::default() }, Variant::Tiled).unwrap()
-        } },
-        Case { name: "attention rows", shape: "1025x1025, 12x64", flops: attn(1025, 1025, 12, 64), bytes: 0.0, build: |pb, _| {
-            let (q, k, v) = (input(pb, &[1025, 768]), input(pb, &[1025, 768]), input(pb, &[1025, 768]));
-            attention(pb, q, k, v, &Attention { heads: 12, scale: 0.125, mask: None, kernel: Kernel::Rows }).unwrap()
-        } },
-        Case { name: "attention split", shape: "2x16384, 8x32", flops: attn(2, 16384, 8, 32), bytes: 2.0 * 2.0 * 16384.0 * 256.0, build: |pb, _| {
-            let (q, k, v) = (input(pb, &[2, 256]), input(pb, &[16384, 256]), input(pb, &[16384, 256]));
-            attention(pb, q, k, v, &Attention { heads: 8, scale: 32f32.powf(-0.5), mask: None, kernel: Kernel::Split }).unwrap()
-        } },
-        Case { name: "layer_norm", shape: "5376x256", flops: 0.0, bytes: 2.0 * 2.0 * 5376.0 * 256.0, build: |pb, r| {
-            let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
-            layer_norm(pb, x, g, g, 1e-5).unwrap()
-        } },
-        Case { name: "group_norm relu", shape: "256x128x128, G32", flops: 0.0, bytes: 2.0 * 2.0 * 256.0 * 16384.0, build: |pb, r| {
-            let (x, g) = (input(pb, &[256, 128, 128]), weight(pb, r, &[256]));
-            group_norm(pb, x, g, g, 32, 1e-5, Activation::Relu).unwrap()
-        } },
-        Case { name: "softmax", shape: "12300x1025", flops: 0.0, bytes: 2.0 * 2.0 * 12300.0 * 1025.0, build: |pb, _| {
-            let x = input(pb, &[12300, 1025]);
-            softmax(pb, x, 0.125, F16).unwrap()
-        } },
-        Case { name: "swiglu", shape: "1025x2048", flops: 0.0, bytes: 3.0 * 2.0 * 1025.0 * 2048.0, build: |pb, _| {
-            let (a, b) = (input(pb, &[1025, 2048]), input(pb, &[1025, 2048]));
-            binary(pb, a, b, Binary::SwiGlu).unwrap()
-        } },
-        Case { name: "resize bilinear", shape: "3x720x1280 -> 3x512x512", flops: 0.0, bytes: 2.0 * 3.0 * (720.0 * 1280.0 + 512.0 * 512.0), build: |pb, _| {
-            let x = input(pb, &[3, 720, 1280]);
-            resize(pb, x, (512, 512), Mode::Bilinear, F16).unwrap()
-        } },
+        Case {
+            name: "matmul plain",
+            shape: "1025x768 @ 768x2048",
+            flops: 2.0 * 1025.0 * 768.0 * 2048.0,
+            bytes: 0.0,
+            build: |pb, r| {
+                let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
+                matmul(pb, x, w, &mm(Variant::Plain)).unwrap()
+            },
+        },
+        Case {
+            name: "matmul tiled",
+            shape: "1025x768 @ 768x2048",
+            flops: 2.0 * 1025.0 * 768.0 * 2048.0,
+            bytes: 0.0,
+            build: |pb, r| {
+                let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
+                matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
+            },
+        },
+        Case {
+            name: "matmul tiled",
+            shape: "5376x256 @ 256x1024",
+            flops: 2.0 * 5376.0 * 256.0 * 1024.0,
+            bytes: 0.0,
+            build: |pb, r| {
+                let (x, w) = (input(pb, &[5376, 256]), weight(pb, r, &[1024, 256]));
+                matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
+            },
+        },
+        Case {
+            name: "conv2d patch16",
+            shape: "3x512x512 -> 768x32x32",
+            flops: 2.0 * 768.0 * 1024.0 * 768.0,
+            bytes: 0.0,
+            build: |pb, r| {
+                let (x, w) = (input(pb, &[3, 512, 512]), weight(pb, r, &[768, 3, 16, 16]));
+                conv2d(
+                    pb,
+                    x,
+                    w,
+                    &Conv2d {
+                        stride: 16,
+                        out_tokens: true,
+                        ..Default::default()
+                    },
+                )
+                .unwrap()
+            },
+        },
+        Case {
+            name: "conv2d 3x3 s2",
+            shape: "768x32x32 -> 768x16x16",
+            flops: 2.0 * 768.0 * 256.0 * 6912.0,
+            bytes: 0.0,
+            build: |pb, r| {
+                let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 3, 3]));
+                conv2d(
+                    pb,
+                    x,
+                    w,
+                    &Conv2d {
+                        stride: 2,
+                        pad: 1,
+                        ..Default::default()
+                    },
+                )
+                .unwrap()
+            },
+        },
+        Case {
+            name: "conv_transpose 2x2",
+            shape: "768x32x32 -> 768x64x64",
+            flops: 2.0 * 3072.0 * 1024.0 * 768.0,
+            bytes: 0.0,
+            build: |pb, r| {
+                let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 2, 2]));
+                conv_transpose(
+                    pb,
+                    x,
+                    w,
+                    &Epilogue {
+                        act: Activation::Gelu,
+                        ..Default::default()
+                    },
+                    Variant::Tiled,
+                )
+                .unwrap()
+            },
+        },
+        Case {
+            name: "attention rows",
+            shape: "1025x1025, 12x64",
+            flops: attn(1025, 1025, 12, 64),
+            bytes: 0.0,
+            build: |pb, _| {
+                let (q, k, v) = (
+                    input(pb, &[1025, 768]),
+                    input(pb, &[1025, 768]),
+                    input(pb, &[1025, 768]),
+                );
+                attention(
+                    pb,
+                    q,
+                    k,
+                    v,
+                    &Attention {
+                        heads: 12,
+                        scale: 0.125,
+                        mask: None,
+                        kernel: Kernel::Rows,
+                    },
+                )
+                .unwrap()
+            },
+        },
+        Case {
+            name: "attention split",
+            shape: "2x16384, 8x32",
+            flops: attn(2, 16384, 8, 32),
+            bytes: 2.0 * 2.0 * 16384.0 * 256.0,
+            build: |pb, _| {
+                let (q, k, v) = (
+                    input(pb, &[2, 256]),
+                    input(pb, &[16384, 256]),
+                    input(pb, &[16384, 256]),
+                );
+                attention(
+                    pb,
+                    q,
+                    k,
+                    v,
+                    &Attention {
+                        heads: 8,
+                        scale: 32f32.powf(-0.5),
+                        mask: None,
+                        kernel: Kernel::Split,
+                    },
+                )
+                .unwrap()
+            },
+        },
+        Case {
+            name: "layer_norm",
+            shape: "5376x256",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 5376.0 * 256.0,
+            build: |pb, r| {
+                let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
+                layer_norm(pb, x, g, g, 1e-5).unwrap()
+            },
+        },
+        Case {
+            name: "group_norm relu",
+            shape: "256x128x128, G32",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 256.0 * 16384.0,
+            build: |pb, r| {
+                let (x, g) = (input(pb, &[256, 128, 128]), weight(pb, r, &[256]));
+                group_norm(pb, x, g, g, 32, 1e-5, Activation::Relu).unwrap()
+            },
+        },
+        Case {
+            name: "softmax",
+            shape: "12300x1025",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 12300.0 * 1025.0,
+            build: |pb, _| {
+                let x = input(pb, &[12300, 1025]);
+                softmax(pb, x, 0.125, F16).unwrap()
+            },
+        },
+        Case {
+            name: "swiglu",
+            shape: "1025x2048",
+            flops: 0.0,
+            bytes: 3.0 * 2.0 * 1025.0 * 2048.0,
+            build: |pb, _| {
+                let (a, b) = (input(pb, &[1025, 2048]), input(pb, &[1025, 2048]));
+                binary(pb, a, b, Binary::SwiGlu).unwrap()
+            },
+        },
+        Case {
+            name: "resize bilinear",
+            shape: "3x720x1280 -> 3x512x512",
+            flops: 0.0,
+            bytes: 2.0 * 3.0 * (720.0 * 1280.0 + 512.0 * 512.0),
+            build: |pb, _| {
+                let x = input(pb, &[3, 720, 1280]);
+                resize(pb, x, (512, 512), Mode::Bilinear, F16).unwrap()
+            },
+        },
     ]
 }
 
@@ -122,13 +266,22 @@ fn main() {
             std::process::exit(1);
         }
     };
-    println!("adapter: {} ({:?}, {})", ctx.info.name, ctx.info.backend, ctx.info.driver_info);
+    println!(
+        "adapter: {} ({:?}, {})",
+        ctx.info.name, ctx.info.backend, ctx.info.driver_info
+    );
     println!("timed runs per case: {iters} (median)\n");
-    println!("{:<20} {:<26} {:>11} {:>9} {:>9}", "kernel", "shape", "ms", "GFLOPS", "GB/s");
+    println!(
+        "{:<20} {:<26} {:>11} {:>9} {:>9}",
+        "kernel", "shape", "ms", "GFLOPS", "GB/s"
+    );
     let mut rng = Rng::new(1);
     let mut best: Option<(f64, String)> = None;
     let mut clock = Clock::Wall;
-    for c in cases().iter().filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str()))) {
+    for c in cases()
+        .iter()
+        .filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
+    {
         let mut pb = PlanBuilder::new(&ctx);
         let out = (c.build)(&mut pb, &mut rng);
         pb.keep(out);
@@ -139,7 +292,14 @@ fn main() {
         let gflops = (c.flops > 0.0).then(|| c.flops / s / 1e9);
         let gbs = (c.bytes > 0.0).then(|| c.bytes / s / 1e9);
         let show = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
-        println!("{:<20} {:<26} {:>11.3} {:>9} {:>9}", c.name, c.shape, m.median_ms, show(gflops), show(gbs));
+        println!(
+            "{:<20} {:<26} {:>11.3} {:>9} {:>9}",
+            c.name,
+            c.shape,
+            m.median_ms,
+            show(gflops),
+            show(gbs)
+        );
         if let (Some(g), true) = (gflops, c.name.starts_with("matmul")) {
             if best.as_ref().is_none_or(|(b, _)| g > *b) {
                 best = Some((g, format!("{} {}", c.name, c.shape)));

@@ -108,16 +108,34 @@ pub fn stats(got: &[f32], want: &[f32]) -> Stats {
 
 /// Asserts `got` matches `want` within relative L2 `rel_l2` and absolute `max_abs`, with
 /// no NaN (poisoned outputs left unwritten show up as NaN). Returns the stats.
-pub fn assert_close(what: &str, got: &HostTensor, want: &HostTensor, rel_l2: f64, max_abs: f64) -> Stats {
+pub fn assert_close(
+    what: &str,
+    got: &HostTensor,
+    want: &HostTensor,
+    rel_l2: f64,
+    max_abs: f64,
+) -> Stats {
     assert_eq!(got.shape, want.shape, "{what}: shapes differ");
     let s = stats(&got.data, &want.data);
     eprintln!(
         "{what}: rel_l2 {:.3e} (tol {rel_l2:.0e}), max_abs {:.3e} (tol {max_abs:.0e})",
         s.rel_l2, s.max_abs
     );
-    assert_eq!(s.non_finite, 0, "{what}: {} non-finite outputs", s.non_finite);
-    assert!(s.rel_l2 <= rel_l2, "{what}: rel_l2 {:.3e} > {rel_l2:.0e}", s.rel_l2);
-    assert!(s.max_abs <= max_abs, "{what}: max_abs {:.3e} > {max_abs:.0e}", s.max_abs);
+    assert_eq!(
+        s.non_finite, 0,
+        "{what}: {} non-finite outputs",
+        s.non_finite
+    );
+    assert!(
+        s.rel_l2 <= rel_l2,
+        "{what}: rel_l2 {:.3e} > {rel_l2:.0e}",
+        s.rel_l2
+    );
+    assert!(
+        s.max_abs <= max_abs,
+        "{what}: max_abs {:.3e} > {max_abs:.0e}",
+        s.max_abs
+    );
     s
 }
 
@@ -127,7 +145,12 @@ pub fn run_plan(plan: &Plan, inputs: &[(TensorId, &HostTensor)], out: TensorId) 
 }
 
 /// [`run_plan`] on a context of the caller's (one whose buffer counters it reads).
-pub fn run_plan_on(ctx: &GpuContext, plan: &Plan, inputs: &[(TensorId, &HostTensor)], out: TensorId) -> HostTensor {
+pub fn run_plan_on(
+    ctx: &GpuContext,
+    plan: &Plan,
+    inputs: &[(TensorId, &HostTensor)],
+    out: TensorId,
+) -> HostTensor {
     plan.poison(ctx);
     for (id, t) in inputs {
         plan.write(ctx, *id, &t.data).expect("writing a test input");

@@ -94,7 +94,12 @@ mod tests {
                 assert!(a.slot_bytes[a.slot_of[i]] >= ts[i].bytes);
                 for j in 0..i {
                     if a.slot_of[i] == a.slot_of[j] {
-                        assert!(!overlaps(ts[i], ts[j]), "{:?} and {:?} share a slot", ts[i], ts[j]);
+                        assert!(
+                            !overlaps(ts[i], ts[j]),
+                            "{:?} and {:?} share a slot",
+                            ts[i],
+                            ts[j]
+                        );
                     }
                 }
             }

@@ -191,13 +191,19 @@ impl GpuContext {
             i.subgroup_min_size,
             i.subgroup_max_size
         );
-        s += &format!("           TIMESTAMP_QUERY {}\n", yes_no(self.has_timestamps()));
+        s += &format!(
+            "           TIMESTAMP_QUERY {}\n",
+            yes_no(self.has_timestamps())
+        );
         s += "limits:\n";
         s += &format!(
             "  max_storage_buffer_binding_size      {}\n",
             l.max_storage_buffer_binding_size
         );
-        s += &format!("  max_buffer_size                      {}\n", l.max_buffer_size);
+        s += &format!(
+            "  max_buffer_size                      {}\n",
+            l.max_buffer_size
+        );
         s += &format!(
             "  max_storage_buffers_per_shader_stage {}\n",
             l.max_storage_buffers_per_shader_stage

@@ -24,15 +24,23 @@ pub struct Pipeline {
     pub layout: wgpu::BindGroupLayout,
 }
 
+/// A pipeline's identity: the shader variant and how each binding slot is used.
+type PipelineKey = (ShaderSource, Vec<BindKind>);
+
 /// Pipelines shared by every plan on one context.
 #[derive(Default)]
 pub struct PipelineCache {
-    map: Mutex<HashMap<(ShaderSource, Vec<BindKind>), Arc<Pipeline>>>,
+    map: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
 }
 
 impl PipelineCache {
     /// Returns the pipeline for `src` with bindings `kinds`, compiling it on first use.
-    pub fn get(&self, ctx: &GpuContext, src: &ShaderSource, kinds: &[BindKind]) -> Result<Arc<Pipeline>> {
+    pub fn get(
+        &self,
+        ctx: &GpuContext,
+        src: &ShaderSource,
+        kinds: &[BindKind],
+    ) -> Result<Arc<Pipeline>> {
         let key = (src.clone(), kinds.to_vec());
         // The lock only guards the map; a poisoned lock means a panic elsewhere already.
         if let Some(p) = self.map.lock().expect("pipeline cache lock").get(&key) {

@@ -79,7 +79,14 @@ impl<'c> PlanBuilder<'c> {
         self.ctx
     }
 
-    fn add(&mut self, label: &str, shape: &[usize], dtype: DType, kind: Kind, constant: Option<GpuTensor>) -> TensorId {
+    fn add(
+        &mut self,
+        label: &str,
+        shape: &[usize],
+        dtype: DType,
+        kind: Kind,
+        constant: Option<GpuTensor>,
+    ) -> TensorId {
         self.tensors.push(Desc {
             label: label.into(),
             shape: shape.to_vec(),
@@ -148,7 +155,13 @@ impl<'c> PlanBuilder<'c> {
     /// Fails if a tensor is both read and written (wgpu forbids one buffer bound read-only
     /// and read-write in one dispatch), if an input or constant is written, or if the grid
     /// exceeds the adapter's limit.
-    pub fn dispatch(&mut self, label: &str, src: ShaderSource, binds: Vec<Bind>, groups: [u32; 3]) -> Result<()> {
+    pub fn dispatch(
+        &mut self,
+        label: &str,
+        src: ShaderSource,
+        binds: Vec<Bind>,
+        groups: [u32; 3],
+    ) -> Result<()> {
         let max = self.ctx.limits.max_compute_workgroups_per_dimension;
         if groups.iter().any(|&g| g > max) || groups.contains(&0) {
             return Err(Error::Plan(format!(
@@ -246,13 +259,19 @@ impl<'c> PlanBuilder<'c> {
         }
         for (i, d) in self.tensors.iter().enumerate() {
             match d.kind {
-                Kind::Input => tensors[i] = Some(GpuTensor::empty(ctx, &d.label, &d.shape, d.dtype)),
+                Kind::Input => {
+                    tensors[i] = Some(GpuTensor::empty(ctx, &d.label, &d.shape, d.dtype))
+                }
                 Kind::Constant => tensors[i] = d.constant.clone(),
                 Kind::Temp => {}
             }
         }
-        let needs_placeholder = self.pending.iter().any(|p| p.binds.iter().any(|b| matches!(b, Bind::Unused)));
-        let placeholder = needs_placeholder.then(|| ctx.create_buffer("unused binding", 16, TENSOR_USAGE));
+        let needs_placeholder = self
+            .pending
+            .iter()
+            .any(|p| p.binds.iter().any(|b| matches!(b, Bind::Unused)));
+        let placeholder =
+            needs_placeholder.then(|| ctx.create_buffer("unused binding", 16, TENSOR_USAGE));
         let mut steps = Vec::with_capacity(self.pending.len());
         for p in &self.pending {
             steps.push(self.build_step(p, &tensors, placeholder.as_ref())?);
@@ -268,7 +287,12 @@ impl<'c> PlanBuilder<'c> {
         })
     }
 
-    fn build_step(&self, p: &Pending, tensors: &[Option<GpuTensor>], placeholder: Option<&wgpu::Buffer>) -> Result<Step> {
+    fn build_step(
+        &self,
+        p: &Pending,
+        tensors: &[Option<GpuTensor>],
+        placeholder: Option<&wgpu::Buffer>,
+    ) -> Result<Step> {
         let ctx = self.ctx;
         let kinds: Vec<BindKind> = p
             .binds
@@ -312,8 +336,13 @@ impl<'c> PlanBuilder<'c> {
                     })
                 }
                 // Both were created above for exactly these cases.
-                Bind::Params(_) => uniforms[i].as_ref().expect("uniform made above").as_entire_binding(),
-                Bind::Unused => placeholder.expect("placeholder made above").as_entire_binding(),
+                Bind::Params(_) => uniforms[i]
+                    .as_ref()
+                    .expect("uniform made above")
+                    .as_entire_binding(),
+                Bind::Unused => placeholder
+                    .expect("placeholder made above")
+                    .as_entire_binding(),
             };
             entries.push(wgpu::BindGroupEntry {
                 binding: i as u32,
@@ -365,16 +394,22 @@ pub struct Plan {
 impl Plan {
     /// The GPU tensor behind `id`, for binding it elsewhere.
     pub fn tensor(&self, id: TensorId) -> Result<&GpuTensor> {
-        self.tensors[id.0]
-            .as_ref()
-            .ok_or_else(|| Error::Plan(format!("`{}` is never used, so it has no buffer", self.descs[id.0].label)))
+        self.tensors[id.0].as_ref().ok_or_else(|| {
+            Error::Plan(format!(
+                "`{}` is never used, so it has no buffer",
+                self.descs[id.0].label
+            ))
+        })
     }
 
     /// Writes an input for the next run.
     pub fn write(&self, ctx: &GpuContext, id: TensorId, values: &[f32]) -> Result<()> {
         let d = &self.descs[id.0];
         if d.kind != Kind::Input {
-            return Err(Error::Plan(format!("`{}` is not an input of the plan", d.label)));
+            return Err(Error::Plan(format!(
+                "`{}` is not an input of the plan",
+                d.label
+            )));
         }
         self.tensor(id)?.write(ctx, values)
     }
@@ -416,10 +451,9 @@ impl Plan {
     /// Runs once with a timestamp around every dispatch and returns (label, milliseconds)
     /// per dispatch. Fails when the adapter has no timestamp queries.
     pub fn run_profiled(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
-        let timer = self
-            .timer
-            .as_ref()
-            .ok_or_else(|| Error::Plan("the adapter has no TIMESTAMP_QUERY; cannot profile".into()))?;
+        let timer = self.timer.as_ref().ok_or_else(|| {
+            Error::Plan("the adapter has no TIMESTAMP_QUERY; cannot profile".into())
+        })?;
         let ms = timer.run(ctx, &self.steps)?;
         Ok(self.steps.iter().map(|s| s.label.clone()).zip(ms).collect())
     }
@@ -480,7 +514,10 @@ mod tests {
         let mut pb = PlanBuilder::new(&ctx);
         let (x, y) = chain(&mut pb);
         let plan = pb.finish().unwrap();
-        assert!(plan.arena.slot_bytes.len() < 4, "four chained temporaries need fewer than four buffers");
+        assert!(
+            plan.arena.slot_bytes.len() < 4,
+            "four chained temporaries need fewer than four buffers"
+        );
         let input = Rng::new(8).tensor(&[33, 40], 1.0, DType::F16);
         plan.write(&ctx, x, &input.data).unwrap();
         let (buffers, pipelines) = (ctx.buffers_created(), ctx.pipelines.len());
@@ -493,7 +530,11 @@ mod tests {
         let first = plan.read(&ctx, y).unwrap();
         plan.poison(&ctx);
         plan.run(&ctx).unwrap();
-        assert_eq!(plan.read(&ctx, y).unwrap(), first, "a second run must give the same result");
+        assert_eq!(
+            plan.read(&ctx, y).unwrap(),
+            first,
+            "a second run must give the same result"
+        );
     }
 
     #[test]
@@ -501,8 +542,13 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let t = pb.temp("t", &[4], DType::F32);
         let src = ShaderSource::new("any", "main", &[]);
-        let e = pb.dispatch("bad", src, vec![Bind::Read(t), Bind::Write(t)], [1, 1, 1]).unwrap_err();
-        assert!(e.to_string().contains("both read-only and read-write"), "{e}");
+        let e = pb
+            .dispatch("bad", src, vec![Bind::Read(t), Bind::Write(t)], [1, 1, 1])
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("both read-only and read-write"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -510,12 +556,19 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let x = pb.input("x", &[4], DType::F32);
         let src = ShaderSource::new("any", "main", &[]);
-        let e = pb.dispatch("w", src.clone(), vec![Bind::Write(x)], [1, 1, 1]).unwrap_err();
+        let e = pb
+            .dispatch("w", src.clone(), vec![Bind::Write(x)], [1, 1, 1])
+            .unwrap_err();
         assert!(e.to_string().contains("input or constant"), "{e}");
         let t = pb.temp("t", &[4], DType::F32);
         let u = pb.temp("u", &[4], DType::F32);
-        pb.dispatch("r", src, vec![Bind::Read(t), Bind::Write(u)], [1, 1, 1]).unwrap();
-        let e = pb.finish().err().expect("read before write must fail").to_string();
+        pb.dispatch("r", src, vec![Bind::Read(t), Bind::Write(u)], [1, 1, 1])
+            .unwrap();
+        let e = pb
+            .finish()
+            .err()
+            .expect("read before write must fail")
+            .to_string();
         assert!(e.contains("reads `t` before any dispatch writes it"), "{e}");
     }
 

@@ -40,7 +40,8 @@ impl GpuTensor {
     pub fn upload(ctx: &GpuContext, label: &str, host: &HostTensor, dtype: DType) -> Self {
         let t = GpuTensor::empty(ctx, label, &host.shape, dtype);
         // Same shape by construction, so the length check in `write` cannot fail.
-        t.write(ctx, &host.data).expect("upload into a tensor of its own shape");
+        t.write(ctx, &host.data)
+            .expect("upload into a tensor of its own shape");
         t
     }
 

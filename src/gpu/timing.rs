@@ -67,10 +67,11 @@ impl Timer {
             ctx.queue.submit([enc.finish()]);
         })?;
         let (tx, rx) = std::sync::mpsc::channel();
-        self.readback.map_async(wgpu::MapMode::Read, ..n as u64 * 8, move |r| {
-            // The receiver waits below; a send error means it is gone.
-            let _ = tx.send(r);
-        });
+        self.readback
+            .map_async(wgpu::MapMode::Read, ..n as u64 * 8, move |r| {
+                // The receiver waits below; a send error means it is gone.
+                let _ = tx.send(r);
+            });
         ctx.wait()?;
         rx.recv()
             .map_err(|_| Error::Gpu("timestamps: map callback never ran".into()))?
@@ -110,13 +111,22 @@ pub struct Measurement {
 
 /// Runs `plan` `warmup` times untimed, then `iters` times, and returns the median. Uses
 /// timestamps where the adapter has them, else the wall clock around submit and wait.
-pub fn measure(ctx: &GpuContext, plan: &super::Plan, warmup: usize, iters: usize) -> Result<Measurement> {
+pub fn measure(
+    ctx: &GpuContext,
+    plan: &super::Plan,
+    warmup: usize,
+    iters: usize,
+) -> Result<Measurement> {
     for _ in 0..warmup {
         plan.run(ctx)?;
     }
     ctx.wait()?;
     let mut times = Vec::with_capacity(iters.max(1));
-    let clock = if ctx.has_timestamps() { Clock::Timestamps } else { Clock::Wall };
+    let clock = if ctx.has_timestamps() {
+        Clock::Timestamps
+    } else {
+        Clock::Wall
+    };
     for _ in 0..iters.max(1) {
         let ms = match clock {
             Clock::Timestamps => plan.run_profiled(ctx)?.iter().map(|(_, ms)| ms).sum(),

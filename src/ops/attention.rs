@@ -44,7 +44,11 @@ pub struct Attention {
 }
 
 fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: DType, tm: DType) -> ShaderSource {
-    let entry = if kernel == Kernel::Split { "attn_split" } else { "attn_rows" };
+    let entry = if kernel == Kernel::Split {
+        "attn_split"
+    } else {
+        "attn_rows"
+    };
     ShaderSource::new("attention", entry, &[reduce_shader(), SHADER])
         .u32("HEAD_DIM", head_dim as u32)
         .bool("HAS_MASK", has_mask)
@@ -66,16 +70,35 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 }
 
 /// Records `softmax(q k^T * scale, mask) v` for every head. See the module doc.
-pub fn attention(pb: &mut PlanBuilder, q: TensorId, k: TensorId, v: TensorId, opt: &Attention) -> Result<TensorId> {
-    let (sq, sk, sv) = (pb.shape(q).to_vec(), pb.shape(k).to_vec(), pb.shape(v).to_vec());
+pub fn attention(
+    pb: &mut PlanBuilder,
+    q: TensorId,
+    k: TensorId,
+    v: TensorId,
+    opt: &Attention,
+) -> Result<TensorId> {
+    let (sq, sk, sv) = (
+        pb.shape(q).to_vec(),
+        pb.shape(k).to_vec(),
+        pb.shape(v).to_vec(),
+    );
     let h = opt.heads;
-    let bad = |d: String| shape_err("attention", format!("q {sq:?}, k {sk:?}, v {sv:?}, {h} heads: {d}"));
+    let bad = |d: String| {
+        shape_err(
+            "attention",
+            format!("q {sq:?}, k {sk:?}, v {sv:?}, {h} heads: {d}"),
+        )
+    };
     if sq.len() != 2 || sk.len() != 2 || sv != sk || sq[1] != sk[1] || h == 0 || sq[1] % h != 0 {
-        return Err(bad("need q [Nq, heads*head_dim] and k, v [Nk, heads*head_dim]".into()));
+        return Err(bad(
+            "need q [Nq, heads*head_dim] and k, v [Nk, heads*head_dim]".into(),
+        ));
     }
     let head_dim = sq[1] / h;
-    if head_dim > MAX_HEAD_DIM || head_dim % 4 != 0 || sk[0] == 0 || sq[0] == 0 {
-        return Err(bad(format!("head_dim {head_dim} must be a multiple of 4 up to {MAX_HEAD_DIM}, and Nq, Nk nonzero")));
+    if head_dim > MAX_HEAD_DIM || !head_dim.is_multiple_of(4) || sk[0] == 0 || sq[0] == 0 {
+        return Err(bad(format!(
+            "head_dim {head_dim} must be a multiple of 4 up to {MAX_HEAD_DIM}, and Nq, Nk nonzero"
+        )));
     }
     let t = pb.dtype(q);
     if pb.dtype(k) != t || pb.dtype(v) != t {
@@ -83,7 +106,12 @@ pub fn attention(pb: &mut PlanBuilder, q: TensorId, k: TensorId, v: TensorId, op
     }
     if let Some(m) = opt.mask {
         if pb.shape(m) != [sq[0], sk[0]] {
-            return Err(bad(format!("mask {:?} must be [{}, {}]", pb.shape(m), sq[0], sk[0])));
+            return Err(bad(format!(
+                "mask {:?} must be [{}, {}]",
+                pb.shape(m),
+                sq[0],
+                sk[0]
+            )));
         }
     }
     let kernel = match opt.kernel {
@@ -91,7 +119,12 @@ pub fn attention(pb: &mut PlanBuilder, q: TensorId, k: TensorId, v: TensorId, op
         Kernel::Auto => Kernel::Rows,
         k => k,
     };
-    let label = format!("attention({}, {}, {})", pb.label(q), pb.label(k), pb.label(v));
+    let label = format!(
+        "attention({}, {}, {})",
+        pb.label(q),
+        pb.label(k),
+        pb.label(v)
+    );
     let o = pb.temp(&label, &sq, t);
     let tm = opt.mask.map_or(DType::F16, |m| pb.dtype(m));
     let src = source(kernel, head_dim, opt.mask.is_some(), t, tm);
@@ -114,7 +147,14 @@ pub fn attention(pb: &mut PlanBuilder, q: TensorId, k: TensorId, v: TensorId, op
 
 /// CPU reference of [`attention`]: scores, mask (with the fully-masked-row rule),
 /// softmax and weighted sum, one query at a time.
-pub fn attention_ref(q: &HostTensor, k: &HostTensor, v: &HostTensor, heads: usize, scale: f32, mask: Option<&HostTensor>) -> HostTensor {
+pub fn attention_ref(
+    q: &HostTensor,
+    k: &HostTensor,
+    v: &HostTensor,
+    heads: usize,
+    scale: f32,
+    mask: Option<&HostTensor>,
+) -> HostTensor {
     let (nq, nk, width) = (q.shape[0], k.shape[0], q.shape[1]);
     let hd = width / heads;
     let mut o = vec![0f32; nq * width];
@@ -160,7 +200,9 @@ mod tests {
 
     /// A mask hiding about 70% of keys, with row 0 fully hidden and row 1 open at one key.
     fn random_mask(nq: usize, nk: usize, rng: &mut Rng) -> HostTensor {
-        let mut m: Vec<f32> = (0..nq * nk).map(|_| if rng.uniform() < 0.7 { 1.0 } else { 0.0 }).collect();
+        let mut m: Vec<f32> = (0..nq * nk)
+            .map(|_| if rng.uniform() < 0.7 { 1.0 } else { 0.0 })
+            .collect();
         m[..nk].iter_mut().for_each(|x| *x = 1.0);
         if nq > 1 {
             m[nk..2 * nk].iter_mut().for_each(|x| *x = 1.0);
@@ -176,10 +218,26 @@ mod tests {
         let v = rng.tensor(&[c.nk, width], 1.0, DType::F16);
         let m = mask.then(|| random_mask(c.nq, c.nk, rng));
         let mut pb = PlanBuilder::new(ctx);
-        let (qi, ki, vi) = (pb.input("q", &q.shape, DType::F16), pb.input("k", &k.shape, DType::F16), pb.input("v", &v.shape, DType::F16));
+        let (qi, ki, vi) = (
+            pb.input("q", &q.shape, DType::F16),
+            pb.input("k", &k.shape, DType::F16),
+            pb.input("v", &v.shape, DType::F16),
+        );
         let mi = m.as_ref().map(|m| pb.input("mask", &m.shape, DType::F16));
         let scale = (c.head_dim as f32).powf(-0.5);
-        let o = attention(&mut pb, qi, ki, vi, &Attention { heads: c.heads, scale, mask: mi, kernel: c.kernel }).unwrap();
+        let o = attention(
+            &mut pb,
+            qi,
+            ki,
+            vi,
+            &Attention {
+                heads: c.heads,
+                scale,
+                mask: mi,
+                kernel: c.kernel,
+            },
+        )
+        .unwrap();
         pb.keep(o);
         let plan = pb.finish().unwrap();
         let mut inputs = vec![(qi, &q), (ki, &k), (vi, &v)];
@@ -188,7 +246,10 @@ mod tests {
         }
         let got = run_plan_on(ctx, &plan, &inputs, o);
         let want = attention_ref(&q, &k, &v, c.heads, scale, m.as_ref());
-        let what = format!("{:?} attention {}q x {}k, {}x{} mask={mask}", c.kernel, c.nq, c.nk, c.heads, c.head_dim);
+        let what = format!(
+            "{:?} attention {}q x {}k, {}x{} mask={mask}",
+            c.kernel, c.nq, c.nk, c.heads, c.head_dim
+        );
         // Outputs are convex combinations of f16 values: f16 rounding of O(1) results.
         assert_close(&what, &got, &want, 2e-3, 1e-2);
         got
@@ -198,9 +259,25 @@ mod tests {
     fn both_kernels_match_reference_on_odd_shapes_with_masks() {
         let mut rng = Rng::new(seed());
         for kernel in [Kernel::Rows, Kernel::Split] {
-            for (nq, nk, heads, head_dim) in [(70, 45, 3, 16), (5, 100, 2, 32), (1, 1, 1, 64), (3, 600, 1, 48)] {
+            for (nq, nk, heads, head_dim) in [
+                (70, 45, 3, 16),
+                (5, 100, 2, 32),
+                (1, 1, 1, 64),
+                (3, 600, 1, 48),
+            ] {
                 for mask in [false, true] {
-                    check(gpu(), &Case { nq, nk, heads, head_dim, kernel }, mask, &mut rng);
+                    check(
+                        gpu(),
+                        &Case {
+                            nq,
+                            nk,
+                            heads,
+                            head_dim,
+                            kernel,
+                        },
+                        mask,
+                        &mut rng,
+                    );
                 }
             }
         }
@@ -213,7 +290,18 @@ mod tests {
         let ctx = GpuContext::new().unwrap();
         let mut rng = Rng::new(seed());
         let n = 1025;
-        check(&ctx, &Case { nq: n, nk: n, heads: 12, head_dim: 64, kernel: Kernel::Auto }, false, &mut rng);
+        check(
+            &ctx,
+            &Case {
+                nq: n,
+                nk: n,
+                heads: 12,
+                head_dim: 64,
+                kernel: Kernel::Auto,
+            },
+            false,
+            &mut rng,
+        );
         let nxn_bytes = (n * n * DType::F16.size()) as u64;
         assert!(
             ctx.largest_buffer() < nxn_bytes,
@@ -227,7 +315,18 @@ mod tests {
         // Masked cross-attention at the 128x128 level: 8 heads x 32.
         let mut rng = Rng::new(seed());
         for mask in [false, true] {
-            check(gpu(), &Case { nq: 2, nk: 16384, heads: 8, head_dim: 32, kernel: Kernel::Auto }, mask, &mut rng);
+            check(
+                gpu(),
+                &Case {
+                    nq: 2,
+                    nk: 16384,
+                    heads: 8,
+                    head_dim: 32,
+                    kernel: Kernel::Auto,
+                },
+                mask,
+                &mut rng,
+            );
         }
     }
 
@@ -243,9 +342,25 @@ mod tests {
             let all = HostTensor::new(&[nq, nk], vec![1.0; nq * nk]);
             let run = |mask: bool| {
                 let mut pb = PlanBuilder::new(gpu());
-                let (qi, ki, vi) = (pb.input("q", &[nq, width], DType::F16), pb.input("k", &[nk, width], DType::F16), pb.input("v", &[nk, width], DType::F16));
+                let (qi, ki, vi) = (
+                    pb.input("q", &[nq, width], DType::F16),
+                    pb.input("k", &[nk, width], DType::F16),
+                    pb.input("v", &[nk, width], DType::F16),
+                );
                 let mi = mask.then(|| pb.input("mask", &[nq, nk], DType::F16));
-                let o = attention(&mut pb, qi, ki, vi, &Attention { heads: 2, scale: 0.25, mask: mi, kernel }).unwrap();
+                let o = attention(
+                    &mut pb,
+                    qi,
+                    ki,
+                    vi,
+                    &Attention {
+                        heads: 2,
+                        scale: 0.25,
+                        mask: mi,
+                        kernel,
+                    },
+                )
+                .unwrap();
                 pb.keep(o);
                 let plan = pb.finish().unwrap();
                 let mut inputs = vec![(qi, &q), (ki, &k), (vi, &v)];
@@ -263,12 +378,31 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let q = pb.input("q", &[4, 64], DType::F16);
         let k = pb.input("k", &[9, 48], DType::F16);
-        let opt = Attention { heads: 2, scale: 1.0, mask: None, kernel: Kernel::Auto };
+        let opt = Attention {
+            heads: 2,
+            scale: 1.0,
+            mask: None,
+            kernel: Kernel::Auto,
+        };
         let e = attention(&mut pb, q, k, k, &opt).unwrap_err().to_string();
-        assert!(e.starts_with("attention:") && e.contains("[4, 64]") && e.contains("[9, 48]"), "{e}");
+        assert!(
+            e.starts_with("attention:") && e.contains("[4, 64]") && e.contains("[9, 48]"),
+            "{e}"
+        );
         let k = pb.input("k2", &[9, 64], DType::F16);
         let m = pb.input("m", &[4, 8], DType::F16);
-        let e = attention(&mut pb, q, k, k, &Attention { mask: Some(m), ..opt }).unwrap_err().to_string();
+        let e = attention(
+            &mut pb,
+            q,
+            k,
+            k,
+            &Attention {
+                mask: Some(m),
+                ..opt
+            },
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("mask [4, 8] must be [4, 9]"), "{e}");
     }
 }

@@ -37,7 +37,9 @@ impl Default for Conv2d {
 }
 
 fn source(v: Variant, out_tokens: bool, t: DType) -> ShaderSource {
-    v.source("conv2d", SHADER).bool("OUT_TOKENS", out_tokens).alias("T", t.wgsl())
+    v.source("conv2d", SHADER)
+        .bool("OUT_TOKENS", out_tokens)
+        .alias("T", t.wgsl())
 }
 
 /// Every variant [`conv2d`] can create, for shader validation.
@@ -54,14 +56,27 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 }
 
 /// Output spatial size, or why there is none.
-fn out_size(sx: &[usize], sw: &[usize], stride: usize, pad: usize) -> std::result::Result<(usize, usize), String> {
+fn out_size(
+    sx: &[usize],
+    sw: &[usize],
+    stride: usize,
+    pad: usize,
+) -> std::result::Result<(usize, usize), String> {
     if sx.len() != 3 || sw.len() != 4 || sw[1] != sx[0] {
-        return Err(format!("x {sx:?} must be [Cin, H, W] and w {sw:?} [Cout, Cin, kh, kw] with the same Cin"));
+        return Err(format!(
+            "x {sx:?} must be [Cin, H, W] and w {sw:?} [Cout, Cin, kh, kw] with the same Cin"
+        ));
     }
     if stride == 0 || sx[1] + 2 * pad < sw[2] || sx[2] + 2 * pad < sw[3] {
-        return Err(format!("kernel {:?} with stride {stride}, pad {pad} does not fit x {sx:?}", &sw[2..]));
+        return Err(format!(
+            "kernel {:?} with stride {stride}, pad {pad} does not fit x {sx:?}",
+            &sw[2..]
+        ));
     }
-    Ok(((sx[1] + 2 * pad - sw[2]) / stride + 1, (sx[2] + 2 * pad - sw[3]) / stride + 1))
+    Ok((
+        (sx[1] + 2 * pad - sw[2]) / stride + 1,
+        (sx[2] + 2 * pad - sw[3]) / stride + 1,
+    ))
 }
 
 /// Records the convolution. See the module doc for shapes.
@@ -69,20 +84,34 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
     let (sx, sw) = (pb.shape(x).to_vec(), pb.shape(w).to_vec());
     let (ho, wo) = out_size(&sx, &sw, opt.stride, opt.pad).map_err(|e| shape_err("conv2d", e))?;
     let (cin, cout, t) = (sx[0], sw[0], pb.dtype(x));
-    let out_shape = if opt.out_tokens { vec![ho * wo, cout] } else { vec![cout, ho, wo] };
+    let out_shape = if opt.out_tokens {
+        vec![ho * wo, cout]
+    } else {
+        vec![cout, ho, wo]
+    };
     let ep = &opt.epilogue;
-    for (what, id, want) in [("w", Some(w), sw.clone()), ("bias", ep.bias, vec![cout]), ("residual", ep.residual, out_shape.clone())] {
+    for (what, id, want) in [
+        ("w", Some(w), sw.clone()),
+        ("bias", ep.bias, vec![cout]),
+        ("residual", ep.residual, out_shape.clone()),
+    ] {
         let Some(id) = id else { continue };
         if pb.shape(id) != want || pb.dtype(id) != t {
             return Err(shape_err(
                 "conv2d",
-                format!("{what} {:?} {:?} must be {want:?} {t:?}", pb.shape(id), pb.dtype(id)),
+                format!(
+                    "{what} {:?} {:?} must be {want:?} {t:?}",
+                    pb.shape(id),
+                    pb.dtype(id)
+                ),
             ));
         }
     }
     let label = format!("conv2d({}, {})", pb.label(x), pb.label(w));
     let y = pb.temp(&label, &out_shape, t);
-    let params = [cin, sx[1], sx[2], cout, ho, wo, sw[2], sw[3], opt.stride, opt.pad];
+    let params = [
+        cin, sx[1], sx[2], cout, ho, wo, sw[2], sw[3], opt.stride, opt.pad,
+    ];
     let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
     let binds = vec![
         Bind::Params(params.iter().map(|&v| v as u32).collect()),
@@ -98,7 +127,15 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
 }
 
 /// CPU reference of [`conv2d`]: the direct seven-loop convolution in f32.
-pub fn conv2d_ref(x: &HostTensor, w: &HostTensor, bias: Option<&HostTensor>, stride: usize, pad: usize, act: Activation, out_tokens: bool) -> HostTensor {
+pub fn conv2d_ref(
+    x: &HostTensor,
+    w: &HostTensor,
+    bias: Option<&HostTensor>,
+    stride: usize,
+    pad: usize,
+    act: Activation,
+    out_tokens: bool,
+) -> HostTensor {
     let (ho, wo) = out_size(&x.shape, &w.shape, stride, pad).expect("conv2d_ref: bad shapes");
     let (cin, h, wd) = (x.shape[0], x.shape[1], x.shape[2]);
     let (cout, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
@@ -123,12 +160,20 @@ pub fn conv2d_ref(x: &HostTensor, w: &HostTensor, bias: Option<&HostTensor>, str
                         }
                     }
                 }
-                let i = if out_tokens { (oy * wo + ox) * cout + co } else { (co * ho + oy) * wo + ox };
+                let i = if out_tokens {
+                    (oy * wo + ox) * cout + co
+                } else {
+                    (co * ho + oy) * wo + ox
+                };
                 y[i] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
             }
         }
     }
-    let shape = if out_tokens { vec![ho * wo, cout] } else { vec![cout, ho, wo] };
+    let shape = if out_tokens {
+        vec![ho * wo, cout]
+    } else {
+        vec![cout, ho, wo]
+    };
     HostTensor::new(&shape, y)
 }
 
@@ -140,7 +185,17 @@ mod tests {
     // f16 output rounding dominates (2^-11 relative); f32 accumulation.
     const REL: f64 = 2e-3;
 
-    fn check(v: Variant, sx: [usize; 3], sw: [usize; 4], stride: usize, pad: usize, act: Activation, out_tokens: bool, rng: &mut Rng) {
+    #[allow(clippy::too_many_arguments)] // one case's every parameter, named at the call
+    fn check(
+        v: Variant,
+        sx: [usize; 3],
+        sw: [usize; 4],
+        stride: usize,
+        pad: usize,
+        act: Activation,
+        out_tokens: bool,
+        rng: &mut Rng,
+    ) {
         let x = rng.tensor(&sx, 1.0, DType::F16);
         let fan_in = (sw[1] * sw[2] * sw[3]) as f32;
         let w = rng.tensor(&sw, 1.0 / fan_in.sqrt(), DType::F16);
@@ -149,13 +204,24 @@ mod tests {
         let xi = pb.input("x", &sx, DType::F16);
         let wi = pb.constant("w", &w, DType::F16);
         let bi = pb.constant("b", &b, DType::F16);
-        let opt = Conv2d { stride, pad, epilogue: Epilogue { bias: Some(bi), act, residual: None }, out_tokens, variant: v };
+        let opt = Conv2d {
+            stride,
+            pad,
+            epilogue: Epilogue {
+                bias: Some(bi),
+                act,
+                residual: None,
+            },
+            out_tokens,
+            variant: v,
+        };
         let y = conv2d(&mut pb, xi, wi, &opt).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
         let want = conv2d_ref(&x, &w, Some(&b), stride, pad, act, out_tokens);
-        let what = format!("{v:?} conv {sx:?} * {sw:?} s{stride} p{pad} {act:?} tokens={out_tokens}");
+        let what =
+            format!("{v:?} conv {sx:?} * {sw:?} s{stride} p{pad} {act:?} tokens={out_tokens}");
         assert_close(&what, &got, &want, REL, 2e-2);
     }
 
@@ -163,10 +229,46 @@ mod tests {
     fn both_variants_match_reference_on_odd_shapes() {
         let mut rng = Rng::new(seed());
         for v in [Variant::Plain, Variant::Tiled] {
-            check(v, [5, 19, 23], [7, 5, 3, 3], 1, 1, Activation::Relu, false, &mut rng);
-            check(v, [6, 21, 18], [9, 6, 3, 3], 2, 1, Activation::Gelu, false, &mut rng);
-            check(v, [13, 11, 7], [67, 13, 1, 1], 1, 0, Activation::None, true, &mut rng);
-            check(v, [3, 48, 40], [70, 3, 16, 16], 16, 0, Activation::None, true, &mut rng);
+            check(
+                v,
+                [5, 19, 23],
+                [7, 5, 3, 3],
+                1,
+                1,
+                Activation::Relu,
+                false,
+                &mut rng,
+            );
+            check(
+                v,
+                [6, 21, 18],
+                [9, 6, 3, 3],
+                2,
+                1,
+                Activation::Gelu,
+                false,
+                &mut rng,
+            );
+            check(
+                v,
+                [13, 11, 7],
+                [67, 13, 1, 1],
+                1,
+                0,
+                Activation::None,
+                true,
+                &mut rng,
+            );
+            check(
+                v,
+                [3, 48, 40],
+                [70, 3, 16, 16],
+                16,
+                0,
+                Activation::None,
+                true,
+                &mut rng,
+            );
         }
     }
 
@@ -174,21 +276,48 @@ mod tests {
     fn patch_embedding_16x16_stride_16_at_512x512() {
         // EVA02-B/16: 3 -> 768 channels, 512x512 -> 32x32 tokens, written token-major.
         let mut rng = Rng::new(seed());
-        check(Variant::Tiled, [3, 512, 512], [768, 3, 16, 16], 16, 0, Activation::None, true, &mut rng);
+        check(
+            Variant::Tiled,
+            [3, 512, 512],
+            [768, 3, 16, 16],
+            16,
+            0,
+            Activation::None,
+            true,
+            &mut rng,
+        );
     }
 
     #[test]
     fn patch_merge_3x3_stride_2_at_32x32x768() {
         // patch_merge1: 768 x 32x32 -> 768 x 16x16, BN folded, GELU.
         let mut rng = Rng::new(seed());
-        check(Variant::Tiled, [768, 32, 32], [768, 768, 3, 3], 2, 1, Activation::Gelu, false, &mut rng);
+        check(
+            Variant::Tiled,
+            [768, 32, 32],
+            [768, 768, 3, 3],
+            2,
+            1,
+            Activation::Gelu,
+            false,
+            &mut rng,
+        );
     }
 
     #[test]
     fn input_proj_1x1_at_64x64x768() {
         // Pixel decoder input_convs: 768 -> 256 at 64x64.
         let mut rng = Rng::new(seed());
-        check(Variant::Tiled, [768, 64, 64], [256, 768, 1, 1], 1, 0, Activation::None, false, &mut rng);
+        check(
+            Variant::Tiled,
+            [768, 64, 64],
+            [256, 768, 1, 1],
+            1,
+            0,
+            Activation::None,
+            false,
+            &mut rng,
+        );
     }
 
     #[test]
@@ -196,10 +325,17 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let x = pb.input("x", &[3, 8, 8], DType::F16);
         let w = pb.input("w", &[4, 5, 3, 3], DType::F16);
-        let e = conv2d(&mut pb, x, w, &Conv2d::default()).unwrap_err().to_string();
-        assert!(e.starts_with("conv2d:") && e.contains("[3, 8, 8]") && e.contains("[4, 5, 3, 3]"), "{e}");
+        let e = conv2d(&mut pb, x, w, &Conv2d::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("conv2d:") && e.contains("[3, 8, 8]") && e.contains("[4, 5, 3, 3]"),
+            "{e}"
+        );
         let w = pb.input("w2", &[4, 3, 9, 9], DType::F16);
-        let e = conv2d(&mut pb, x, w, &Conv2d::default()).unwrap_err().to_string();
+        let e = conv2d(&mut pb, x, w, &Conv2d::default())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("does not fit"), "{e}");
     }
 }

@@ -37,17 +37,31 @@ fn check_shapes(sx: &[usize], sw: &[usize]) -> std::result::Result<usize, String
 }
 
 /// Records the transposed convolution (stride = kernel size). See the module doc.
-pub fn conv_transpose(pb: &mut PlanBuilder, x: TensorId, w: TensorId, epilogue: &Epilogue, variant: Variant) -> Result<TensorId> {
+pub fn conv_transpose(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    w: TensorId,
+    epilogue: &Epilogue,
+    variant: Variant,
+) -> Result<TensorId> {
     let (sx, sw) = (pb.shape(x).to_vec(), pb.shape(w).to_vec());
     let s = check_shapes(&sx, &sw).map_err(|e| shape_err("conv_transpose", e))?;
     let (cin, h, wd, cout, t) = (sx[0], sx[1], sx[2], sw[1], pb.dtype(x));
     let out_shape = vec![cout, h * s, wd * s];
-    for (what, id, want) in [("w", Some(w), sw.clone()), ("bias", epilogue.bias, vec![cout]), ("residual", epilogue.residual, out_shape.clone())] {
+    for (what, id, want) in [
+        ("w", Some(w), sw.clone()),
+        ("bias", epilogue.bias, vec![cout]),
+        ("residual", epilogue.residual, out_shape.clone()),
+    ] {
         let Some(id) = id else { continue };
         if pb.shape(id) != want || pb.dtype(id) != t {
             return Err(shape_err(
                 "conv_transpose",
-                format!("{what} {:?} {:?} must be {want:?} {t:?}", pb.shape(id), pb.dtype(id)),
+                format!(
+                    "{what} {:?} {:?} must be {want:?} {t:?}",
+                    pb.shape(id),
+                    pb.dtype(id)
+                ),
             ));
         }
     }
@@ -68,7 +82,12 @@ pub fn conv_transpose(pb: &mut PlanBuilder, x: TensorId, w: TensorId, epilogue: 
 }
 
 /// CPU reference of [`conv_transpose`]: every input pixel paints an s x s block.
-pub fn conv_transpose_ref(x: &HostTensor, w: &HostTensor, bias: Option<&HostTensor>, act: Activation) -> HostTensor {
+pub fn conv_transpose_ref(
+    x: &HostTensor,
+    w: &HostTensor,
+    bias: Option<&HostTensor>,
+    act: Activation,
+) -> HostTensor {
     let s = check_shapes(&x.shape, &w.shape).expect("conv_transpose_ref: bad shapes");
     let (cin, h, wd, cout) = (x.shape[0], x.shape[1], x.shape[2], w.shape[1]);
     let (ho, wo) = (h * s, wd * s);
@@ -79,9 +98,11 @@ pub fn conv_transpose_ref(x: &HostTensor, w: &HostTensor, bias: Option<&HostTens
                 let (iy, ix, dy, dx) = (oy / s, ox / s, oy % s, ox % s);
                 let mut acc = 0f32;
                 for ci in 0..cin {
-                    acc += x.data[(ci * h + iy) * wd + ix] * w.data[((ci * cout + co) * s + dy) * s + dx];
+                    acc += x.data[(ci * h + iy) * wd + ix]
+                        * w.data[((ci * cout + co) * s + dy) * s + dx];
                 }
-                y[(co * ho + oy) * wo + ox] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
+                y[(co * ho + oy) * wo + ox] =
+                    Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
             }
         }
     }
@@ -101,14 +122,24 @@ mod tests {
         let xi = pb.input("x", &sx, DType::F16);
         let wi = pb.constant("w", &w, DType::F16);
         let bi = pb.constant("b", &b, DType::F16);
-        let ep = Epilogue { bias: Some(bi), act, residual: None };
+        let ep = Epilogue {
+            bias: Some(bi),
+            act,
+            residual: None,
+        };
         let y = conv_transpose(&mut pb, xi, wi, &ep, v).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
         let want = conv_transpose_ref(&x, &w, Some(&b), act);
         // f16 output rounding (2^-11 relative) dominates.
-        assert_close(&format!("{v:?} convT {sx:?} * {sw:?} {act:?}"), &got, &want, 2e-3, 2e-2);
+        assert_close(
+            &format!("{v:?} convT {sx:?} * {sw:?} {act:?}"),
+            &got,
+            &want,
+            2e-3,
+            2e-2,
+        );
     }
 
     #[test]
@@ -124,7 +155,13 @@ mod tests {
     fn patch_expand_2x2_stride_2_at_32x32x768() {
         // patch_expand1: 768 x 32x32 -> 768 x 64x64, BN folded, GELU.
         let mut rng = Rng::new(seed());
-        check(Variant::Tiled, [768, 32, 32], [768, 768, 2, 2], Activation::Gelu, &mut rng);
+        check(
+            Variant::Tiled,
+            [768, 32, 32],
+            [768, 768, 2, 2],
+            Activation::Gelu,
+            &mut rng,
+        );
     }
 
     #[test]
@@ -132,7 +169,12 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let x = pb.input("x", &[3, 8, 8], DType::F16);
         let w = pb.input("w", &[4, 5, 2, 2], DType::F16);
-        let e = conv_transpose(&mut pb, x, w, &Epilogue::default(), Variant::Tiled).unwrap_err().to_string();
-        assert!(e.starts_with("conv_transpose:") && e.contains("[3, 8, 8]"), "{e}");
+        let e = conv_transpose(&mut pb, x, w, &Epilogue::default(), Variant::Tiled)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("conv_transpose:") && e.contains("[3, 8, 8]"),
+            "{e}"
+        );
     }
 }

@@ -11,20 +11,27 @@ const SHADER: &str = include_str!("../../shaders/cosine.wgsl");
 const EPS: f32 = 1e-12;
 
 fn source(t: DType, tv: DType) -> ShaderSource {
-    ShaderSource::new("cosine", "main", &[SHADER]).alias("T", t.wgsl()).alias("TV", tv.wgsl())
+    ShaderSource::new("cosine", "main", &[SHADER])
+        .alias("T", t.wgsl())
+        .alias("TV", tv.wgsl())
 }
 
 /// Every variant [`cosine`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
-    ts.iter().flat_map(|&t| ts.iter().map(move |&v| source(t, v))).collect()
+    ts.iter()
+        .flat_map(|&t| ts.iter().map(move |&v| source(t, v)))
+        .collect()
 }
 
 /// Records the [rows, nv] cosine similarities.
 pub fn cosine(pb: &mut PlanBuilder, x: TensorId, v: TensorId) -> Result<TensorId> {
     let (sx, sv) = (pb.shape(x).to_vec(), pb.shape(v).to_vec());
     if sx.len() != 2 || sv.len() != 2 || sx[1] != sv[1] {
-        return Err(shape_err("cosine", format!("x {sx:?} and v {sv:?} must be [rows, dim] and [nv, dim]")));
+        return Err(shape_err(
+            "cosine",
+            format!("x {sx:?} and v {sv:?} must be [rows, dim] and [nv, dim]"),
+        ));
     }
     let label = format!("cosine({}, {})", pb.label(x), pb.label(v));
     let y = pb.temp(&label, &[sx[0], sv[0]], DType::F32);
@@ -75,7 +82,13 @@ mod tests {
             let plan = pb.finish().unwrap();
             let got = run_plan(&plan, &[(xi, &x)], y);
             // f32 throughout: only summation order differs.
-            assert_close(&format!("cosine {rows}x{dim} vs {nv}"), &got, &cosine_ref(&x, &v), 1e-5, 1e-6);
+            assert_close(
+                &format!("cosine {rows}x{dim} vs {nv}"),
+                &got,
+                &cosine_ref(&x, &v),
+                1e-5,
+                1e-6,
+            );
         }
     }
 
@@ -85,6 +98,9 @@ mod tests {
         let x = pb.input("x", &[4, 8], DType::F16);
         let v = pb.input("v", &[2, 9], DType::F16);
         let e = cosine(&mut pb, x, v).unwrap_err().to_string();
-        assert!(e.starts_with("cosine:") && e.contains("[4, 8]") && e.contains("[2, 9]"), "{e}");
+        assert!(
+            e.starts_with("cosine:") && e.contains("[4, 8]") && e.contains("[2, 9]"),
+            "{e}"
+        );
     }
 }

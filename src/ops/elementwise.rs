@@ -87,14 +87,27 @@ fn source(code: u32, ta: DType, tb: DType, ty: DType) -> ShaderSource {
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     for code in [0, 1, 2, 3, 4, 16, 17, 18] {
-        for (ta, ty) in [(DType::F16, DType::F16), (DType::F16, DType::F32), (DType::F32, DType::F16), (DType::F32, DType::F32)] {
+        for (ta, ty) in [
+            (DType::F16, DType::F16),
+            (DType::F16, DType::F32),
+            (DType::F32, DType::F16),
+            (DType::F32, DType::F32),
+        ] {
             v.push(source(code, ta, ta, ty));
         }
     }
     v
 }
 
-fn record(b: &mut PlanBuilder, label: &str, src: ShaderSource, binds: [Bind; 3], n: usize, nb: usize, scale: f32) -> Result<()> {
+fn record(
+    b: &mut PlanBuilder,
+    label: &str,
+    src: ShaderSource,
+    binds: [Bind; 3],
+    n: usize,
+    nb: usize,
+    scale: f32,
+) -> Result<()> {
     let groups = grid_1d(b.ctx(), (n as u32).div_ceil(WG_1D));
     let [x, y, z] = binds;
     let params = Bind::Params(vec![n as u32, nb as u32, scale.to_bits()]);
@@ -109,7 +122,15 @@ pub fn unary(b: &mut PlanBuilder, x: TensorId, op: Unary, out: DType) -> Result<
     let y = b.temp(&label, &shape, out);
     let scale = if let Unary::Scale(s) = op { s } else { 1.0 };
     let src = source(op.code(), b.dtype(x), b.dtype(x), out);
-    record(b, &label, src, [Bind::Read(x), Bind::Unused, Bind::Write(y)], n, 0, scale)?;
+    record(
+        b,
+        &label,
+        src,
+        [Bind::Read(x), Bind::Unused, Bind::Write(y)],
+        n,
+        0,
+        scale,
+    )?;
     Ok(y)
 }
 
@@ -125,7 +146,15 @@ pub fn binary(pb: &mut PlanBuilder, a: TensorId, b: TensorId, op: Binary) -> Res
     let label = format!("{op:?}({}, {})", pb.label(a), pb.label(b));
     let y = pb.temp(&label, &sa, pb.dtype(a));
     let src = source(op.code(), pb.dtype(a), pb.dtype(b), pb.dtype(a));
-    record(pb, &label, src, [Bind::Read(a), Bind::Read(b), Bind::Write(y)], numel(&sa), numel(&sb), 1.0)?;
+    record(
+        pb,
+        &label,
+        src,
+        [Bind::Read(a), Bind::Read(b), Bind::Write(y)],
+        numel(&sa),
+        numel(&sb),
+        1.0,
+    )?;
     Ok(y)
 }
 
@@ -137,7 +166,12 @@ pub fn unary_ref(x: &HostTensor, op: Unary) -> HostTensor {
 /// CPU reference of [`binary`].
 pub fn binary_ref(a: &HostTensor, b: &HostTensor, op: Binary) -> HostTensor {
     let nb = b.numel();
-    let data = a.data.iter().enumerate().map(|(i, &v)| op.apply(v, b.data[i % nb])).collect();
+    let data = a
+        .data
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| op.apply(v, b.data[i % nb]))
+        .collect();
     HostTensor::new(&a.shape, data)
 }
 
@@ -165,7 +199,13 @@ mod tests {
     #[test]
     fn unary_ops_match_reference_on_odd_lengths() {
         let mut rng = Rng::new(seed());
-        for op in [Unary::Gelu, Unary::Sigmoid, Unary::Silu, Unary::Scale(0.125), Unary::Cast] {
+        for op in [
+            Unary::Gelu,
+            Unary::Sigmoid,
+            Unary::Silu,
+            Unary::Scale(0.125),
+            Unary::Cast,
+        ] {
             check_unary(op, &[1000, 37], DType::F16, &mut rng);
         }
         check_unary(Unary::Gelu, &[5], DType::F32, &mut rng);
@@ -176,21 +216,36 @@ mod tests {
         // EVA02-B: 1025 tokens, hidden 2048.
         let mut rng = Rng::new(seed());
         let shape = [1025, 2048];
-        let (a, g) = (rng.tensor(&shape, 2.0, DType::F16), rng.tensor(&shape, 2.0, DType::F16));
+        let (a, g) = (
+            rng.tensor(&shape, 2.0, DType::F16),
+            rng.tensor(&shape, 2.0, DType::F16),
+        );
         let mut b = PlanBuilder::new(gpu());
-        let (ai, gi) = (b.input("a", &shape, DType::F16), b.input("g", &shape, DType::F16));
+        let (ai, gi) = (
+            b.input("a", &shape, DType::F16),
+            b.input("g", &shape, DType::F16),
+        );
         let y = binary(&mut b, ai, gi, Binary::SwiGlu).unwrap();
         b.keep(y);
         let plan = b.finish().unwrap();
         let got = run_plan(&plan, &[(ai, &a), (gi, &g)], y);
-        assert_close("swiglu", &got, &binary_ref(&a, &g, Binary::SwiGlu), F16_REL, 0.1);
+        assert_close(
+            "swiglu",
+            &got,
+            &binary_ref(&a, &g, Binary::SwiGlu),
+            F16_REL,
+            0.1,
+        );
     }
 
     #[test]
     fn add_and_mul_broadcast_a_row() {
         let mut rng = Rng::new(seed());
         for op in [Binary::Add, Binary::Mul] {
-            let (a, r) = (rng.tensor(&[33, 7, 5], 1.0, DType::F16), rng.tensor(&[7, 5], 1.0, DType::F32));
+            let (a, r) = (
+                rng.tensor(&[33, 7, 5], 1.0, DType::F16),
+                rng.tensor(&[7, 5], 1.0, DType::F32),
+            );
             let mut b = PlanBuilder::new(gpu());
             let ai = b.input("a", &a.shape, DType::F16);
             let ri = b.constant("row", &r, DType::F32);
@@ -198,7 +253,13 @@ mod tests {
             b.keep(y);
             let plan = b.finish().unwrap();
             let got = run_plan(&plan, &[(ai, &a)], y);
-            assert_close(&format!("{op:?}"), &got, &binary_ref(&a, &r, op), F16_REL, 0.02);
+            assert_close(
+                &format!("{op:?}"),
+                &got,
+                &binary_ref(&a, &r, op),
+                F16_REL,
+                0.02,
+            );
         }
     }
 
@@ -208,6 +269,9 @@ mod tests {
         let a = b.input("a", &[4, 6], DType::F16);
         let c = b.input("c", &[4], DType::F16);
         let e = binary(&mut b, a, c, Binary::Add).unwrap_err().to_string();
-        assert!(e.contains("elementwise") && e.contains("[4]") && e.contains("[4, 6]"), "{e}");
+        assert!(
+            e.contains("elementwise") && e.contains("[4]") && e.contains("[4, 6]"),
+            "{e}"
+        );
     }
 }

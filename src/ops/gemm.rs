@@ -30,7 +30,11 @@ impl Variant {
             Variant::Plain => 16,
             Variant::Tiled => 64,
         };
-        [n.div_ceil(tile) as u32, m.div_ceil(tile) as u32, batch as u32]
+        [
+            n.div_ceil(tile) as u32,
+            m.div_ceil(tile) as u32,
+            batch as u32,
+        ]
     }
 
     /// A kernel file on top of this variant's core.
@@ -62,7 +66,9 @@ impl Epilogue {
 }
 
 fn define(src: ShaderSource, bias: bool, res: bool, act: Activation) -> ShaderSource {
-    src.bool("HAS_BIAS", bias).bool("HAS_RES", res).u32("ACT", act.code())
+    src.bool("HAS_BIAS", bias)
+        .bool("HAS_RES", res)
+        .u32("ACT", act.code())
 }
 
 /// `src` under every epilogue: each flag combination and activation, for validation.
@@ -78,7 +84,12 @@ fn epilogue_variants() -> Vec<(bool, bool, Activation)> {
     let mut v = Vec::new();
     for bias in [false, true] {
         for res in [false, true] {
-            for act in [Activation::None, Activation::Gelu, Activation::Silu, Activation::Relu] {
+            for act in [
+                Activation::None,
+                Activation::Gelu,
+                Activation::Silu,
+                Activation::Relu,
+            ] {
                 v.push((bias, res, act));
             }
         }

@@ -10,7 +10,6 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/group_norm.wgsl");
 
-
 fn source(t: DType, tw: DType, act: Activation) -> ShaderSource {
     ShaderSource::new("group_norm", "main", &[super::reduce_shader(), SHADER])
         .alias("T", t.wgsl())
@@ -22,7 +21,12 @@ fn source(t: DType, tw: DType, act: Activation) -> ShaderSource {
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     for t in [DType::F16, DType::F32] {
-        for act in [Activation::None, Activation::Gelu, Activation::Silu, Activation::Relu] {
+        for act in [
+            Activation::None,
+            Activation::Gelu,
+            Activation::Silu,
+            Activation::Relu,
+        ] {
             v.push(source(t, DType::F16, act));
             v.push(source(t, DType::F32, act));
         }
@@ -31,27 +35,64 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 }
 
 /// Records `act(GroupNorm(groups)(x))`.
-pub fn group_norm(pb: &mut PlanBuilder, x: TensorId, gamma: TensorId, beta: TensorId, groups: usize, eps: f32, act: Activation) -> Result<TensorId> {
+pub fn group_norm(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    gamma: TensorId,
+    beta: TensorId,
+    groups: usize,
+    eps: f32,
+    act: Activation,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
-    if sx.len() != 3 || groups == 0 || sx[0] % groups != 0 {
-        return Err(shape_err("group_norm", format!("x {sx:?} must be [C, H, W] with C divisible by {groups} groups")));
+    if sx.len() != 3 || groups == 0 || !sx[0].is_multiple_of(groups) {
+        return Err(shape_err(
+            "group_norm",
+            format!("x {sx:?} must be [C, H, W] with C divisible by {groups} groups"),
+        ));
     }
     let c = sx[0];
     for (what, id) in [("gamma", gamma), ("beta", beta)] {
         if pb.shape(id) != [c] || pb.dtype(id) != pb.dtype(gamma) {
-            return Err(shape_err("group_norm", format!("{what} {:?} must be [{c}] for x {sx:?}", pb.shape(id))));
+            return Err(shape_err(
+                "group_norm",
+                format!("{what} {:?} must be [{c}] for x {sx:?}", pb.shape(id)),
+            ));
         }
     }
     let label = format!("group_norm({})", pb.label(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
-    let params = Bind::Params(vec![c as u32, (sx[1] * sx[2]) as u32, groups as u32, eps.to_bits()]);
-    let binds = vec![params, Bind::Read(x), Bind::Read(gamma), Bind::Read(beta), Bind::Write(y)];
-    pb.dispatch(&label, source(pb.dtype(x), pb.dtype(gamma), act), binds, [groups as u32, 1, 1])?;
+    let params = Bind::Params(vec![
+        c as u32,
+        (sx[1] * sx[2]) as u32,
+        groups as u32,
+        eps.to_bits(),
+    ]);
+    let binds = vec![
+        params,
+        Bind::Read(x),
+        Bind::Read(gamma),
+        Bind::Read(beta),
+        Bind::Write(y),
+    ];
+    pb.dispatch(
+        &label,
+        source(pb.dtype(x), pb.dtype(gamma), act),
+        binds,
+        [groups as u32, 1, 1],
+    )?;
     Ok(y)
 }
 
 /// CPU reference of [`group_norm`].
-pub fn group_norm_ref(x: &HostTensor, gamma: &HostTensor, beta: &HostTensor, groups: usize, eps: f32, act: Activation) -> HostTensor {
+pub fn group_norm_ref(
+    x: &HostTensor,
+    gamma: &HostTensor,
+    beta: &HostTensor,
+    groups: usize,
+    eps: f32,
+    act: Activation,
+) -> HostTensor {
     let (c, hw) = (x.shape[0], x.shape[1] * x.shape[2]);
     let per = c / groups;
     let mut y = vec![0f32; x.numel()];
@@ -77,17 +118,29 @@ mod tests {
 
     fn check(shape: [usize; 3], groups: usize, act: Activation, rng: &mut Rng) {
         let x = rng.tensor(&shape, 2.0, DType::F16);
-        let (g, b) = (rng.tensor(&[shape[0]], 1.0, DType::F16), rng.tensor(&[shape[0]], 1.0, DType::F16));
+        let (g, b) = (
+            rng.tensor(&[shape[0]], 1.0, DType::F16),
+            rng.tensor(&[shape[0]], 1.0, DType::F16),
+        );
         let mut pb = PlanBuilder::new(gpu());
         let xi = pb.input("x", &shape, DType::F16);
-        let (gi, bi) = (pb.constant("g", &g, DType::F16), pb.constant("b", &b, DType::F16));
+        let (gi, bi) = (
+            pb.constant("g", &g, DType::F16),
+            pb.constant("b", &b, DType::F16),
+        );
         let y = group_norm(&mut pb, xi, gi, bi, groups, 1e-5, act).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
         let want = group_norm_ref(&x, &g, &b, groups, 1e-5, act);
         // f16 output rounding; f32 statistics over up to 131072 values.
-        assert_close(&format!("group_norm {shape:?} G{groups} {act:?}"), &got, &want, 2e-3, 2e-2);
+        assert_close(
+            &format!("group_norm {shape:?} G{groups} {act:?}"),
+            &got,
+            &want,
+            2e-3,
+            2e-2,
+        );
     }
 
     #[test]
@@ -104,7 +157,12 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let x = pb.input("x", &[30, 4, 4], DType::F16);
         let g = pb.input("g", &[30], DType::F16);
-        let e = group_norm(&mut pb, x, g, g, 32, 1e-5, Activation::None).unwrap_err().to_string();
-        assert!(e.starts_with("group_norm:") && e.contains("[30, 4, 4]") && e.contains("32"), "{e}");
+        let e = group_norm(&mut pb, x, g, g, 32, 1e-5, Activation::None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("group_norm:") && e.contains("[30, 4, 4]") && e.contains("32"),
+            "{e}"
+        );
     }
 }

@@ -8,24 +8,38 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
 
-
 fn source(t: DType, tw: DType) -> ShaderSource {
-    ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER]).alias("T", t.wgsl()).alias("TW", tw.wgsl())
+    ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER])
+        .alias("T", t.wgsl())
+        .alias("TW", tw.wgsl())
 }
 
 /// Every variant [`layer_norm`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
-    ts.iter().flat_map(|&t| ts.iter().map(move |&w| source(t, w))).collect()
+    ts.iter()
+        .flat_map(|&t| ts.iter().map(move |&w| source(t, w)))
+        .collect()
 }
 
 /// Records `y = (x - mean) / sqrt(var + eps) * gamma + beta` per row.
-pub fn layer_norm(pb: &mut PlanBuilder, x: TensorId, gamma: TensorId, beta: TensorId, eps: f32) -> Result<TensorId> {
+pub fn layer_norm(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    gamma: TensorId,
+    beta: TensorId,
+    eps: f32,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
-    let dim = *sx.last().ok_or_else(|| shape_err("layer_norm", "x is a scalar"))?;
+    let dim = *sx
+        .last()
+        .ok_or_else(|| shape_err("layer_norm", "x is a scalar"))?;
     for (what, id) in [("gamma", gamma), ("beta", beta)] {
         if pb.shape(id) != [dim] {
-            return Err(shape_err("layer_norm", format!("{what} {:?} must be [{dim}] for x {sx:?}", pb.shape(id))));
+            return Err(shape_err(
+                "layer_norm",
+                format!("{what} {:?} must be [{dim}] for x {sx:?}", pb.shape(id)),
+            ));
         }
     }
     if pb.dtype(gamma) != pb.dtype(beta) {
@@ -35,21 +49,36 @@ pub fn layer_norm(pb: &mut PlanBuilder, x: TensorId, gamma: TensorId, beta: Tens
     let label = format!("layer_norm({})", pb.label(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
     let params = Bind::Params(vec![rows as u32, dim as u32, eps.to_bits()]);
-    let binds = vec![params, Bind::Read(x), Bind::Read(gamma), Bind::Read(beta), Bind::Write(y)];
+    let binds = vec![
+        params,
+        Bind::Read(x),
+        Bind::Read(gamma),
+        Bind::Read(beta),
+        Bind::Write(y),
+    ];
     let groups = grid_1d(pb.ctx(), rows as u32);
     pb.dispatch(&label, source(pb.dtype(x), pb.dtype(gamma)), binds, groups)?;
     Ok(y)
 }
 
 /// CPU reference of [`layer_norm`], two-pass statistics.
-pub fn layer_norm_ref(x: &HostTensor, gamma: &HostTensor, beta: &HostTensor, eps: f32) -> HostTensor {
+pub fn layer_norm_ref(
+    x: &HostTensor,
+    gamma: &HostTensor,
+    beta: &HostTensor,
+    eps: f32,
+) -> HostTensor {
     let dim = *x.shape.last().unwrap();
     let mut y = Vec::with_capacity(x.numel());
     for row in x.data.chunks(dim) {
         let mean = row.iter().sum::<f32>() / dim as f32;
         let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / dim as f32;
         let inv = 1.0 / (var + eps).sqrt();
-        y.extend(row.iter().enumerate().map(|(i, v)| (v - mean) * inv * gamma.data[i] + beta.data[i]));
+        y.extend(
+            row.iter()
+                .enumerate()
+                .map(|(i, v)| (v - mean) * inv * gamma.data[i] + beta.data[i]),
+        );
     }
     HostTensor::new(&x.shape, y)
 }
@@ -63,17 +92,31 @@ mod tests {
         let dim = *shape.last().unwrap();
         // An offset mean checks that the variance is taken about the mean.
         let mut x = rng.tensor(shape, 2.0, DType::F16);
-        x.data.iter_mut().for_each(|v| *v = half::f16::from_f32(*v + 3.0).to_f32());
-        let (g, b) = (rng.tensor(&[dim], 1.0, DType::F16), rng.tensor(&[dim], 1.0, DType::F16));
+        x.data
+            .iter_mut()
+            .for_each(|v| *v = half::f16::from_f32(*v + 3.0).to_f32());
+        let (g, b) = (
+            rng.tensor(&[dim], 1.0, DType::F16),
+            rng.tensor(&[dim], 1.0, DType::F16),
+        );
         let mut pb = PlanBuilder::new(gpu());
         let xi = pb.input("x", shape, DType::F16);
-        let (gi, bi) = (pb.constant("g", &g, DType::F16), pb.constant("b", &b, DType::F16));
+        let (gi, bi) = (
+            pb.constant("g", &g, DType::F16),
+            pb.constant("b", &b, DType::F16),
+        );
         let y = layer_norm(&mut pb, xi, gi, bi, eps).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
         // f16 output rounding of O(3) values; f32 statistics.
-        assert_close(&format!("layer_norm {shape:?}"), &got, &layer_norm_ref(&x, &g, &b, eps), 2e-3, 2e-2);
+        assert_close(
+            &format!("layer_norm {shape:?}"),
+            &got,
+            &layer_norm_ref(&x, &g, &b, eps),
+            2e-3,
+            2e-2,
+        );
     }
 
     #[test]
@@ -91,6 +134,9 @@ mod tests {
         let x = pb.input("x", &[4, 8], DType::F16);
         let g = pb.input("g", &[7], DType::F16);
         let e = layer_norm(&mut pb, x, g, g, 1e-5).unwrap_err().to_string();
-        assert!(e.starts_with("layer_norm:") && e.contains("[7]") && e.contains("[4, 8]"), "{e}");
+        assert!(
+            e.starts_with("layer_norm:") && e.contains("[7]") && e.contains("[4, 8]"),
+            "{e}"
+        );
     }
 }

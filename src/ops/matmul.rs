@@ -37,7 +37,11 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
     for v in [Variant::Plain, Variant::Tiled] {
         for t in [false, true] {
-            for (ta, ty) in [(DType::F16, DType::F16), (DType::F32, DType::F32), (DType::F16, DType::F32)] {
+            for (ta, ty) in [
+                (DType::F16, DType::F16),
+                (DType::F32, DType::F32),
+                (DType::F16, DType::F32),
+            ] {
                 out.extend(gemm::with_every_epilogue(source(v, t, ta, DType::F16, ty)));
             }
         }
@@ -46,7 +50,11 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 }
 
 /// Dimensions of a matmul: (batch, M, N, K, whether `b` is batched).
-fn dims(sa: &[usize], sb: &[usize], trans_b: bool) -> std::result::Result<(usize, usize, usize, usize, bool), String> {
+fn dims(
+    sa: &[usize],
+    sb: &[usize],
+    trans_b: bool,
+) -> std::result::Result<(usize, usize, usize, usize, bool), String> {
     if sa.len() < 2 || !(2..=3).contains(&sb.len()) {
         return Err(format!("a {sa:?} needs rank >= 2 and b {sb:?} rank 2 or 3"));
     }
@@ -58,11 +66,16 @@ fn dims(sa: &[usize], sb: &[usize], trans_b: bool) -> std::result::Result<(usize
     };
     if kb != k {
         let layout = if trans_b { "[N, K]" } else { "[K, N]" };
-        return Err(format!("a {sa:?} has K = {k}, but b {sb:?} (as {layout}) has K = {kb}"));
+        return Err(format!(
+            "a {sa:?} has K = {k}, but b {sb:?} (as {layout}) has K = {kb}"
+        ));
     }
     let batched = sb.len() == 3;
     if batched && sb[0] != batch {
-        return Err(format!("a {sa:?} has batch {batch}, but b {sb:?} has batch {}", sb[0]));
+        return Err(format!(
+            "a {sa:?} has batch {batch}, but b {sb:?} has batch {}",
+            sb[0]
+        ));
     }
     Ok((batch, m, n, k, batched))
 }
@@ -70,7 +83,8 @@ fn dims(sa: &[usize], sb: &[usize], trans_b: bool) -> std::result::Result<(usize
 /// Records `act(a @ b + bias) + residual`. See the module doc for shapes.
 pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> Result<TensorId> {
     let (sa, sb) = (pb.shape(a).to_vec(), pb.shape(b).to_vec());
-    let (batch, m, n, k, batched) = dims(&sa, &sb, opt.trans_b).map_err(|e| shape_err("matmul", e))?;
+    let (batch, m, n, k, batched) =
+        dims(&sa, &sb, opt.trans_b).map_err(|e| shape_err("matmul", e))?;
     let mut out_shape = sa.clone();
     *out_shape.last_mut().unwrap() = n; // rank >= 2 was checked above
     let ep = &opt.epilogue;
@@ -78,7 +92,12 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         if pb.shape(bias) != [n] || pb.dtype(bias) != pb.dtype(b) {
             return Err(shape_err(
                 "matmul",
-                format!("bias {:?} {:?} must be [{n}] of b's dtype {:?}", pb.shape(bias), pb.dtype(bias), pb.dtype(b)),
+                format!(
+                    "bias {:?} {:?} must be [{n}] of b's dtype {:?}",
+                    pb.shape(bias),
+                    pb.dtype(bias),
+                    pb.dtype(b)
+                ),
             ));
         }
     }
@@ -87,13 +106,23 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         if pb.shape(r) != out_shape || pb.dtype(r) != ty {
             return Err(shape_err(
                 "matmul",
-                format!("residual {:?} {:?} must be the output's {out_shape:?} {ty:?}", pb.shape(r), pb.dtype(r)),
+                format!(
+                    "residual {:?} {:?} must be the output's {out_shape:?} {ty:?}",
+                    pb.shape(r),
+                    pb.dtype(r)
+                ),
             ));
         }
     }
     let label = format!("matmul({}, {})", pb.label(a), pb.label(b));
     let c = pb.temp(&label, &out_shape, ty);
-    let src = ep.define(source(opt.variant, opt.trans_b, pb.dtype(a), pb.dtype(b), ty));
+    let src = ep.define(source(
+        opt.variant,
+        opt.trans_b,
+        pb.dtype(a),
+        pb.dtype(b),
+        ty,
+    ));
     let params = vec![m, n, k, m * k, if batched { k * n } else { 0 }, m * n];
     let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
     let binds = vec![
@@ -117,7 +146,8 @@ pub fn matmul_ref(
     act: Activation,
     residual: Option<&HostTensor>,
 ) -> HostTensor {
-    let (batch, m, n, k, batched) = dims(&a.shape, &b.shape, trans_b).expect("matmul_ref: bad shapes");
+    let (batch, m, n, k, batched) =
+        dims(&a.shape, &b.shape, trans_b).expect("matmul_ref: bad shapes");
     let mut out_shape = a.shape.clone();
     *out_shape.last_mut().unwrap() = n;
     let mut c = vec![0f32; batch * m * n];
@@ -129,7 +159,11 @@ pub fn matmul_ref(
             for kk in 0..k {
                 let av = ab[i * k + kk];
                 for (j, out) in row.iter_mut().enumerate() {
-                    let bv = if trans_b { bb[j * k + kk] } else { bb[kk * n + j] };
+                    let bv = if trans_b {
+                        bb[j * k + kk]
+                    } else {
+                        bb[kk * n + j]
+                    };
                     *out += av * bv;
                 }
             }
@@ -149,8 +183,22 @@ mod tests {
 
     /// Records, runs and compares one matmul; returns (rel_l2, max_abs).
     #[allow(clippy::too_many_arguments)]
-    fn check(v: Variant, sa: &[usize], sb: &[usize], trans_b: bool, bias: bool, act: Activation, res: bool, rel: f64, rng: &mut Rng) {
-        let n = if trans_b { sb[sb.len() - 2] } else { sb[sb.len() - 1] };
+    fn check(
+        v: Variant,
+        sa: &[usize],
+        sb: &[usize],
+        trans_b: bool,
+        bias: bool,
+        act: Activation,
+        res: bool,
+        rel: f64,
+        rng: &mut Rng,
+    ) {
+        let n = if trans_b {
+            sb[sb.len() - 2]
+        } else {
+            sb[sb.len() - 1]
+        };
         let k = sa[sa.len() - 1];
         let a = rng.tensor(sa, 1.0, DType::F16);
         // Weights scaled by 1/sqrt(K) as a trained layer's, so outputs are O(1).
@@ -164,8 +212,23 @@ mod tests {
         let wi = pb.constant("w", &w, DType::F16);
         let bi = bias.then(|| pb.constant("bias", &bt, DType::F16));
         let ri = res.then(|| pb.input("res", &out_shape, DType::F16));
-        let epilogue = Epilogue { bias: bi, act, residual: ri };
-        let c = matmul(&mut pb, ai, wi, &Matmul { trans_b, epilogue, out: None, variant: v }).unwrap();
+        let epilogue = Epilogue {
+            bias: bi,
+            act,
+            residual: ri,
+        };
+        let c = matmul(
+            &mut pb,
+            ai,
+            wi,
+            &Matmul {
+                trans_b,
+                epilogue,
+                out: None,
+                variant: v,
+            },
+        )
+        .unwrap();
         pb.keep(c);
         let plan = pb.finish().unwrap();
         let mut inputs = vec![(ai, &a)];
@@ -185,19 +248,79 @@ mod tests {
     #[test]
     fn plain_matches_reference_on_odd_shapes_with_every_epilogue() {
         let mut rng = Rng::new(seed());
-        for (bias, act, res) in [(true, Activation::Gelu, true), (false, Activation::None, false), (true, Activation::Silu, false), (false, Activation::Relu, true)] {
-            check(Variant::Plain, &[37, 29], &[29, 53], false, bias, act, res, REL, &mut rng);
-            check(Variant::Plain, &[3, 19, 45], &[3, 31, 45], true, bias, act, res, REL, &mut rng);
+        for (bias, act, res) in [
+            (true, Activation::Gelu, true),
+            (false, Activation::None, false),
+            (true, Activation::Silu, false),
+            (false, Activation::Relu, true),
+        ] {
+            check(
+                Variant::Plain,
+                &[37, 29],
+                &[29, 53],
+                false,
+                bias,
+                act,
+                res,
+                REL,
+                &mut rng,
+            );
+            check(
+                Variant::Plain,
+                &[3, 19, 45],
+                &[3, 31, 45],
+                true,
+                bias,
+                act,
+                res,
+                REL,
+                &mut rng,
+            );
         }
     }
 
     #[test]
     fn tiled_matches_reference_on_odd_shapes_with_every_epilogue() {
         let mut rng = Rng::new(seed());
-        for (bias, act, res) in [(true, Activation::Gelu, true), (false, Activation::None, false), (true, Activation::Silu, false), (false, Activation::Relu, true)] {
-            check(Variant::Tiled, &[67, 45], &[45, 130], false, bias, act, res, REL, &mut rng);
-            check(Variant::Tiled, &[2, 65, 17], &[63, 17], true, bias, act, res, REL, &mut rng);
-            check(Variant::Tiled, &[3, 5, 129], &[3, 129, 7], false, bias, act, res, REL, &mut rng);
+        for (bias, act, res) in [
+            (true, Activation::Gelu, true),
+            (false, Activation::None, false),
+            (true, Activation::Silu, false),
+            (false, Activation::Relu, true),
+        ] {
+            check(
+                Variant::Tiled,
+                &[67, 45],
+                &[45, 130],
+                false,
+                bias,
+                act,
+                res,
+                REL,
+                &mut rng,
+            );
+            check(
+                Variant::Tiled,
+                &[2, 65, 17],
+                &[63, 17],
+                true,
+                bias,
+                act,
+                res,
+                REL,
+                &mut rng,
+            );
+            check(
+                Variant::Tiled,
+                &[3, 5, 129],
+                &[3, 129, 7],
+                false,
+                bias,
+                act,
+                res,
+                REL,
+                &mut rng,
+            );
         }
     }
 
@@ -205,14 +328,34 @@ mod tests {
     fn tiled_at_eva02_mlp_size_1025x768_by_768x2048() {
         // Acceptance: rel-L2 <= 2e-3 against the f32 reference.
         let mut rng = Rng::new(seed());
-        check(Variant::Tiled, &[1025, 768], &[2048, 768], true, true, Activation::None, false, 2e-3, &mut rng);
+        check(
+            Variant::Tiled,
+            &[1025, 768],
+            &[2048, 768],
+            true,
+            true,
+            Activation::None,
+            false,
+            2e-3,
+            &mut rng,
+        );
     }
 
     #[test]
     fn tiled_at_pixel_decoder_ffn_size_5376_tokens() {
         // 64x64 + 32x32 + 16x16 = 5376 tokens, width 256, FFN 1024 (ReLU).
         let mut rng = Rng::new(seed());
-        check(Variant::Tiled, &[5376, 256], &[1024, 256], true, true, Activation::Relu, false, REL, &mut rng);
+        check(
+            Variant::Tiled,
+            &[5376, 256],
+            &[1024, 256],
+            true,
+            true,
+            Activation::Relu,
+            false,
+            REL,
+            &mut rng,
+        );
     }
 
     #[test]
@@ -220,13 +363,28 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let a = pb.input("a", &[4, 6], DType::F16);
         let b = pb.input("b", &[5, 3], DType::F16);
-        let e = matmul(&mut pb, a, b, &Matmul::default()).unwrap_err().to_string();
-        assert!(e.starts_with("matmul:") && e.contains("[4, 6]") && e.contains("[5, 3]"), "{e}");
+        let e = matmul(&mut pb, a, b, &Matmul::default())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("matmul:") && e.contains("[4, 6]") && e.contains("[5, 3]"),
+            "{e}"
+        );
         let bias = pb.input("bias", &[4], DType::F16);
         let b2 = pb.input("b2", &[6, 3], DType::F16);
-        let opt = Matmul { epilogue: Epilogue { bias: Some(bias), ..Default::default() }, ..Default::default() };
+        let opt = Matmul {
+            epilogue: Epilogue {
+                bias: Some(bias),
+                ..Default::default()
+            },
+            ..Default::default()
+        };
         let e = matmul(&mut pb, a, b2, &opt).unwrap_err().to_string();
         assert!(e.contains("bias [4]") && e.contains("[3]"), "{e}");
-        assert_eq!(pb.len(), 0, "no dispatch may be recorded for a rejected matmul");
+        assert_eq!(
+            pb.len(),
+            0,
+            "no dispatch may be recorded for a rejected matmul"
+        );
     }
 }

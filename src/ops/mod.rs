@@ -4,8 +4,8 @@
 pub mod activation;
 pub mod attention;
 pub mod conv2d;
-pub mod cosine;
 pub mod conv_transpose;
+pub mod cosine;
 pub mod elementwise;
 pub mod gemm;
 pub mod group_norm;
@@ -52,5 +52,28 @@ mod tests {
             }
         }
         eprintln!("{} shader variants validated", variants.len());
+    }
+
+    #[test]
+    fn every_file_in_shaders_is_part_of_a_validated_variant() {
+        let rendered: Vec<String> = super::shader_variants()
+            .iter()
+            .map(|v| v.render())
+            .collect();
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/shaders");
+        let mut files = 0;
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "wgsl") {
+                let text = std::fs::read_to_string(&path).unwrap();
+                assert!(
+                    rendered.iter().any(|r| r.contains(&text)),
+                    "{} is in no variant",
+                    path.display()
+                );
+                files += 1;
+            }
+        }
+        assert!(files >= 12, "found only {files} shaders in {dir}");
     }
 }

@@ -38,15 +38,27 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 }
 
 /// Records the resize of `x` [C, H, W] to [C, size.0, size.1], output dtype `out`.
-pub fn resize(pb: &mut PlanBuilder, x: TensorId, size: (usize, usize), mode: Mode, out: DType) -> Result<TensorId> {
+pub fn resize(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    size: (usize, usize),
+    mode: Mode,
+    out: DType,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     if sx.len() != 3 || sx.contains(&0) || size.0 == 0 || size.1 == 0 {
-        return Err(shape_err("resize", format!("x {sx:?} must be a non-empty [C, H, W] and the size {size:?} non-zero")));
+        return Err(shape_err(
+            "resize",
+            format!("x {sx:?} must be a non-empty [C, H, W] and the size {size:?} non-zero"),
+        ));
     }
     let (c, ho, wo) = (sx[0], size.0, size.1);
     let label = format!("resize({})", pb.label(x));
     let y = pb.temp(&label, &[c, ho, wo], out);
-    let params = [c, sx[1], sx[2], ho, wo].iter().map(|&v| v as u32).collect();
+    let params = [c, sx[1], sx[2], ho, wo]
+        .iter()
+        .map(|&v| v as u32)
+        .collect();
     let binds = vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)];
     let groups = grid_1d(pb.ctx(), ((c * ho * wo) as u32).div_ceil(WG_1D));
     pb.dispatch(&label, source(mode, pb.dtype(x), out), binds, groups)?;
@@ -95,7 +107,13 @@ mod tests {
     use super::*;
     use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
 
-    fn check(shape: [usize; 3], size: (usize, usize), mode: Mode, out: DType, rng: &mut Rng) -> HostTensor {
+    fn check(
+        shape: [usize; 3],
+        size: (usize, usize),
+        mode: Mode,
+        out: DType,
+        rng: &mut Rng,
+    ) -> HostTensor {
         let x = rng.tensor(&shape, 1.0, DType::F16);
         let mut pb = PlanBuilder::new(gpu());
         let xi = pb.input("x", &shape, DType::F16);
@@ -105,8 +123,18 @@ mod tests {
         let got = run_plan(&plan, &[(xi, &x)], y);
         let want = resize_ref(&x, size, mode);
         // f32 output: only the order of the lerps differs; f16: one rounding.
-        let (rel, abs) = if out == DType::F32 { (1e-6, 1e-5) } else { (1e-3, 4e-3) };
-        assert_close(&format!("{mode:?} {shape:?} -> {size:?} {out:?}"), &got, &want, rel, abs);
+        let (rel, abs) = if out == DType::F32 {
+            (1e-6, 1e-5)
+        } else {
+            (1e-3, 4e-3)
+        };
+        assert_close(
+            &format!("{mode:?} {shape:?} -> {size:?} {out:?}"),
+            &got,
+            &want,
+            rel,
+            abs,
+        );
         x
     }
 
@@ -117,8 +145,20 @@ mod tests {
             check([3, 7, 11], (19, 5), mode, DType::F32, &mut rng);
             check([2, 720, 1280], (512, 512), mode, DType::F16, &mut rng); // ORFD frame -> 512
         }
-        check([2, 32, 32], (128, 128), Mode::Bilinear, DType::F32, &mut rng); // score maps -> p1
-        check([2, 128, 128], (720, 1280), Mode::Bilinear, DType::F32, &mut rng); // logits -> frame
+        check(
+            [2, 32, 32],
+            (128, 128),
+            Mode::Bilinear,
+            DType::F32,
+            &mut rng,
+        ); // score maps -> p1
+        check(
+            [2, 128, 128],
+            (720, 1280),
+            Mode::Bilinear,
+            DType::F32,
+            &mut rng,
+        ); // logits -> frame
     }
 
     #[test]

@@ -25,18 +25,29 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 /// `t = arange(grid) / grid * pt_seq_len`, every angle repeated twice (interleaved). The
 /// row (h) angles fill dims `0..head_dim/2`, the column (w) angles the rest. `head_dim`
 /// must be a multiple of 4 (pairs of angles per axis).
-pub fn eva02_tables(grid: usize, head_dim: usize, pt_seq_len: f32, theta: f32) -> Result<(HostTensor, HostTensor)> {
-    if head_dim % 4 != 0 || head_dim == 0 || grid == 0 {
+pub fn eva02_tables(
+    grid: usize,
+    head_dim: usize,
+    pt_seq_len: f32,
+    theta: f32,
+) -> Result<(HostTensor, HostTensor)> {
+    if !head_dim.is_multiple_of(4) || head_dim == 0 || grid == 0 {
         return Err(shape_err("rope", format!("EVA02 tables need head_dim a multiple of 4 (got {head_dim}) and a grid (got {grid})")));
     }
     let half = head_dim / 2;
-    let freqs: Vec<f32> = (0..half / 2).map(|i| 1.0 / theta.powf((2 * i) as f32 / half as f32)).collect();
+    let freqs: Vec<f32> = (0..half / 2)
+        .map(|i| 1.0 / theta.powf((2 * i) as f32 / half as f32))
+        .collect();
     let pos = |i: usize| i as f32 / grid as f32 * pt_seq_len;
     let (mut c, mut s) = (Vec::new(), Vec::new());
     for h in 0..grid {
         for w in 0..grid {
             for d in 0..head_dim {
-                let (axis_pos, f) = if d < half { (pos(h), freqs[d / 2]) } else { (pos(w), freqs[(d - half) / 2]) };
+                let (axis_pos, f) = if d < half {
+                    (pos(h), freqs[d / 2])
+                } else {
+                    (pos(w), freqs[(d - half) / 2])
+                };
                 let angle = axis_pos * f;
                 c.push(angle.cos());
                 s.push(angle.sin());
@@ -48,13 +59,20 @@ pub fn eva02_tables(grid: usize, head_dim: usize, pt_seq_len: f32, theta: f32) -
 }
 
 /// Records the rotation of tokens `start..start + count` of `x`.
-pub fn rope(pb: &mut PlanBuilder, x: TensorId, cos: TensorId, sin: TensorId, heads: usize, start: usize) -> Result<TensorId> {
+pub fn rope(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    cos: TensorId,
+    sin: TensorId,
+    heads: usize,
+    start: usize,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let sc = pb.shape(cos).to_vec();
     let ok = sx.len() == 2
         && sc.len() == 2
         && heads > 0
-        && sc[1] % 2 == 0
+        && sc[1].is_multiple_of(2)
         && sx[1] == heads * sc[1]
         && start + sc[0] <= sx[0]
         && pb.shape(sin) == sc
@@ -71,15 +89,30 @@ pub fn rope(pb: &mut PlanBuilder, x: TensorId, cos: TensorId, sin: TensorId, hea
     }
     let label = format!("rope({})", pb.label(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
-    let params = [sx[0], heads, sc[1], start, sc[0]].iter().map(|&v| v as u32).collect();
-    let binds = vec![Bind::Params(params), Bind::Read(x), Bind::Read(cos), Bind::Read(sin), Bind::Write(y)];
+    let params = [sx[0], heads, sc[1], start, sc[0]]
+        .iter()
+        .map(|&v| v as u32)
+        .collect();
+    let binds = vec![
+        Bind::Params(params),
+        Bind::Read(x),
+        Bind::Read(cos),
+        Bind::Read(sin),
+        Bind::Write(y),
+    ];
     let groups = grid_1d(pb.ctx(), ((sx[0] * sx[1]) as u32).div_ceil(WG_1D));
     pb.dispatch(&label, source(pb.dtype(x)), binds, groups)?;
     Ok(y)
 }
 
 /// CPU reference of [`rope`]: `x * cos + rotate_half(x) * sin` on the token range.
-pub fn rope_ref(x: &HostTensor, cos: &HostTensor, sin: &HostTensor, heads: usize, start: usize) -> HostTensor {
+pub fn rope_ref(
+    x: &HostTensor,
+    cos: &HostTensor,
+    sin: &HostTensor,
+    heads: usize,
+    start: usize,
+) -> HostTensor {
     let (count, hd) = (cos.shape[0], cos.shape[1]);
     let width = heads * hd;
     let mut y = x.data.clone();
@@ -108,15 +141,28 @@ mod tests {
         let (c, s) = eva02_tables(grid, head_dim, 16.0, 10000.0).unwrap();
         let mut pb = PlanBuilder::new(gpu());
         let xi = pb.input("x", &x.shape, DType::F16);
-        let (ci, si) = (pb.constant("cos", &c, DType::F32), pb.constant("sin", &s, DType::F32));
+        let (ci, si) = (
+            pb.constant("cos", &c, DType::F32),
+            pb.constant("sin", &s, DType::F32),
+        );
         let y = rope(&mut pb, xi, ci, si, heads, 1).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
         let want = rope_ref(&x, &c, &s, heads, 1);
-        assert_eq!(&got.data[..heads * head_dim], &x.data[..heads * head_dim], "CLS must pass through unchanged");
+        assert_eq!(
+            &got.data[..heads * head_dim],
+            &x.data[..heads * head_dim],
+            "CLS must pass through unchanged"
+        );
         // f16 output rounding of O(1) values.
-        assert_close(&format!("rope grid {grid} {heads}x{head_dim}"), &got, &want, 1e-3, 4e-3);
+        assert_close(
+            &format!("rope grid {grid} {heads}x{head_dim}"),
+            &got,
+            &want,
+            1e-3,
+            4e-3,
+        );
     }
 
     #[test]
@@ -147,8 +193,14 @@ mod tests {
         let (c, s) = eva02_tables(4, 8, 16.0, 10000.0).unwrap();
         let mut pb = PlanBuilder::new(gpu());
         let x = pb.input("x", &[10, 16], DType::F16);
-        let (ci, si) = (pb.constant("cos", &c, DType::F32), pb.constant("sin", &s, DType::F32));
+        let (ci, si) = (
+            pb.constant("cos", &c, DType::F32),
+            pb.constant("sin", &s, DType::F32),
+        );
         let e = rope(&mut pb, x, ci, si, 2, 1).unwrap_err().to_string();
-        assert!(e.starts_with("rope:") && e.contains("[10, 16]") && e.contains("[16, 8]"), "{e}");
+        assert!(
+            e.starts_with("rope:") && e.contains("[10, 16]") && e.contains("[16, 8]"),
+            "{e}"
+        );
     }
 }

@@ -7,28 +7,40 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/softmax.wgsl");
 
-
 fn source(t: DType, ty: DType) -> ShaderSource {
-    ShaderSource::new("softmax", "main", &[super::reduce_shader(), SHADER]).alias("T", t.wgsl()).alias("TY", ty.wgsl())
+    ShaderSource::new("softmax", "main", &[super::reduce_shader(), SHADER])
+        .alias("T", t.wgsl())
+        .alias("TY", ty.wgsl())
 }
 
 /// Every variant [`softmax`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
-    ts.iter().flat_map(|&t| ts.iter().map(move |&y| source(t, y))).collect()
+    ts.iter()
+        .flat_map(|&t| ts.iter().map(move |&y| source(t, y)))
+        .collect()
 }
 
 /// Records `softmax(x * scale)` over the last axis, output in `out`.
 pub fn softmax(pb: &mut PlanBuilder, x: TensorId, scale: f32, out: DType) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
-    let cols = *sx.last().ok_or_else(|| shape_err("softmax", "x is a scalar"))?;
+    let cols = *sx
+        .last()
+        .ok_or_else(|| shape_err("softmax", "x is a scalar"))?;
     if cols == 0 {
-        return Err(shape_err("softmax", format!("x {sx:?} has an empty last axis")));
+        return Err(shape_err(
+            "softmax",
+            format!("x {sx:?} has an empty last axis"),
+        ));
     }
     let rows = sx.iter().product::<usize>() / cols;
     let label = format!("softmax({})", pb.label(x));
     let y = pb.temp(&label, &sx, out);
-    let binds = vec![Bind::Params(vec![rows as u32, cols as u32, scale.to_bits()]), Bind::Read(x), Bind::Write(y)];
+    let binds = vec![
+        Bind::Params(vec![rows as u32, cols as u32, scale.to_bits()]),
+        Bind::Read(x),
+        Bind::Write(y),
+    ];
     let groups = grid_1d(pb.ctx(), rows as u32);
     pb.dispatch(&label, source(pb.dtype(x), out), binds, groups)?;
     Ok(y)
@@ -60,7 +72,13 @@ mod tests {
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
-        assert_close(&format!("softmax {shape:?} x{scale} -> {out:?}"), &got, &softmax_ref(&x, scale), rel, 1e-3);
+        assert_close(
+            &format!("softmax {shape:?} x{scale} -> {out:?}"),
+            &got,
+            &softmax_ref(&x, scale),
+            rel,
+            1e-3,
+        );
     }
 
     #[test]
@@ -84,6 +102,12 @@ mod tests {
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
-        assert_close("softmax of large logits", &got, &softmax_ref(&x, 1.0), 1e-6, 1e-6);
+        assert_close(
+            "softmax of large logits",
+            &got,
+            &softmax_ref(&x, 1.0),
+            1e-6,
+            1e-6,
+        );
     }
 }
