@@ -196,30 +196,32 @@ impl GpuContext {
             yes_no(self.has_timestamps())
         );
         s += "limits:\n";
-        s += &format!(
-            "  max_storage_buffer_binding_size      {}\n",
-            l.max_storage_buffer_binding_size
-        );
-        s += &format!(
-            "  max_buffer_size                      {}\n",
-            l.max_buffer_size
-        );
-        s += &format!(
-            "  max_storage_buffers_per_shader_stage {}\n",
-            l.max_storage_buffers_per_shader_stage
-        );
-        s += &format!(
-            "  max_compute_workgroup_storage_size   {}\n",
-            l.max_compute_workgroup_storage_size
-        );
-        s += &format!(
-            "  max_compute_invocations_per_workgroup {}\n",
-            l.max_compute_invocations_per_workgroup
-        );
-        s += &format!(
-            "  max_compute_workgroups_per_dimension {}\n",
-            l.max_compute_workgroups_per_dimension
-        );
+        let limits = [
+            (
+                "max_storage_buffer_binding_size",
+                l.max_storage_buffer_binding_size,
+            ),
+            ("max_buffer_size", l.max_buffer_size),
+            (
+                "max_storage_buffers_per_shader_stage",
+                l.max_storage_buffers_per_shader_stage as u64,
+            ),
+            (
+                "max_compute_workgroup_storage_size",
+                l.max_compute_workgroup_storage_size as u64,
+            ),
+            (
+                "max_compute_invocations_per_workgroup",
+                l.max_compute_invocations_per_workgroup as u64,
+            ),
+            (
+                "max_compute_workgroups_per_dimension",
+                l.max_compute_workgroups_per_dimension as u64,
+            ),
+        ];
+        for (name, value) in limits {
+            s += &format!("  {name:<38} {value}\n");
+        }
         s
     }
 }

@@ -8,7 +8,7 @@
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
 use crate::error::{shape_err, Result};
-use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/conv2d.wgsl");
@@ -89,38 +89,20 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
     } else {
         vec![cout, ho, wo]
     };
-    let ep = &opt.epilogue;
-    for (what, id, want) in [
-        ("w", Some(w), sw.clone()),
-        ("bias", ep.bias, vec![cout]),
-        ("residual", ep.residual, out_shape.clone()),
-    ] {
-        let Some(id) = id else { continue };
-        if pb.shape(id) != want || pb.dtype(id) != t {
-            return Err(shape_err(
-                "conv2d",
-                format!(
-                    "{what} {:?} {:?} must be {want:?} {t:?}",
-                    pb.shape(id),
-                    pb.dtype(id)
-                ),
-            ));
-        }
+    if pb.dtype(w) != t {
+        return Err(shape_err(
+            "conv2d",
+            format!("w is {:?}, x {t:?}", pb.dtype(w)),
+        ));
     }
+    let ep = &opt.epilogue;
+    ep.check(pb, "conv2d", cout, t, &out_shape, t)?;
     let label = format!("conv2d({}, {})", pb.label(x), pb.label(w));
     let y = pb.temp(&label, &out_shape, t);
     let params = [
         cin, sx[1], sx[2], cout, ho, wo, sw[2], sw[3], opt.stride, opt.pad,
     ];
-    let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
-    let binds = vec![
-        Bind::Params(params.iter().map(|&v| v as u32).collect()),
-        Bind::Read(x),
-        Bind::Read(w),
-        opt_bind(ep.bias),
-        opt_bind(ep.residual),
-        Bind::Write(y),
-    ];
+    let binds = ep.binds(&params, x, w, y);
     let src = ep.define(source(opt.variant, opt.out_tokens, t));
     pb.dispatch(&label, src, binds, opt.variant.groups(cout, ho * wo, 1))?;
     Ok(y)

@@ -7,7 +7,7 @@
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
 use crate::error::{shape_err, Result};
-use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/conv_transpose.wgsl");
@@ -48,34 +48,16 @@ pub fn conv_transpose(
     let s = check_shapes(&sx, &sw).map_err(|e| shape_err("conv_transpose", e))?;
     let (cin, h, wd, cout, t) = (sx[0], sx[1], sx[2], sw[1], pb.dtype(x));
     let out_shape = vec![cout, h * s, wd * s];
-    for (what, id, want) in [
-        ("w", Some(w), sw.clone()),
-        ("bias", epilogue.bias, vec![cout]),
-        ("residual", epilogue.residual, out_shape.clone()),
-    ] {
-        let Some(id) = id else { continue };
-        if pb.shape(id) != want || pb.dtype(id) != t {
-            return Err(shape_err(
-                "conv_transpose",
-                format!(
-                    "{what} {:?} {:?} must be {want:?} {t:?}",
-                    pb.shape(id),
-                    pb.dtype(id)
-                ),
-            ));
-        }
+    if pb.dtype(w) != t {
+        return Err(shape_err(
+            "conv_transpose",
+            format!("w is {:?}, x {t:?}", pb.dtype(w)),
+        ));
     }
+    epilogue.check(pb, "conv_transpose", cout, t, &out_shape, t)?;
     let label = format!("conv_transpose({}, {})", pb.label(x), pb.label(w));
     let y = pb.temp(&label, &out_shape, t);
-    let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
-    let binds = vec![
-        Bind::Params([cin, h, wd, cout, s].iter().map(|&v| v as u32).collect()),
-        Bind::Read(x),
-        Bind::Read(w),
-        opt_bind(epilogue.bias),
-        opt_bind(epilogue.residual),
-        Bind::Write(y),
-    ];
+    let binds = epilogue.binds(&[cin, h, wd, cout, s], x, w, y);
     let src = epilogue.define(source(variant, t));
     pb.dispatch(&label, src, binds, variant.groups(cout * s * s, h * wd, 1))?;
     Ok(y)

@@ -2,7 +2,9 @@
 //! its two variants, and the fused epilogue.
 
 use super::activation::Activation;
-use crate::gpu::{ShaderSource, TensorId};
+use crate::error::{shape_err, Result};
+use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::tensor::DType;
 
 pub(crate) const CORE: &str = include_str!("../../shaders/gemm.wgsl");
 
@@ -57,6 +59,53 @@ impl Epilogue {
     /// Declares `HAS_BIAS`, `HAS_RES` and `ACT` for the shader.
     pub(crate) fn define(&self, src: ShaderSource) -> ShaderSource {
         define(src, self.bias.is_some(), self.residual.is_some(), self.act)
+    }
+
+    /// Checks the bias (`bias_len` values of `bias_dtype`) and the residual (the output's shape
+    /// and dtype), naming `op` in the error.
+    pub(crate) fn check(
+        &self,
+        pb: &PlanBuilder,
+        op: &'static str,
+        bias_len: usize,
+        bias_dtype: DType,
+        out_shape: &[usize],
+        out_dtype: DType,
+    ) -> Result<()> {
+        let wanted = [
+            ("bias", self.bias, vec![bias_len], bias_dtype),
+            ("residual", self.residual, out_shape.to_vec(), out_dtype),
+        ];
+        for (what, id, shape, dtype) in wanted {
+            let Some(id) = id else { continue };
+            if pb.shape(id) != shape || pb.dtype(id) != dtype {
+                let got = (pb.shape(id), pb.dtype(id));
+                return Err(shape_err(
+                    op,
+                    format!("{what} {:?} {:?} must be {shape:?} {dtype:?}", got.0, got.1),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The six bindings every GEMM kernel declares: params, A, B, bias, residual, C.
+    pub(crate) fn binds(
+        &self,
+        params: &[usize],
+        a: TensorId,
+        b: TensorId,
+        c: TensorId,
+    ) -> Vec<Bind> {
+        let optional = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
+        vec![
+            Bind::Params(params.iter().map(|&v| v as u32).collect()),
+            Bind::Read(a),
+            Bind::Read(b),
+            optional(self.bias),
+            optional(self.residual),
+            Bind::Write(c),
+        ]
     }
 
     /// CPU reference of the epilogue on one output.

@@ -8,7 +8,7 @@
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
 use crate::error::{shape_err, Result};
-use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/matmul.wgsl");
@@ -88,32 +88,8 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let mut out_shape = sa.clone();
     *out_shape.last_mut().unwrap() = n; // rank >= 2 was checked above
     let ep = &opt.epilogue;
-    if let Some(bias) = ep.bias {
-        if pb.shape(bias) != [n] || pb.dtype(bias) != pb.dtype(b) {
-            return Err(shape_err(
-                "matmul",
-                format!(
-                    "bias {:?} {:?} must be [{n}] of b's dtype {:?}",
-                    pb.shape(bias),
-                    pb.dtype(bias),
-                    pb.dtype(b)
-                ),
-            ));
-        }
-    }
     let ty = opt.out.unwrap_or(pb.dtype(a));
-    if let Some(r) = ep.residual {
-        if pb.shape(r) != out_shape || pb.dtype(r) != ty {
-            return Err(shape_err(
-                "matmul",
-                format!(
-                    "residual {:?} {:?} must be the output's {out_shape:?} {ty:?}",
-                    pb.shape(r),
-                    pb.dtype(r)
-                ),
-            ));
-        }
-    }
+    ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
     let label = format!("matmul({}, {})", pb.label(a), pb.label(b));
     let c = pb.temp(&label, &out_shape, ty);
     let src = ep.define(source(
@@ -123,16 +99,8 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         pb.dtype(b),
         ty,
     ));
-    let params = vec![m, n, k, m * k, if batched { k * n } else { 0 }, m * n];
-    let opt_bind = |t: Option<TensorId>| t.map_or(Bind::Unused, Bind::Read);
-    let binds = vec![
-        Bind::Params(params.into_iter().map(|x| x as u32).collect()),
-        Bind::Read(a),
-        Bind::Read(b),
-        opt_bind(ep.bias),
-        opt_bind(ep.residual),
-        Bind::Write(c),
-    ];
+    let params = [m, n, k, m * k, if batched { k * n } else { 0 }, m * n];
+    let binds = ep.binds(&params, a, b, c);
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
     Ok(c)
 }
@@ -245,83 +213,43 @@ mod tests {
     // f16 output rounding (rel 2^-11 per element) dominates; f32 accumulation adds ~1e-6.
     const REL: f64 = 2e-3;
 
-    #[test]
-    fn plain_matches_reference_on_odd_shapes_with_every_epilogue() {
+    /// Every epilogue flag and activation at least once, on each (a, b, trans_b) shape.
+    fn check_epilogues(v: Variant, shapes: &[(&[usize], &[usize], bool)]) {
         let mut rng = Rng::new(seed());
-        for (bias, act, res) in [
+        let epilogues = [
             (true, Activation::Gelu, true),
             (false, Activation::None, false),
             (true, Activation::Silu, false),
             (false, Activation::Relu, true),
-        ] {
-            check(
-                Variant::Plain,
-                &[37, 29],
-                &[29, 53],
-                false,
-                bias,
-                act,
-                res,
-                REL,
-                &mut rng,
-            );
-            check(
-                Variant::Plain,
-                &[3, 19, 45],
-                &[3, 31, 45],
-                true,
-                bias,
-                act,
-                res,
-                REL,
-                &mut rng,
-            );
+        ];
+        for (bias, act, res) in epilogues {
+            for &(sa, sb, trans_b) in shapes {
+                check(v, sa, sb, trans_b, bias, act, res, REL, &mut rng);
+            }
         }
     }
 
     #[test]
+    fn plain_matches_reference_on_odd_shapes_with_every_epilogue() {
+        check_epilogues(
+            Variant::Plain,
+            &[
+                (&[37, 29], &[29, 53], false),
+                (&[3, 19, 45], &[3, 31, 45], true),
+            ],
+        );
+    }
+
+    #[test]
     fn tiled_matches_reference_on_odd_shapes_with_every_epilogue() {
-        let mut rng = Rng::new(seed());
-        for (bias, act, res) in [
-            (true, Activation::Gelu, true),
-            (false, Activation::None, false),
-            (true, Activation::Silu, false),
-            (false, Activation::Relu, true),
-        ] {
-            check(
-                Variant::Tiled,
-                &[67, 45],
-                &[45, 130],
-                false,
-                bias,
-                act,
-                res,
-                REL,
-                &mut rng,
-            );
-            check(
-                Variant::Tiled,
-                &[2, 65, 17],
-                &[63, 17],
-                true,
-                bias,
-                act,
-                res,
-                REL,
-                &mut rng,
-            );
-            check(
-                Variant::Tiled,
-                &[3, 5, 129],
-                &[3, 129, 7],
-                false,
-                bias,
-                act,
-                res,
-                REL,
-                &mut rng,
-            );
-        }
+        check_epilogues(
+            Variant::Tiled,
+            &[
+                (&[67, 45], &[45, 130], false),
+                (&[2, 65, 17], &[63, 17], true),
+                (&[3, 5, 129], &[3, 129, 7], false),
+            ],
+        );
     }
 
     #[test]
