@@ -23,10 +23,11 @@ fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>) {
     store_c(gid.z, m, n, acc);
 }
 
-// Tiled: a 64x64 block of C per workgroup of 16x16 invocations. Invocation (lx, ly) holds
-// the 4x4 register block at rows 4 ly + i, columns 4 lx + j, as four vec4 rows; K advances
-// 16 at a time through workgroup memory, where both tiles are stored k-major as vec4 so
-// each k step is two vec4 loads and four vec4 FMAs. Grid: (ceil(N/64), ceil(M/64), batch).
+// Tiled: a 64x64 block of C per workgroup of 8x8 invocations. Invocation (lx, ly) holds the
+// 8x8 register block at rows 8 ly + r, columns 8 lx + c, as 16 vec4 (two per row). K
+// advances 16 at a time through workgroup memory, where both tiles are stored k-major as
+// vec4; each k step is four vec4 loads for 16 vec4 FMAs.
+// Grid: (ceil(N/64), ceil(M/64), batch).
 const TILE_M: u32 = 64u;
 const TILE_N: u32 = 64u;
 const TILE_K: u32 = 16u;
@@ -34,57 +35,82 @@ const TILE_K: u32 = 16u;
 var<workgroup> tile_a: array<vec4<f32>, 256>; // [TILE_K][TILE_M / 4]
 var<workgroup> tile_b: array<vec4<f32>, 256>; // [TILE_K][TILE_N / 4]
 
-@compute @workgroup_size(16, 16)
+@compute @workgroup_size(8, 8)
 fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
     let d = dims();
     let batch = wid.z;
     let m0 = wid.y * TILE_M;
     let n0 = wid.x * TILE_N;
-    let t = lid.y * 16u + lid.x;
-    var acc: array<vec4<f32>, 4>;
+    let t = lid.y * 8u + lid.x;
+    var acc: array<vec4<f32>, 16>; // [row r][half h] = acc[2 r + h]
     for (var k0 = 0u; k0 < d.z; k0 += TILE_K) {
-        // Each invocation fills one vec4 of each tile: 4 consecutive m (or n) at one k.
+        // Each invocation fills four vec4 of each tile: 4 consecutive m (or n) at one k.
         // A rows are contiguous along k, so neighbouring invocations take neighbouring k.
-        let ak = t % TILE_K;
-        let am = (t / TILE_K) * 4u;
-        var va = vec4<f32>();
-        for (var i = 0u; i < 4u; i++) {
-            if (m0 + am + i < d.x && k0 + ak < d.z) {
-                va[i] = load_a(batch, m0 + am + i, k0 + ak);
+        for (var q = 0u; q < 4u; q++) {
+            let e = t + 64u * q;
+            let ak = e % TILE_K;
+            let am = (e / TILE_K) * 4u;
+            tile_a[ak * 16u + am / 4u] = vec4<f32>(
+                checked_a(batch, m0 + am, k0 + ak, d),
+                checked_a(batch, m0 + am + 1u, k0 + ak, d),
+                checked_a(batch, m0 + am + 2u, k0 + ak, d),
+                checked_a(batch, m0 + am + 3u, k0 + ak, d));
+            var bk = e / 16u;
+            var bn = (e % 16u) * 4u;
+            if (B_ALONG_K) {
+                bk = e % TILE_K;
+                bn = (e / TILE_K) * 4u;
             }
+            tile_b[bk * 16u + bn / 4u] = vec4<f32>(
+                checked_b(batch, k0 + bk, n0 + bn, d),
+                checked_b(batch, k0 + bk, n0 + bn + 1u, d),
+                checked_b(batch, k0 + bk, n0 + bn + 2u, d),
+                checked_b(batch, k0 + bk, n0 + bn + 3u, d));
         }
-        tile_a[ak * 16u + am / 4u] = va;
-        var bk = t / 16u;
-        var bn = (t % 16u) * 4u;
-        if (B_ALONG_K) {
-            bk = t % TILE_K;
-            bn = (t / TILE_K) * 4u;
-        }
-        var vb = vec4<f32>();
-        for (var j = 0u; j < 4u; j++) {
-            if (k0 + bk < d.z && n0 + bn + j < d.y) {
-                vb[j] = load_b(batch, k0 + bk, n0 + bn + j);
-            }
-        }
-        tile_b[bk * 16u + bn / 4u] = vb;
         workgroupBarrier();
         for (var kk = 0u; kk < TILE_K; kk++) {
-            let a4 = tile_a[kk * 16u + lid.y];
-            let b4 = tile_b[kk * 16u + lid.x];
-            acc[0] = fma(vec4<f32>(a4.x), b4, acc[0]);
-            acc[1] = fma(vec4<f32>(a4.y), b4, acc[1]);
-            acc[2] = fma(vec4<f32>(a4.z), b4, acc[2]);
-            acc[3] = fma(vec4<f32>(a4.w), b4, acc[3]);
+            let a_lo = tile_a[kk * 16u + 2u * lid.y];
+            let a_hi = tile_a[kk * 16u + 2u * lid.y + 1u];
+            let b_lo = tile_b[kk * 16u + 2u * lid.x];
+            let b_hi = tile_b[kk * 16u + 2u * lid.x + 1u];
+            for (var r = 0u; r < 4u; r++) {
+                acc[2u * r] = fma(vec4<f32>(a_lo[r]), b_lo, acc[2u * r]);
+                acc[2u * r + 1u] = fma(vec4<f32>(a_lo[r]), b_hi, acc[2u * r + 1u]);
+                acc[2u * r + 8u] = fma(vec4<f32>(a_hi[r]), b_lo, acc[2u * r + 8u]);
+                acc[2u * r + 9u] = fma(vec4<f32>(a_hi[r]), b_hi, acc[2u * r + 9u]);
+            }
         }
         workgroupBarrier();
     }
-    for (var i = 0u; i < 4u; i++) {
-        let m = m0 + 4u * lid.y + i;
-        for (var j = 0u; j < 4u; j++) {
-            let n = n0 + 4u * lid.x + j;
-            if (m < d.x && n < d.y) {
-                store_c(batch, m, n, acc[i][j]);
-            }
-        }
+    let m = m0 + 8u * lid.y;
+    let n = n0 + 8u * lid.x;
+    for (var r = 0u; r < 8u; r++) {
+        store_row(batch, m + r, n, acc[2u * r], d);
+        store_row(batch, m + r, n + 4u, acc[2u * r + 1u], d);
     }
+}
+
+fn checked_a(batch: u32, m: u32, k: u32, d: vec3<u32>) -> f32 {
+    if (m < d.x && k < d.z) {
+        return load_a(batch, m, k);
+    }
+    return 0.0;
+}
+
+fn checked_b(batch: u32, k: u32, n: u32, d: vec3<u32>) -> f32 {
+    if (k < d.z && n < d.y) {
+        return load_b(batch, k, n);
+    }
+    return 0.0;
+}
+
+// Stores the in-range part of four consecutive outputs of row m.
+fn store_row(batch: u32, m: u32, n: u32, v: vec4<f32>, d: vec3<u32>) {
+    if (m >= d.x) {
+        return;
+    }
+    if (n < d.y) { store_c(batch, m, n, v.x); }
+    if (n + 1u < d.y) { store_c(batch, m, n + 1u, v.y); }
+    if (n + 2u < d.y) { store_c(batch, m, n + 2u, v.z); }
+    if (n + 3u < d.y) { store_c(batch, m, n + 3u, v.w); }
 }

@@ -13,7 +13,8 @@ pub(crate) const CORE: &str = include_str!("../../shaders/gemm.wgsl");
 pub enum Variant {
     /// One invocation per output: simple enough to trust, the baseline for benchmarks.
     Plain,
-    /// 64x64 workgroup tiles, 4x4 register blocks, K through workgroup memory.
+    /// 64x64 workgroup tiles over 8x8 invocations, 8x8 register blocks, K through
+    /// workgroup memory.
     #[default]
     Tiled,
 }
