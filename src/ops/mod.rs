@@ -13,6 +13,7 @@ pub mod layer_norm;
 pub mod matmul;
 pub mod resize;
 pub mod rope;
+pub mod sinkhorn;
 pub mod softmax;
 
 use crate::gpu::ShaderSource;
@@ -37,6 +38,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(rope::shader_variants());
     v.extend(attention::shader_variants());
     v.extend(resize::shader_variants());
+    v.extend(sinkhorn::shader_variants());
     v
 }
 
