@@ -3,6 +3,7 @@
 
 pub mod activation;
 pub mod attention;
+pub mod barycentric;
 pub mod conv2d;
 pub mod conv_transpose;
 pub mod cosine;
@@ -39,6 +40,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(attention::shader_variants());
     v.extend(resize::shader_variants());
     v.extend(sinkhorn::shader_variants());
+    v.extend(barycentric::shader_variants());
     v
 }
 
