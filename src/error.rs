@@ -22,6 +22,9 @@ pub enum Error {
     /// An op was given tensors whose shapes or dtypes it cannot take.
     #[error("{op}: {detail}")]
     Shape { op: &'static str, detail: String },
+    /// A model config is inconsistent or cannot be read.
+    #[error("{0}")]
+    Config(String),
     /// A plan was used in a way its construction does not allow.
     #[error("plan: {0}")]
     Plan(String),

@@ -4,12 +4,14 @@
 //! - [`gpu`]: device, tensors, memory arena, pipelines, plans.
 //! - [`ops`]: one file per kernel, each with its CPU reference and tests.
 
+pub mod config;
 pub mod error;
 pub mod gpu;
 pub mod ops;
 pub mod tensor;
 pub mod testing;
 
+pub use config::Config;
 pub use error::{Error, Result};
 pub use gpu::GpuContext;
 pub use tensor::{DType, HostTensor};
