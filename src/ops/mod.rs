@@ -11,6 +11,7 @@ pub mod elementwise;
 pub mod gemm;
 pub mod group_norm;
 pub mod layer_norm;
+pub mod layout;
 pub mod matmul;
 pub mod resize;
 pub mod rope;
@@ -41,6 +42,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(resize::shader_variants());
     v.extend(sinkhorn::shader_variants());
     v.extend(barycentric::shader_variants());
+    v.extend(layout::shader_variants());
     v
 }
 

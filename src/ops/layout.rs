@@ -1,0 +1,244 @@
+//! Data movement between ops: transposing a matrix (tokens [N, C] to a feature map
+//! [C, N] and back), taking a range of rows (patch tokens without CLS), and stacking rows
+//! (CLS before the patch tokens). Values are copied exactly.
+
+use crate::error::{shape_err, Result};
+use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
+use crate::tensor::{DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/copy.wgsl");
+
+fn source(transpose: bool, t: DType) -> ShaderSource {
+    ShaderSource::new("copy", "main", &[SHADER])
+        .bool("TRANSPOSE", transpose)
+        .alias("T", t.wgsl())
+}
+
+/// Every variant the ops below create, for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    let mut v = Vec::new();
+    for tr in [false, true] {
+        for t in [DType::F16, DType::F32] {
+            v.push(source(tr, t));
+        }
+    }
+    v
+}
+
+/// A [rows, cols] view of a tensor: the first dim against all the others, so tokens
+/// [N, C] are N rows and a feature map [C, H, W] is C rows of H*W.
+fn as_matrix(pb: &PlanBuilder, x: TensorId, op: &'static str) -> Result<(usize, usize)> {
+    let s = pb.shape(x);
+    match s.len() {
+        0 => Err(shape_err(op, format!("`{}` is a scalar", pb.label(x)))),
+        _ => Ok((s[0], s[1..].iter().product())),
+    }
+}
+
+/// Copies a rows x cols block of `x` into `y` at the given offsets and strides.
+#[allow(clippy::too_many_arguments)]
+fn copy(
+    pb: &mut PlanBuilder,
+    label: &str,
+    x: TensorId,
+    y: TensorId,
+    rows: usize,
+    cols: usize,
+    src: (usize, usize),
+    dst: (usize, usize),
+    transpose: bool,
+) -> Result<()> {
+    let params = [rows, cols, src.0, src.1, dst.0, dst.1]
+        .iter()
+        .map(|&v| v as u32)
+        .collect();
+    let groups = grid_1d(pb.ctx(), ((rows * cols) as u32).div_ceil(WG_1D));
+    pb.dispatch(
+        label,
+        source(transpose, pb.dtype(x)),
+        vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)],
+        groups,
+    )
+}
+
+/// `x` viewed as [d0, rest] → [rest, d0]; `out_shape` reshapes the result (its element
+/// count must match): tokens [1024, 768] → a feature map [768, 32, 32], and back.
+pub fn transpose(pb: &mut PlanBuilder, x: TensorId, out_shape: &[usize]) -> Result<TensorId> {
+    let (rows, cols) = as_matrix(pb, x, "transpose")?;
+    if out_shape.iter().product::<usize>() != rows * cols {
+        return Err(shape_err(
+            "transpose",
+            format!(
+                "{:?} transposed cannot be viewed as {out_shape:?}",
+                pb.shape(x)
+            ),
+        ));
+    }
+    let label = format!("transpose({})", pb.label(x));
+    let y = pb.temp(&label, out_shape, pb.dtype(x));
+    copy(pb, &label, x, y, rows, cols, (cols, 0), (rows, 0), true)?;
+    Ok(y)
+}
+
+/// Rows `start..start + count` of `x` [rows, C].
+pub fn slice_rows(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    start: usize,
+    count: usize,
+) -> Result<TensorId> {
+    let (rows, cols) = as_matrix(pb, x, "slice_rows")?;
+    if count == 0 || start + count > rows {
+        return Err(shape_err(
+            "slice_rows",
+            format!("rows {start}..{} of {:?}", start + count, pb.shape(x)),
+        ));
+    }
+    let label = format!("rows({}, {start}..{})", pb.label(x), start + count);
+    let y = pb.temp(&label, &[count, cols], pb.dtype(x));
+    copy(
+        pb,
+        &label,
+        x,
+        y,
+        count,
+        cols,
+        (cols, start * cols),
+        (cols, 0),
+        false,
+    )?;
+    Ok(y)
+}
+
+/// The rows of every part, stacked: [sum rows, C].
+pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId> {
+    let dims: Vec<(usize, usize)> = parts
+        .iter()
+        .map(|&p| as_matrix(pb, p, "concat_rows"))
+        .collect::<Result<_>>()?;
+    let cols = dims.first().map(|d| d.1).unwrap_or(0);
+    let t = parts.first().map(|&p| pb.dtype(p));
+    if parts.is_empty()
+        || dims.iter().any(|d| d.1 != cols)
+        || parts.iter().any(|&p| Some(pb.dtype(p)) != t)
+    {
+        let shapes: Vec<Vec<usize>> = parts.iter().map(|&p| pb.shape(p).to_vec()).collect();
+        return Err(shape_err(
+            "concat_rows",
+            format!("parts {shapes:?} need equal widths and dtypes"),
+        ));
+    }
+    let total: usize = dims.iter().map(|d| d.0).sum();
+    let label = format!(
+        "concat({})",
+        parts
+            .iter()
+            .map(|&p| pb.label(p).to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let y = pb.temp(&label, &[total, cols], pb.dtype(parts[0]));
+    let mut at = 0;
+    for (&p, &(rows, _)) in parts.iter().zip(&dims) {
+        copy(
+            pb,
+            &label,
+            p,
+            y,
+            rows,
+            cols,
+            (cols, 0),
+            (cols, at * cols),
+            false,
+        )?;
+        at += rows;
+    }
+    Ok(y)
+}
+
+/// CPU reference of [`transpose`].
+pub fn transpose_ref(x: &HostTensor, out_shape: &[usize]) -> HostTensor {
+    let rows = x.shape[0];
+    let cols = x.numel() / rows;
+    let mut y = vec![0f32; x.numel()];
+    for r in 0..rows {
+        for c in 0..cols {
+            y[c * rows + r] = x.data[r * cols + c];
+        }
+    }
+    HostTensor::new(out_shape, y)
+}
+
+/// CPU reference of [`slice_rows`].
+pub fn slice_rows_ref(x: &HostTensor, start: usize, count: usize) -> HostTensor {
+    let cols = x.numel() / x.shape[0];
+    HostTensor::new(
+        &[count, cols],
+        x.data[start * cols..(start + count) * cols].to_vec(),
+    )
+}
+
+/// CPU reference of [`concat_rows`].
+pub fn concat_rows_ref(parts: &[&HostTensor]) -> HostTensor {
+    let cols = parts[0].numel() / parts[0].shape[0];
+    let data: Vec<f32> = parts.iter().flat_map(|p| p.data.iter().copied()).collect();
+    HostTensor::new(&[data.len() / cols, cols], data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{gpu, run_plan, seed, Rng};
+
+    #[test]
+    fn cls_concat_slice_and_transpose_copy_exactly() {
+        // EVA02 at 512: CLS + 1024 patch tokens of 768; and odd sizes.
+        let mut rng = Rng::new(seed());
+        for (n, c, grid) in [(1024, 768, 32), (49, 5, 7)] {
+            let cls = rng.tensor(&[1, c], 1.0, DType::F16);
+            let tokens = rng.tensor(&[n, c], 1.0, DType::F16);
+            let mut pb = PlanBuilder::new(gpu());
+            let (ci, ti) = (
+                pb.input("cls", &[1, c], DType::F16),
+                pb.input("tokens", &[n, c], DType::F16),
+            );
+            let all = concat_rows(&mut pb, &[ci, ti]).unwrap();
+            let patches = slice_rows(&mut pb, all, 1, n).unwrap();
+            let map = transpose(&mut pb, patches, &[c, grid, grid]).unwrap();
+            let back = transpose(&mut pb, map, &[n, c]).unwrap();
+            for t in [all, map, back] {
+                pb.keep(t);
+            }
+            let plan = pb.finish().unwrap();
+            let got_back = run_plan(&plan, &[(ci, &cls), (ti, &tokens)], back);
+            let want_all = concat_rows_ref(&[&cls, &tokens]);
+            let same = |a: &HostTensor, b: &HostTensor| a.shape == b.shape && a.data == b.data;
+            assert!(
+                same(&plan.read(gpu(), all).unwrap(), &want_all),
+                "concat_rows"
+            );
+            let want_map = transpose_ref(&slice_rows_ref(&want_all, 1, n), &[c, grid, grid]);
+            assert!(
+                same(&plan.read(gpu(), map).unwrap(), &want_map),
+                "slice_rows + transpose"
+            );
+            assert!(same(&got_back, &tokens), "transposing back");
+        }
+    }
+
+    #[test]
+    fn out_of_range_rows_are_an_error() {
+        let mut pb = PlanBuilder::new(gpu());
+        let x = pb.input("x", &[10, 4], DType::F16);
+        let e = slice_rows(&mut pb, x, 5, 6).unwrap_err().to_string();
+        assert!(
+            e.starts_with("slice_rows:") && e.contains("5..11") && e.contains("[10, 4]"),
+            "{e}"
+        );
+        let y = pb.input("y", &[2, 3], DType::F16);
+        assert!(concat_rows(&mut pb, &[x, y])
+            .unwrap_err()
+            .to_string()
+            .contains("equal widths"));
+    }
+}
