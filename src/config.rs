@@ -89,6 +89,7 @@ fn names(v: &[&str]) -> Vec<String> {
 
 impl Config {
     /// The real model: EVA02-CLIP-B/16 at 512x512, as trained on ORFD.
+    #[allow(clippy::excessive_precision)] // CLIP's mean and std, digit for digit as published
     pub fn eva02_b16_512() -> Self {
         Config {
             name: "eva02_b16_512".into(),
@@ -191,15 +192,15 @@ impl Config {
         let c = &self.context;
         let checks = [
             (
-                self.patch_size > 0 && self.image_size % self.patch_size == 0,
+                self.patch_size > 0 && self.image_size.is_multiple_of(self.patch_size),
                 "image_size must be a multiple of patch_size",
             ),
             (
-                b.heads > 0 && b.width % b.heads == 0,
+                b.heads > 0 && b.width.is_multiple_of(b.heads),
                 "backbone width must divide by its heads",
             ),
             (
-                (b.width / b.heads.max(1)) % 4 == 0,
+                (b.width / b.heads.max(1)).is_multiple_of(4),
                 "backbone head_dim must be a multiple of 4",
             ),
             (
@@ -207,7 +208,9 @@ impl Config {
                 "feature_block must be a block index",
             ),
             (
-                c.heads > 0 && c.width % c.heads == 0 && (c.width / c.heads.max(1)) % 4 == 0,
+                c.heads > 0
+                    && c.width.is_multiple_of(c.heads)
+                    && (c.width / c.heads.max(1)).is_multiple_of(4),
                 "context width must divide by heads into multiples of 4",
             ),
             (
