@@ -7,7 +7,9 @@
 pub mod config;
 pub mod error;
 pub mod gpu;
+pub mod model;
 pub mod ops;
+pub mod rng;
 pub mod tensor;
 pub mod testing;
 

@@ -1,0 +1,263 @@
+//! EVA02-CLIP-B/16 (one instance for RGB, one for normals): patch embedding, CLS and
+//! position embeddings, pre-norm blocks with 2-D RoPE on patch tokens, sub-LN attention
+//! (`inner_attn_ln`) and SwiGLU MLP (`ffn_ln`), then `norm` and `head` on every token.
+//!
+//! - input: [3, S, S] normalised image. Tokens: [1 + G*G, width], CLS first, G = S / 16.
+//! - outputs: `cls` [1, embed], `tokens` [G*G, embed], and `feature`, the patch tokens of
+//!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
+
+use super::backend::{Backend, ConvSpec};
+use super::weights::{linear_specs, norm_specs, Init, Spec};
+use crate::config::Config;
+use crate::error::Result;
+use crate::ops::activation::Activation;
+use crate::ops::elementwise::Binary;
+use crate::ops::rope::eva02_tables;
+
+/// What a backbone hands on.
+pub struct BackboneOut<T> {
+    pub cls: T,
+    pub tokens: T,
+    pub feature: T,
+}
+
+/// The weights of the backbone under `prefix` (`backbone` or `sne_backbone`).
+pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
+    let b = &c.backbone;
+    let (w, p, t) = (b.width, c.patch_size, c.grid() * c.grid() + 1);
+    let mut s = vec![
+        Spec::new(
+            format!("{prefix}.patch_embed.proj.weight"),
+            &[w, 3, p, p],
+            Init::Normal(1.0 / ((3 * p * p) as f32).sqrt()),
+        ),
+        Spec::new(
+            format!("{prefix}.patch_embed.proj.bias"),
+            &[w],
+            Init::Normal(0.02),
+        ),
+        Spec::new(format!("{prefix}.cls_token"), &[1, w], Init::Normal(0.02)),
+        Spec::new(format!("{prefix}.pos_embed"), &[t, w], Init::Normal(0.02)),
+    ];
+    for i in 0..b.depth {
+        let blk = format!("{prefix}.blocks.{i}");
+        norm_specs(&mut s, &format!("{blk}.norm1"), w);
+        linear_specs(&mut s, &format!("{blk}.attn.q_proj"), w, w, false);
+        s.push(Spec::new(
+            format!("{blk}.attn.q_bias"),
+            &[w],
+            Init::Normal(0.02),
+        ));
+        linear_specs(&mut s, &format!("{blk}.attn.k_proj"), w, w, false);
+        linear_specs(&mut s, &format!("{blk}.attn.v_proj"), w, w, false);
+        s.push(Spec::new(
+            format!("{blk}.attn.v_bias"),
+            &[w],
+            Init::Normal(0.02),
+        ));
+        norm_specs(&mut s, &format!("{blk}.attn.inner_attn_ln"), w);
+        linear_specs(&mut s, &format!("{blk}.attn.proj"), w, w, true);
+        norm_specs(&mut s, &format!("{blk}.norm2"), w);
+        linear_specs(&mut s, &format!("{blk}.mlp.w1"), w, b.mlp_hidden, true);
+        linear_specs(&mut s, &format!("{blk}.mlp.w2"), w, b.mlp_hidden, true);
+        norm_specs(&mut s, &format!("{blk}.mlp.ffn_ln"), b.mlp_hidden);
+        linear_specs(&mut s, &format!("{blk}.mlp.w3"), b.mlp_hidden, w, true);
+    }
+    norm_specs(&mut s, &format!("{prefix}.norm"), w);
+    linear_specs(&mut s, &format!("{prefix}.head"), w, b.embed_dim, true);
+    s
+}
+
+fn ln<B: Backend>(be: &mut B, x: &B::T, name: &str, eps: f32) -> Result<B::T> {
+    let (g, b) = (
+        be.weight(&format!("{name}.weight"))?,
+        be.weight(&format!("{name}.bias"))?,
+    );
+    be.layer_norm(x, &g, &b, eps)
+}
+
+fn lin<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    name: &str,
+    bias: Option<&str>,
+    act: Activation,
+    residual: Option<&B::T>,
+) -> Result<B::T> {
+    let w = be.weight(&format!("{name}.weight"))?;
+    let b = bias.map(|b| be.weight(b)).transpose()?;
+    be.linear(x, &w, b.as_ref(), act, residual)
+}
+
+/// One pre-norm block: x + proj(inner_ln(attn(rope(q), rope(k), v))), then
+/// x + w3(ffn_ln(silu(w1 h) * w2 h)).
+fn block<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    x: &B::T,
+    blk: &str,
+    rope: &(B::T, B::T),
+) -> Result<B::T> {
+    let (b, eps) = (&c.backbone, c.backbone.ln_eps);
+    let h = ln(be, x, &format!("{blk}.norm1"), eps)?;
+    let q = lin(
+        be,
+        &h,
+        &format!("{blk}.attn.q_proj"),
+        Some(&format!("{blk}.attn.q_bias")),
+        Activation::None,
+        None,
+    )?;
+    let k = lin(
+        be,
+        &h,
+        &format!("{blk}.attn.k_proj"),
+        None,
+        Activation::None,
+        None,
+    )?;
+    let v = lin(
+        be,
+        &h,
+        &format!("{blk}.attn.v_proj"),
+        Some(&format!("{blk}.attn.v_bias")),
+        Activation::None,
+        None,
+    )?;
+    let q = be.rope(&q, &rope.0, &rope.1, b.heads, 1)?;
+    let k = be.rope(&k, &rope.0, &rope.1, b.heads, 1)?;
+    let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5))?;
+    let a = ln(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps)?;
+    let x = lin(
+        be,
+        &a,
+        &format!("{blk}.attn.proj"),
+        Some(&format!("{blk}.attn.proj.bias")),
+        Activation::None,
+        Some(x),
+    )?;
+    let h = ln(be, &x, &format!("{blk}.norm2"), eps)?;
+    let g1 = lin(
+        be,
+        &h,
+        &format!("{blk}.mlp.w1"),
+        Some(&format!("{blk}.mlp.w1.bias")),
+        Activation::None,
+        None,
+    )?;
+    let g2 = lin(
+        be,
+        &h,
+        &format!("{blk}.mlp.w2"),
+        Some(&format!("{blk}.mlp.w2.bias")),
+        Activation::None,
+        None,
+    )?;
+    let g = be.binary(&g1, &g2, Binary::SwiGlu)?;
+    let g = ln(be, &g, &format!("{blk}.mlp.ffn_ln"), eps)?;
+    lin(
+        be,
+        &g,
+        &format!("{blk}.mlp.w3"),
+        Some(&format!("{blk}.mlp.w3.bias")),
+        Activation::None,
+        Some(&x),
+    )
+}
+
+/// Runs the backbone under `prefix` on `image` and dumps `{branch}.cls`,
+/// `{branch}.tokens` and `{branch}.block{feature_block}`.
+pub fn forward<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    prefix: &str,
+    branch: &str,
+    image: &B::T,
+) -> Result<BackboneOut<B::T>> {
+    let b = &c.backbone;
+    let n = c.grid() * c.grid();
+    let w = be.weight(&format!("{prefix}.patch_embed.proj.weight"))?;
+    let bias = be.weight(&format!("{prefix}.patch_embed.proj.bias"))?;
+    let spec = ConvSpec {
+        stride: c.patch_size,
+        pad: 0,
+        act: Activation::None,
+        out_tokens: true,
+    };
+    let patches = be.conv2d(image, &w, Some(&bias), spec)?;
+    let cls = be.weight(&format!("{prefix}.cls_token"))?;
+    let x = be.concat_rows(&[&cls, &patches])?;
+    let pos = be.weight(&format!("{prefix}.pos_embed"))?;
+    let mut x = be.binary(&x, &pos, Binary::Add)?;
+    let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
+    let rope = (
+        be.constant("rope.cos", &cos)?,
+        be.constant("rope.sin", &sin)?,
+    );
+    let mut feature = None;
+    for i in 0..b.depth {
+        x = block(be, c, &x, &format!("{prefix}.blocks.{i}"), &rope)?;
+        if i == b.feature_block {
+            let f = be.slice_rows(&x, 1, n)?;
+            be.dump(&format!("{branch}.block{i}"), &f)?;
+            feature = Some(f);
+        }
+    }
+    let x = ln(be, &x, &format!("{prefix}.norm"), b.ln_eps)?;
+    let x = lin(
+        be,
+        &x,
+        &format!("{prefix}.head"),
+        Some(&format!("{prefix}.head.bias")),
+        Activation::None,
+        None,
+    )?;
+    let cls = be.slice_rows(&x, 0, 1)?;
+    let tokens = be.slice_rows(&x, 1, n)?;
+    be.dump(&format!("{branch}.cls"), &cls)?;
+    be.dump(&format!("{branch}.tokens"), &tokens)?;
+    // Config::validate guarantees feature_block < depth, so the loop set it.
+    Ok(BackboneOut {
+        cls,
+        tokens,
+        feature: feature.expect("feature_block < depth"),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::cpu::CpuBackend;
+    use crate::model::gpu::GpuBackend;
+    use crate::model::weights::Weights;
+    use crate::tensor::{DType, HostTensor};
+    use crate::testing::{assert_close, gpu, seed, Rng};
+
+    #[test]
+    fn tiny_backbone_gpu_plan_matches_cpu_reference() {
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &specs(&c, "backbone"), 11);
+        let mut rng = Rng::new(seed());
+        let s = c.image_size;
+        let image = rng.tensor(&[3, s, s], 1.0, DType::F16);
+        let mut cpu = CpuBackend::new(&weights);
+        let x = cpu.input("rgb", &image).unwrap();
+        forward(&mut cpu, &c, "backbone", "rgb", &x).unwrap();
+        let mut g = GpuBackend::new(gpu(), &weights);
+        let x = g.input("rgb", &image).unwrap();
+        forward(&mut g, &c, "backbone", "rgb", &x).unwrap();
+        let model = g.finish().unwrap();
+        model.plan.poison(gpu());
+        model.run(gpu()).unwrap();
+        let got = model.read_dumps(gpu()).unwrap();
+        let want: std::collections::BTreeMap<String, HostTensor> = cpu.dumps;
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>()
+        );
+        for (name, w) in &want {
+            // Issue 3: features within rel-L2 5e-3 (f16 activations through 4 blocks).
+            assert_close(name, &got[name], w, 5e-3, 5e-2);
+        }
+    }
+}
