@@ -16,6 +16,7 @@ pub mod matmul;
 pub mod resize;
 pub mod rope;
 pub mod sinkhorn;
+pub mod soft_union;
 pub mod softmax;
 
 use crate::gpu::ShaderSource;
@@ -43,6 +44,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(sinkhorn::shader_variants());
     v.extend(barycentric::shader_variants());
     v.extend(layout::shader_variants());
+    v.extend(soft_union::shader_variants());
     v
 }
 
