@@ -18,6 +18,7 @@ const OP_GELU: u32 = 1u;
 const OP_SIGMOID: u32 = 2u;
 const OP_SILU: u32 = 3u;
 const OP_SCALE: u32 = 4u;
+const OP_ONE_MINUS: u32 = 5u;
 const OP_ADD: u32 = 16u;
 const OP_MUL: u32 = 17u;
 const OP_SWIGLU: u32 = 18u;
@@ -39,6 +40,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         r = silu(x);
     } else if (OP == OP_SCALE) {
         r = x * p.scale;
+    } else if (OP == OP_ONE_MINUS) {
+        r = 1.0 - x;
     } else if (OP >= OP_ADD) {
         let v = f32(b[i % p.nb]);
         if (OP == OP_ADD) {

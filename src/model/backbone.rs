@@ -214,7 +214,7 @@ pub fn forward<B: Backend>(
     )?;
     let cls = be.slice_rows(&x, 0, 1)?;
     let tokens = be.slice_rows(&x, 1, n)?;
-    be.dump(&format!("{branch}.cls"), &cls)?;
+    be.dump_as(&format!("{branch}.cls"), &cls, &[b.embed_dim])?;
     be.dump(&format!("{branch}.tokens"), &tokens)?;
     // Config::validate guarantees feature_block < depth, so the loop set it.
     Ok(BackboneOut {

@@ -4,8 +4,10 @@
 
 use crate::error::Result;
 use crate::ops::activation::Activation;
-use crate::ops::elementwise::Binary;
-use crate::tensor::HostTensor;
+use crate::ops::elementwise::{Binary, Unary};
+use crate::ops::resize::Mode;
+use crate::ops::sinkhorn::Sinkhorn;
+use crate::tensor::{DType, HostTensor};
 
 /// Options of a convolution through the backend.
 #[derive(Clone, Copy, Debug)]
@@ -18,19 +20,28 @@ pub struct ConvSpec {
 }
 
 /// One op per method; shapes and layouts are those of the op files in `crate::ops`.
+/// Dtypes matter only on the GPU: weights are f16, `constant`s and the outputs of
+/// `cosine`, `softmax`, `sinkhorn` and `soft_union` are f32, others keep their input's.
 pub trait Backend {
     /// A tensor of this executor: host data, or a tensor id in a plan.
     type T: Clone;
 
-    /// The weight named `name` (the engine's name), [`crate::error::Error`] if absent.
+    /// The weight named `name` (the engine's name), an error if absent.
     fn weight(&mut self, name: &str) -> Result<Self::T>;
-    /// A constant computed by the model itself (RoPE tables, encodings), stored in f32.
+    /// A scalar weight (a temperature), read on the host at build time.
+    fn scalar(&mut self, name: &str) -> Result<f32>;
+    /// A constant computed by the model itself (RoPE tables), stored in f32.
     fn constant(&mut self, name: &str, value: &HostTensor) -> Result<Self::T>;
     /// A per-frame input.
     fn input(&mut self, name: &str, value: &HostTensor) -> Result<Self::T>;
     fn shape(&self, t: &Self::T) -> Vec<usize>;
-    /// Records `t` under `name` for the intermediate dump.
-    fn dump(&mut self, name: &str, t: &Self::T) -> Result<()>;
+    /// Records `t` under `name` for the intermediate dump, reshaped to `shape`.
+    fn dump_as(&mut self, name: &str, t: &Self::T, shape: &[usize]) -> Result<()>;
+    /// Records `t` under `name` with its own shape.
+    fn dump(&mut self, name: &str, t: &Self::T) -> Result<()> {
+        let shape = self.shape(t);
+        self.dump_as(name, t, &shape)
+    }
 
     /// `act(x @ w^T + bias) + residual`, `w` in Linear layout [N, K].
     fn linear(
@@ -41,6 +52,8 @@ pub trait Backend {
         act: Activation,
         residual: Option<&Self::T>,
     ) -> Result<Self::T>;
+    /// `a @ b`, `b` [K, N].
+    fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;
     fn layer_norm(
         &mut self,
         x: &Self::T,
@@ -66,6 +79,8 @@ pub trait Backend {
         heads: usize,
         start: usize,
     ) -> Result<Self::T>;
+    fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
+    fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;
     fn binary(&mut self, a: &Self::T, b: &Self::T, op: Binary) -> Result<Self::T>;
     fn conv2d(
         &mut self,
@@ -74,8 +89,26 @@ pub trait Backend {
         bias: Option<&Self::T>,
         spec: ConvSpec,
     ) -> Result<Self::T>;
+    /// Kernel = stride transposed convolution, `w` [Cin, Cout, s, s].
+    fn conv_transpose(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        bias: Option<&Self::T>,
+        act: Activation,
+    ) -> Result<Self::T>;
+    /// Row-wise cosine against a few vectors: [rows, dim] x [n, dim] -> [rows, n] f32.
+    fn cosine(&mut self, x: &Self::T, v: &Self::T) -> Result<Self::T>;
+    /// softmax(x * scale) over the last axis, f32.
+    fn softmax(&mut self, x: &Self::T, scale: f32) -> Result<Self::T>;
+    fn resize(&mut self, x: &Self::T, size: (usize, usize), mode: Mode) -> Result<Self::T>;
+    fn sinkhorn(&mut self, cost: &Self::T, nu: &Self::T, opt: &Sinkhorn) -> Result<Self::T>;
+    fn barycentric(&mut self, plans: &[&Self::T], t: &Self::T, out_chw: bool) -> Result<Self::T>;
+    fn soft_union(&mut self, s_rgb: &Self::T, s_sne: &Self::T, temperature: f32)
+        -> Result<Self::T>;
     fn concat_rows(&mut self, parts: &[&Self::T]) -> Result<Self::T>;
     fn slice_rows(&mut self, x: &Self::T, start: usize, count: usize) -> Result<Self::T>;
     /// [d0, rest] → [rest, d0], viewed as `out_shape`.
     fn transpose(&mut self, x: &Self::T, out_shape: &[usize]) -> Result<Self::T>;
+    fn reshape(&mut self, x: &Self::T, shape: &[usize]) -> Result<Self::T>;
 }

@@ -1,4 +1,5 @@
-//! The CPU reference executor: every op through its plain-f32 reference in `crate::ops`.
+//! The CPU reference executor: every op through its plain-f32 reference in `crate::ops`
+//! (Sinkhorn in f64, log domain).
 
 use std::collections::BTreeMap;
 
@@ -6,9 +7,14 @@ use super::backend::{Backend, ConvSpec};
 use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
-use crate::ops::elementwise::{binary_ref, Binary};
-use crate::ops::{attention, conv2d, layer_norm, layout, matmul, rope};
-use crate::tensor::HostTensor;
+use crate::ops::elementwise::{binary_ref, unary_ref, Binary, Unary};
+use crate::ops::resize::Mode;
+use crate::ops::sinkhorn::{log_ref, Sinkhorn};
+use crate::ops::{
+    attention, barycentric, conv2d, conv_transpose, cosine, layer_norm, layout, matmul, resize,
+    rope, soft_union, softmax,
+};
+use crate::tensor::{DType, HostTensor};
 
 /// Computes eagerly on the host; dumps are kept by name.
 pub struct CpuBackend<'w> {
@@ -32,6 +38,10 @@ impl Backend for CpuBackend<'_> {
         self.weights.get(name).cloned()
     }
 
+    fn scalar(&mut self, name: &str) -> Result<f32> {
+        self.weights.scalar(name)
+    }
+
     fn constant(&mut self, _name: &str, value: &HostTensor) -> Result<HostTensor> {
         Ok(value.clone())
     }
@@ -44,8 +54,9 @@ impl Backend for CpuBackend<'_> {
         t.shape.clone()
     }
 
-    fn dump(&mut self, name: &str, t: &HostTensor) -> Result<()> {
-        if self.dumps.insert(name.to_string(), t.clone()).is_some() {
+    fn dump_as(&mut self, name: &str, t: &HostTensor, shape: &[usize]) -> Result<()> {
+        let t = layout_reshape(t, shape, name)?;
+        if self.dumps.insert(name.to_string(), t).is_some() {
             return Err(Error::Plan(format!("dump `{name}` recorded twice")));
         }
         Ok(())
@@ -60,6 +71,17 @@ impl Backend for CpuBackend<'_> {
         residual: Option<&HostTensor>,
     ) -> Result<HostTensor> {
         Ok(matmul::matmul_ref(x, w, true, bias, act, residual))
+    }
+
+    fn matmul(&mut self, a: &HostTensor, b: &HostTensor) -> Result<HostTensor> {
+        Ok(matmul::matmul_ref(
+            a,
+            b,
+            false,
+            None,
+            Activation::None,
+            None,
+        ))
     }
 
     fn layer_norm(
@@ -94,6 +116,14 @@ impl Backend for CpuBackend<'_> {
         Ok(rope::rope_ref(x, cos, sin, heads, start))
     }
 
+    fn unary(&mut self, x: &HostTensor, op: Unary) -> Result<HostTensor> {
+        Ok(unary_ref(x, op))
+    }
+
+    fn cast(&mut self, x: &HostTensor, _dtype: DType) -> Result<HostTensor> {
+        Ok(x.clone()) // the reference stays in f32
+    }
+
     fn binary(&mut self, a: &HostTensor, b: &HostTensor, op: Binary) -> Result<HostTensor> {
         Ok(binary_ref(a, b, op))
     }
@@ -116,6 +146,59 @@ impl Backend for CpuBackend<'_> {
         ))
     }
 
+    fn conv_transpose(
+        &mut self,
+        x: &HostTensor,
+        w: &HostTensor,
+        bias: Option<&HostTensor>,
+        act: Activation,
+    ) -> Result<HostTensor> {
+        Ok(conv_transpose::conv_transpose_ref(x, w, bias, act))
+    }
+
+    fn cosine(&mut self, x: &HostTensor, v: &HostTensor) -> Result<HostTensor> {
+        Ok(cosine::cosine_ref(x, v))
+    }
+
+    fn softmax(&mut self, x: &HostTensor, scale: f32) -> Result<HostTensor> {
+        Ok(softmax::softmax_ref(x, scale))
+    }
+
+    fn resize(&mut self, x: &HostTensor, size: (usize, usize), mode: Mode) -> Result<HostTensor> {
+        Ok(resize::resize_ref(x, size, mode))
+    }
+
+    fn sinkhorn(
+        &mut self,
+        cost: &HostTensor,
+        nu: &HostTensor,
+        opt: &Sinkhorn,
+    ) -> Result<HostTensor> {
+        let s = log_ref(cost, &nu.data, opt);
+        Ok(HostTensor::new(
+            &cost.shape,
+            s.plan.iter().map(|&p| p as f32).collect(),
+        ))
+    }
+
+    fn barycentric(
+        &mut self,
+        plans: &[&HostTensor],
+        t: &HostTensor,
+        out_chw: bool,
+    ) -> Result<HostTensor> {
+        Ok(barycentric::barycentric_ref(plans, t, out_chw))
+    }
+
+    fn soft_union(
+        &mut self,
+        s_rgb: &HostTensor,
+        s_sne: &HostTensor,
+        temperature: f32,
+    ) -> Result<HostTensor> {
+        Ok(soft_union::soft_union_ref(s_rgb, s_sne, temperature))
+    }
+
     fn concat_rows(&mut self, parts: &[&HostTensor]) -> Result<HostTensor> {
         Ok(layout::concat_rows_ref(parts))
     }
@@ -127,4 +210,18 @@ impl Backend for CpuBackend<'_> {
     fn transpose(&mut self, x: &HostTensor, out_shape: &[usize]) -> Result<HostTensor> {
         Ok(layout::transpose_ref(x, out_shape))
     }
+
+    fn reshape(&mut self, x: &HostTensor, shape: &[usize]) -> Result<HostTensor> {
+        layout_reshape(x, shape, "reshape")
+    }
+}
+
+fn layout_reshape(x: &HostTensor, shape: &[usize], what: &str) -> Result<HostTensor> {
+    if shape.iter().product::<usize>() != x.numel() {
+        return Err(Error::Plan(format!(
+            "{what}: {:?} cannot be viewed as {shape:?}",
+            x.shape
+        )));
+    }
+    Ok(HostTensor::new(shape, x.data.clone()))
 }

@@ -8,9 +8,14 @@ use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
-use crate::ops::elementwise::{binary, Binary};
-use crate::ops::gemm::Epilogue;
-use crate::ops::{attention, conv2d, layer_norm, layout, matmul, rope};
+use crate::ops::elementwise::{binary, unary, Binary, Unary};
+use crate::ops::gemm::{Epilogue, Variant};
+use crate::ops::resize::Mode;
+use crate::ops::sinkhorn::Sinkhorn;
+use crate::ops::{
+    attention, barycentric, conv2d, conv_transpose, cosine, layer_norm, layout, matmul, resize,
+    rope, sinkhorn, soft_union, softmax,
+};
 use crate::tensor::{DType, HostTensor};
 
 /// Records the network into a [`PlanBuilder`]; weights are uploaded once, as f16.
@@ -19,7 +24,7 @@ pub struct GpuBackend<'c, 'w> {
     weights: &'w Weights,
     uploaded: HashMap<String, TensorId>,
     inputs: Vec<(TensorId, HostTensor)>,
-    dumps: BTreeMap<String, TensorId>,
+    dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
 }
 
 impl<'c, 'w> GpuBackend<'c, 'w> {
@@ -47,7 +52,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
 pub struct GpuModel {
     pub plan: Plan,
     inputs: Vec<(TensorId, HostTensor)>,
-    dumps: BTreeMap<String, TensorId>,
+    dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
 }
 
 impl GpuModel {
@@ -59,11 +64,16 @@ impl GpuModel {
         self.plan.run(ctx)
     }
 
-    /// Every dumped tensor, read back as f32.
+    /// Every dumped tensor, read back as f32 in its dump shape.
     pub fn read_dumps(&self, ctx: &GpuContext) -> Result<BTreeMap<String, HostTensor>> {
         self.dumps
             .iter()
-            .map(|(name, &id)| Ok((name.clone(), self.plan.read(ctx, id)?)))
+            .map(|(name, (id, shape))| {
+                Ok((
+                    name.clone(),
+                    HostTensor::new(shape, self.plan.read(ctx, *id)?.data),
+                ))
+            })
             .collect()
     }
 }
@@ -80,6 +90,10 @@ impl Backend for GpuBackend<'_, '_> {
         Ok(id)
     }
 
+    fn scalar(&mut self, name: &str) -> Result<f32> {
+        self.weights.scalar(name)
+    }
+
     fn constant(&mut self, name: &str, value: &HostTensor) -> Result<TensorId> {
         Ok(self.pb.constant(name, value, DType::F32))
     }
@@ -94,9 +108,19 @@ impl Backend for GpuBackend<'_, '_> {
         self.pb.shape(*t).to_vec()
     }
 
-    fn dump(&mut self, name: &str, t: &TensorId) -> Result<()> {
+    fn dump_as(&mut self, name: &str, t: &TensorId, shape: &[usize]) -> Result<()> {
+        if shape.iter().product::<usize>() != self.pb.shape(*t).iter().product::<usize>() {
+            return Err(Error::Plan(format!(
+                "dump `{name}`: {:?} cannot be viewed as {shape:?}",
+                self.pb.shape(*t)
+            )));
+        }
         self.pb.keep(*t);
-        if self.dumps.insert(name.to_string(), *t).is_some() {
+        if self
+            .dumps
+            .insert(name.to_string(), (*t, shape.to_vec()))
+            .is_some()
+        {
             return Err(Error::Plan(format!("dump `{name}` recorded twice")));
         }
         Ok(())
@@ -125,6 +149,10 @@ impl Backend for GpuBackend<'_, '_> {
                 ..Default::default()
             },
         )
+    }
+
+    fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {
+        matmul::matmul(&mut self.pb, *a, *b, &matmul::Matmul::default())
     }
 
     fn layer_norm(
@@ -165,6 +193,15 @@ impl Backend for GpuBackend<'_, '_> {
         rope::rope(&mut self.pb, *x, *cos, *sin, heads, start)
     }
 
+    fn unary(&mut self, x: &TensorId, op: Unary) -> Result<TensorId> {
+        let dtype = self.pb.dtype(*x);
+        unary(&mut self.pb, *x, op, dtype)
+    }
+
+    fn cast(&mut self, x: &TensorId, dtype: DType) -> Result<TensorId> {
+        unary(&mut self.pb, *x, Unary::Cast, dtype)
+    }
+
     fn binary(&mut self, a: &TensorId, b: &TensorId, op: Binary) -> Result<TensorId> {
         binary(&mut self.pb, *a, *b, op)
     }
@@ -191,6 +228,57 @@ impl Backend for GpuBackend<'_, '_> {
         conv2d::conv2d(&mut self.pb, *x, *w, &opt)
     }
 
+    fn conv_transpose(
+        &mut self,
+        x: &TensorId,
+        w: &TensorId,
+        bias: Option<&TensorId>,
+        act: Activation,
+    ) -> Result<TensorId> {
+        let epilogue = Epilogue {
+            bias: bias.copied(),
+            act,
+            residual: None,
+        };
+        conv_transpose::conv_transpose(&mut self.pb, *x, *w, &epilogue, Variant::Tiled)
+    }
+
+    fn cosine(&mut self, x: &TensorId, v: &TensorId) -> Result<TensorId> {
+        cosine::cosine(&mut self.pb, *x, *v)
+    }
+
+    fn softmax(&mut self, x: &TensorId, scale: f32) -> Result<TensorId> {
+        softmax::softmax(&mut self.pb, *x, scale, DType::F32)
+    }
+
+    fn resize(&mut self, x: &TensorId, size: (usize, usize), mode: Mode) -> Result<TensorId> {
+        let dtype = self.pb.dtype(*x);
+        resize::resize(&mut self.pb, *x, size, mode, dtype)
+    }
+
+    fn sinkhorn(&mut self, cost: &TensorId, nu: &TensorId, opt: &Sinkhorn) -> Result<TensorId> {
+        Ok(sinkhorn::sinkhorn(&mut self.pb, *cost, *nu, opt)?.0)
+    }
+
+    fn barycentric(
+        &mut self,
+        plans: &[&TensorId],
+        t: &TensorId,
+        out_chw: bool,
+    ) -> Result<TensorId> {
+        let ids: Vec<TensorId> = plans.iter().map(|&&p| p).collect();
+        barycentric::barycentric(&mut self.pb, &ids, *t, out_chw)
+    }
+
+    fn soft_union(
+        &mut self,
+        s_rgb: &TensorId,
+        s_sne: &TensorId,
+        temperature: f32,
+    ) -> Result<TensorId> {
+        soft_union::soft_union(&mut self.pb, *s_rgb, *s_sne, temperature)
+    }
+
     fn concat_rows(&mut self, parts: &[&TensorId]) -> Result<TensorId> {
         let ids: Vec<TensorId> = parts.iter().map(|&&p| p).collect();
         layout::concat_rows(&mut self.pb, &ids)
@@ -202,5 +290,9 @@ impl Backend for GpuBackend<'_, '_> {
 
     fn transpose(&mut self, x: &TensorId, out_shape: &[usize]) -> Result<TensorId> {
         layout::transpose(&mut self.pb, *x, out_shape)
+    }
+
+    fn reshape(&mut self, x: &TensorId, shape: &[usize]) -> Result<TensorId> {
+        layout::reshape(&mut self.pb, *x, shape)
     }
 }

@@ -3,6 +3,11 @@
 
 pub mod backbone;
 pub mod backend;
+pub mod context_decoder;
 pub mod cpu;
+pub mod encoder;
 pub mod gpu;
+pub mod ot_fusion;
+pub mod pyramid;
+pub mod scene_anchor;
 pub mod weights;

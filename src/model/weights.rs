@@ -15,6 +15,8 @@ pub enum Init {
     Normal(f32),
     /// 1 + Normal(sigma): LayerNorm gains.
     OnePlusNormal(f32),
+    /// A fixed value everywhere (temperatures).
+    Const(f32),
 }
 
 /// A weight the model reads: name, shape, and how to synthesise it.
@@ -83,6 +85,7 @@ impl Weights {
                 .map(|_| match s.init {
                     Init::Normal(sd) => rng.normal() * sd,
                     Init::OnePlusNormal(sd) => 1.0 + rng.normal() * sd,
+                    Init::Const(v) => v,
                 })
                 .collect();
             map.insert(
@@ -101,6 +104,18 @@ impl Weights {
         self.map
             .get(name)
             .ok_or_else(|| Error::Config(format!("weights: `{name}` is missing")))
+    }
+
+    /// A one-element tensor's value (temperatures such as `tau`).
+    pub fn scalar(&self, name: &str) -> Result<f32> {
+        let t = self.get(name)?;
+        match t.data.as_slice() {
+            [v] => Ok(*v),
+            _ => Err(Error::Config(format!(
+                "weights: `{name}` has shape {:?}, expected a scalar",
+                t.shape
+            ))),
+        }
     }
 
     /// Number of tensors.

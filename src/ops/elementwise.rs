@@ -22,6 +22,8 @@ pub enum Unary {
     Silu,
     /// x * s.
     Scale(f32),
+    /// 1 - x: the cosine cost of OT.
+    OneMinus,
 }
 
 /// Two-input ops; `b` repeats over `a`'s leading dims.
@@ -41,6 +43,7 @@ impl Unary {
             Unary::Sigmoid => 2,
             Unary::Silu => 3,
             Unary::Scale(_) => 4,
+            Unary::OneMinus => 5,
         }
     }
 
@@ -52,6 +55,7 @@ impl Unary {
             Unary::Sigmoid => sigmoid(x),
             Unary::Silu => silu(x),
             Unary::Scale(s) => x * s,
+            Unary::OneMinus => 1.0 - x,
         }
     }
 }
@@ -86,7 +90,7 @@ fn source(code: u32, ta: DType, tb: DType, ty: DType) -> ShaderSource {
 /// Every variant the ops below can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
-    for code in [0, 1, 2, 3, 4, 16, 17, 18] {
+    for code in [0, 1, 2, 3, 4, 5, 16, 17, 18] {
         for (ta, ty) in [
             (DType::F16, DType::F16),
             (DType::F16, DType::F32),
@@ -205,6 +209,7 @@ mod tests {
             Unary::Silu,
             Unary::Scale(0.125),
             Unary::Cast,
+            Unary::OneMinus,
         ] {
             check_unary(op, &[1000, 37], DType::F16, &mut rng);
         }

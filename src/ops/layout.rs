@@ -156,6 +156,21 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
     Ok(y)
 }
 
+/// The same elements under another shape (a copy: plans have no views).
+pub fn reshape(pb: &mut PlanBuilder, x: TensorId, shape: &[usize]) -> Result<TensorId> {
+    let n: usize = pb.shape(x).iter().product();
+    if shape.iter().product::<usize>() != n || n == 0 {
+        return Err(shape_err(
+            "reshape",
+            format!("{:?} cannot be viewed as {shape:?}", pb.shape(x)),
+        ));
+    }
+    let label = format!("reshape({})", pb.label(x));
+    let y = pb.temp(&label, shape, pb.dtype(x));
+    copy(pb, &label, x, y, 1, n, (n, 0), (n, 0), false)?;
+    Ok(y)
+}
+
 /// CPU reference of [`transpose`].
 pub fn transpose_ref(x: &HostTensor, out_shape: &[usize]) -> HostTensor {
     let rows = x.shape[0];
@@ -205,7 +220,8 @@ mod tests {
             let all = concat_rows(&mut pb, &[ci, ti]).unwrap();
             let patches = slice_rows(&mut pb, all, 1, n).unwrap();
             let map = transpose(&mut pb, patches, &[c, grid, grid]).unwrap();
-            let back = transpose(&mut pb, map, &[n, c]).unwrap();
+            let flat = reshape(&mut pb, map, &[c, grid * grid]).unwrap();
+            let back = transpose(&mut pb, flat, &[n, c]).unwrap();
             for t in [all, map, back] {
                 pb.keep(t);
             }

@@ -1,0 +1,182 @@
+//! DenseCLIP's ContextDecoder, one for RGB (`context_decoder`) and one for normals
+//! (`context_decoder_sne`): the text attends to the image's [CLS; tokens] embeddings.
+//!
+//! ```text
+//! mem = LN(Linear(LN(visual)))           memory_proj
+//! x   = Linear(LN(text))                 text_proj
+//! per layer:  x += proj(self_attn(LN1(x)))
+//!             x += proj(cross_attn(LN2(x), mem, mem))
+//!             x += mlp(LN3(x))            Linear, GELU, Linear
+//! out = Linear(LN(x))                     out_proj
+//! ```
+//! Attention: q/k/v projections without bias, `proj` with bias, scale head_dim^-0.5.
+//! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
+
+use super::backend::Backend;
+use super::weights::{linear_specs, norm_specs, Spec};
+use crate::config::Config;
+use crate::error::Result;
+use crate::ops::activation::Activation;
+use crate::tensor::DType;
+
+/// The weights of the decoder under `prefix`.
+pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
+    let (e, cd) = (c.backbone.embed_dim, &c.context);
+    let w = cd.width;
+    let mut s = Vec::new();
+    norm_specs(&mut s, &format!("{prefix}.memory_proj.0"), e);
+    linear_specs(&mut s, &format!("{prefix}.memory_proj.1"), e, w, true);
+    norm_specs(&mut s, &format!("{prefix}.memory_proj.2"), w);
+    norm_specs(&mut s, &format!("{prefix}.text_proj.0"), e);
+    linear_specs(&mut s, &format!("{prefix}.text_proj.1"), e, w, true);
+    for i in 0..cd.layers {
+        let l = format!("{prefix}.decoder.{i}");
+        for attn in ["self_attn", "cross_attn"] {
+            for p in ["q_proj", "k_proj", "v_proj"] {
+                linear_specs(&mut s, &format!("{l}.{attn}.{p}"), w, w, false);
+            }
+            linear_specs(&mut s, &format!("{l}.{attn}.proj"), w, w, true);
+        }
+        for n in ["norm1", "norm2", "norm3"] {
+            norm_specs(&mut s, &format!("{l}.{n}"), w);
+        }
+        linear_specs(&mut s, &format!("{l}.mlp.0"), w, cd.mlp_hidden, true);
+        linear_specs(&mut s, &format!("{l}.mlp.3"), cd.mlp_hidden, w, true);
+    }
+    norm_specs(&mut s, &format!("{prefix}.out_proj.0"), w);
+    linear_specs(&mut s, &format!("{prefix}.out_proj.1"), w, e, true);
+    s
+}
+
+fn ln<B: Backend>(be: &mut B, x: &B::T, name: &str, eps: f32) -> Result<B::T> {
+    let (g, b) = (
+        be.weight(&format!("{name}.weight"))?,
+        be.weight(&format!("{name}.bias"))?,
+    );
+    be.layer_norm(x, &g, &b, eps)
+}
+
+fn lin<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    name: &str,
+    bias: bool,
+    act: Activation,
+    residual: Option<&B::T>,
+) -> Result<B::T> {
+    let w = be.weight(&format!("{name}.weight"))?;
+    let b = if bias {
+        Some(be.weight(&format!("{name}.bias"))?)
+    } else {
+        None
+    };
+    be.linear(x, &w, b.as_ref(), act, residual)
+}
+
+/// `x + proj(attention(q_proj(q), k_proj(kv), v_proj(kv)))`.
+fn attend<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    name: &str,
+    q: &B::T,
+    kv: &B::T,
+    x: &B::T,
+) -> Result<B::T> {
+    let cd = &c.context;
+    let qp = lin(
+        be,
+        q,
+        &format!("{name}.q_proj"),
+        false,
+        Activation::None,
+        None,
+    )?;
+    let kp = lin(
+        be,
+        kv,
+        &format!("{name}.k_proj"),
+        false,
+        Activation::None,
+        None,
+    )?;
+    let vp = lin(
+        be,
+        kv,
+        &format!("{name}.v_proj"),
+        false,
+        Activation::None,
+        None,
+    )?;
+    let a = be.attention(
+        &qp,
+        &kp,
+        &vp,
+        cd.heads,
+        ((cd.width / cd.heads) as f32).powf(-0.5),
+    )?;
+    lin(
+        be,
+        &a,
+        &format!("{name}.proj"),
+        true,
+        Activation::None,
+        Some(x),
+    )
+}
+
+/// Runs the decoder under `prefix`: the text update CD(text, visual).
+pub fn forward<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    prefix: &str,
+    text: &B::T,
+    visual: &B::T,
+) -> Result<B::T> {
+    let eps = c.context.ln_eps;
+    let m = ln(be, visual, &format!("{prefix}.memory_proj.0"), eps)?;
+    let m = lin(
+        be,
+        &m,
+        &format!("{prefix}.memory_proj.1"),
+        true,
+        Activation::None,
+        None,
+    )?;
+    let m = ln(be, &m, &format!("{prefix}.memory_proj.2"), eps)?;
+    let mem = be.cast(&m, DType::F32)?; // the text side runs in f32
+    let x = ln(be, text, &format!("{prefix}.text_proj.0"), eps)?;
+    let mut x = lin(
+        be,
+        &x,
+        &format!("{prefix}.text_proj.1"),
+        true,
+        Activation::None,
+        None,
+    )?;
+    for i in 0..c.context.layers {
+        let l = format!("{prefix}.decoder.{i}");
+        let h = ln(be, &x, &format!("{l}.norm1"), eps)?;
+        x = attend(be, c, &format!("{l}.self_attn"), &h, &h, &x)?;
+        let h = ln(be, &x, &format!("{l}.norm2"), eps)?;
+        x = attend(be, c, &format!("{l}.cross_attn"), &h, &mem, &x)?;
+        let h = ln(be, &x, &format!("{l}.norm3"), eps)?;
+        let h = lin(be, &h, &format!("{l}.mlp.0"), true, Activation::Gelu, None)?;
+        x = lin(
+            be,
+            &h,
+            &format!("{l}.mlp.3"),
+            true,
+            Activation::None,
+            Some(&x),
+        )?;
+    }
+    let x = ln(be, &x, &format!("{prefix}.out_proj.0"), eps)?;
+    lin(
+        be,
+        &x,
+        &format!("{prefix}.out_proj.1"),
+        true,
+        Activation::None,
+        None,
+    )
+}

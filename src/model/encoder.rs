@@ -1,0 +1,150 @@
+//! The encoder half of OT-Drive (DESIGN §1 steps 1-7): both backbones, the pyramid, the
+//! Scene Anchor Generator, the context decoders, the score maps and OT fusion, up to the
+//! fused multi-scale features the decode head reads.
+
+use super::backend::Backend;
+use super::weights::{Init, Spec};
+use super::{backbone, context_decoder, ot_fusion, pyramid, scene_anchor};
+use crate::config::Config;
+use crate::error::Result;
+use crate::ops::elementwise::Binary;
+use crate::tensor::HostTensor;
+
+/// Levels p1..p4 after fusion ([C, H, W]); the refined text T [anchors, E].
+pub struct Encoded<T> {
+    pub levels: [T; 4],
+    pub text: T,
+}
+
+/// Every weight the encoder reads.
+pub fn specs(c: &Config) -> Vec<Spec> {
+    let e = c.backbone.embed_dim;
+    let mut s = backbone::specs(c, "backbone");
+    s.extend(backbone::specs(c, "sne_backbone"));
+    s.extend(pyramid::specs(c));
+    s.extend(scene_anchor::specs(c));
+    s.extend(context_decoder::specs(c, "context_decoder"));
+    s.extend(context_decoder::specs(c, "context_decoder_sne"));
+    s.extend(ot_fusion::specs(c));
+    // gamma and gamma_sne are trunc-normal(std 1) in the reference's init; never zero here.
+    s.push(Spec::new("gamma", &[e], Init::Normal(1.0)));
+    s.push(Spec::new("gamma_sne", &[e], Init::Normal(1.0)));
+    s
+}
+
+/// Score map [anchors, G, G]: cosine of each visual embedding with each text row.
+fn score_map<B: Backend>(be: &mut B, c: &Config, tokens: &B::T, text: &B::T) -> Result<B::T> {
+    let g = c.grid();
+    let s = be.cosine(tokens, text)?; // [G*G, anchors]
+    be.transpose(&s, &[c.scene.anchors, g, g])
+}
+
+/// Runs the encoder on normalised inputs `rgb` and `normal` ([3, S, S] each) and dumps
+/// every DESIGN §2 tensor of these stages.
+pub fn forward<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    rgb: &HostTensor,
+    normal: &HostTensor,
+) -> Result<Encoded<B::T>> {
+    c.validate()?;
+    let x = be.input("input.rgb", rgb)?;
+    let n = be.input("input.normal", normal)?;
+    be.dump("input.rgb", &x)?;
+    be.dump("input.normal", &n)?;
+    let r = backbone::forward(be, c, "backbone", "rgb", &x)?;
+    let s = backbone::forward(be, c, "sne_backbone", "sne", &n)?;
+    let pr = pyramid::forward(be, c, "rgb", &r.feature, true)?;
+    let ps = pyramid::forward(be, c, "sne", &s.feature, false)?;
+
+    let anchor = scene_anchor::forward(be, c, &r.cls)?;
+    let visual = be.concat_rows(&[&r.cls, &r.tokens])?;
+    let visual_sne = be.concat_rows(&[&s.cls, &s.tokens])?;
+    let d = context_decoder::forward(be, c, "context_decoder", &anchor, &visual)?;
+    let d_sne = context_decoder::forward(be, c, "context_decoder_sne", &anchor, &visual_sne)?;
+    let (gamma, gamma_sne) = (be.weight("gamma")?, be.weight("gamma_sne")?);
+    let d = be.binary(&d, &gamma, Binary::Mul)?;
+    let d_sne = be.binary(&d_sne, &gamma_sne, Binary::Mul)?;
+    let text = be.binary(&anchor, &d, Binary::Add)?;
+    let text = be.binary(&text, &d_sne, Binary::Add)?;
+    be.dump("text.refined", &text)?;
+
+    let score_rgb = score_map(be, c, &r.tokens, &text)?;
+    let score_sne = score_map(be, c, &s.tokens, &text)?;
+    be.dump("score.rgb", &score_rgb)?;
+    be.dump("score.sne", &score_sne)?;
+    let t = ot_fusion::project_text(be, &text)?;
+    let temperature = be.scalar("ot_score_prior_temperature")?;
+    // Config::validate keeps OT levels within 1..=4; p1 has no normal counterpart.
+    let p1 = pr.p1.expect("the RGB pyramid has p1");
+    let mut levels = [p1, pr.p2, pr.p3, pr.p4];
+    let sne_levels = [None, Some(ps.p2), Some(ps.p3), Some(ps.p4)];
+    for &l in &c.ot.levels {
+        let Some(sne) = &sne_levels[l - 1] else {
+            return Err(crate::error::Error::Config(format!(
+                "OT level {l} has no normal-branch feature"
+            )));
+        };
+        levels[l - 1] = ot_fusion::fuse_level(
+            be,
+            c,
+            l,
+            &levels[l - 1],
+            sne,
+            (&score_rgb, &score_sne),
+            &t,
+            temperature,
+        )?;
+    }
+    Ok(Encoded { levels, text })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::cpu::CpuBackend;
+    use crate::model::gpu::GpuBackend;
+    use crate::model::weights::Weights;
+    use crate::tensor::DType;
+    use crate::testing::{assert_close, gpu, seed, Rng};
+
+    /// Names whose values are probabilities: compared in absolute terms. Transport plans
+    /// are compared as features: a plan entry moves by about plan (1 - plan) dC / eps, so
+    /// the f16 features' cost error (~1e-3) is amplified 20-fold at eps 0.05.
+    fn is_probability(name: &str) -> bool {
+        name.starts_with("sag.") && name != "sag.anchor" || name.ends_with(".nu")
+    }
+
+    #[test]
+    fn tiny_encoder_gpu_plan_matches_cpu_reference_for_every_dump() {
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &specs(&c), 3);
+        let mut rng = Rng::new(seed());
+        let s = c.image_size;
+        let (rgb, normal) = (
+            rng.tensor(&[3, s, s], 1.0, DType::F16),
+            rng.tensor(&[3, s, s], 0.3, DType::F16),
+        );
+        let mut cpu = CpuBackend::new(&weights);
+        forward(&mut cpu, &c, &rgb, &normal).unwrap();
+        let mut g = GpuBackend::new(gpu(), &weights);
+        forward(&mut g, &c, &rgb, &normal).unwrap();
+        let model = g.finish().unwrap();
+        model.plan.poison(gpu());
+        model.run(gpu()).unwrap();
+        let got = model.read_dumps(gpu()).unwrap();
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            cpu.dumps.keys().collect::<Vec<_>>()
+        );
+        for (name, want) in &cpu.dumps {
+            if is_probability(name) {
+                // Issue 3: probabilities within 1e-3 absolute.
+                assert_close(name, &got[name], want, 1.0, 1e-3);
+            } else {
+                // Issue 3: features within rel-L2 5e-3.
+                assert_close(name, &got[name], want, 5e-3, f64::INFINITY);
+            }
+        }
+    }
+}

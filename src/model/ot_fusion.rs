@@ -1,0 +1,111 @@
+//! OT fusion at the levels the config names (p2, p3, p4): for each level, both branches'
+//! features are transported onto the projected text, and the mean of the two barycentric
+//! projections replaces the RGB level (`_ot_fusion`, mode 'mean', in the reference).
+//!
+//! ```text
+//! s_b  = resize(score_b, level)                   bilinear, align_corners=False
+//! nu   = soft_union(s_rgb, s_sne, T_ot)            shared by both branches
+//! t    = text_proj(T)                              [anchors, C]
+//! C_b  = 1 - cos(f_b, t)                           [pixels, anchors]
+//! P_b  = row_normalise(sinkhorn(C_b, nu))
+//! F    = 0.5 (P_rgb @ t + P_sne @ t)               [C, H, W]
+//! ```
+
+use super::backend::Backend;
+use super::weights::{linear_specs, Init, Spec};
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::ops::activation::Activation;
+use crate::ops::elementwise::Unary;
+use crate::ops::resize::Mode;
+use crate::ops::sinkhorn::{Init as SinkInit, Sinkhorn};
+
+/// `text_proj` and the learnable OT temperature.
+pub fn specs(c: &Config) -> Vec<Spec> {
+    let mut s = Vec::new();
+    linear_specs(
+        &mut s,
+        "text_proj",
+        c.backbone.embed_dim,
+        c.backbone.width,
+        true,
+    );
+    s.push(Spec::new(
+        "ot_score_prior_temperature",
+        &[1],
+        Init::Const(0.1),
+    ));
+    s
+}
+
+/// The reference's Sinkhorn settings from the config.
+pub fn sinkhorn_options(c: &Config) -> Sinkhorn {
+    Sinkhorn {
+        eps: c.ot.eps,
+        max_iter: c.ot.max_iter,
+        thresh: c.ot.thresh,
+        delta: 1e-8,
+        plan_delta: 1e-8,
+        init: SinkInit::Zero,
+    }
+}
+
+/// A score map [anchors, G, G] at a level of `hw` pixels, as [pixels, anchors].
+fn level_scores<B: Backend>(
+    be: &mut B,
+    score: &B::T,
+    anchors: usize,
+    h: usize,
+    w: usize,
+) -> Result<B::T> {
+    let s = be.resize(score, (h, w), Mode::Bilinear)?;
+    be.transpose(&s, &[h * w, anchors])
+}
+
+/// Fuses one level: `rgb`, `sne` are [C, H, W] maps; returns the fused [C, H, W] map.
+#[allow(clippy::too_many_arguments)]
+pub fn fuse_level<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    level: usize,
+    rgb: &B::T,
+    sne: &B::T,
+    scores: (&B::T, &B::T),
+    t: &B::T,
+    temperature: f32,
+) -> Result<B::T> {
+    if c.ot.lambda != 0.5 {
+        return Err(Error::Config(format!(
+            "OT lambda {} is not implemented: the reference fuses with the mean (0.5)",
+            c.ot.lambda
+        )));
+    }
+    let shape = be.shape(rgb);
+    let (ch, h, w) = (shape[0], shape[1], shape[2]);
+    let anchors = c.scene.anchors;
+    let s_rgb = level_scores(be, scores.0, anchors, h, w)?;
+    let s_sne = level_scores(be, scores.1, anchors, h, w)?;
+    let nu = be.soft_union(&s_rgb, &s_sne, temperature)?;
+    be.dump(&format!("ot.l{level}.nu"), &nu)?;
+    let opt = sinkhorn_options(c);
+    let mut plans = Vec::new();
+    for (name, f) in [("rgb", rgb), ("sne", sne)] {
+        let rows = be.transpose(f, &[h * w, ch])?;
+        let cos = be.cosine(&rows, t)?;
+        let cost = be.unary(&cos, Unary::OneMinus)?;
+        let plan = be.sinkhorn(&cost, &nu, &opt)?;
+        be.dump(&format!("ot.l{level}.plan_{name}"), &plan)?;
+        plans.push(plan);
+    }
+    let fused = be.barycentric(&[&plans[0], &plans[1]], t, true)?;
+    let fused = be.reshape(&fused, &[ch, h, w])?;
+    be.dump(&format!("ot.l{level}.fused"), &fused)?;
+    Ok(fused)
+}
+
+/// `text_proj(T)`: the text in the visual width, [anchors, C].
+pub fn project_text<B: Backend>(be: &mut B, text: &B::T) -> Result<B::T> {
+    let w = be.weight("text_proj.weight")?;
+    let b = be.weight("text_proj.bias")?;
+    be.linear(text, &w, Some(&b), Activation::None, None)
+}
