@@ -140,6 +140,16 @@ impl<'c> PlanBuilder<'c> {
         &self.tensors[id.0].label
     }
 
+    /// A bounded name for `id` in other tensors' labels: an input's or constant's own
+    /// label, or `t<index>` for an op's output (op labels would otherwise nest without
+    /// bound through a deep network).
+    pub fn short(&self, id: TensorId) -> String {
+        match self.tensors[id.0].kind {
+            Kind::Temp => format!("t{}", id.0),
+            _ => self.tensors[id.0].label.clone(),
+        }
+    }
+
     /// Number of dispatches recorded so far.
     pub fn len(&self) -> usize {
         self.pending.len()

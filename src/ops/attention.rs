@@ -121,9 +121,9 @@ pub fn attention(
     };
     let label = format!(
         "attention({}, {}, {})",
-        pb.label(q),
-        pb.label(k),
-        pb.label(v)
+        pb.short(q),
+        pb.short(k),
+        pb.short(v)
     );
     let o = pb.temp(&label, &sq, t);
     let tm = opt.mask.map_or(DType::F16, |m| pb.dtype(m));

@@ -53,7 +53,7 @@ pub fn barycentric(
         ));
     }
     let (n, m, c) = (shapes[0][0], st[0], st[1]);
-    let label = format!("barycentric({})", pb.label(plans[0]));
+    let label = format!("barycentric({})", pb.short(plans[0]));
     let shape = if out_chw { [c, n] } else { [n, c] };
     let y = pb.temp(&label, &shape, pb.dtype(t));
     let second = plans.get(1).map_or(Bind::Unused, |&p| Bind::Read(p));

@@ -97,7 +97,7 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
     }
     let ep = &opt.epilogue;
     ep.check(pb, "conv2d", cout, t, &out_shape, t)?;
-    let label = format!("conv2d({}, {})", pb.label(x), pb.label(w));
+    let label = format!("conv2d({}, {})", pb.short(x), pb.short(w));
     let y = pb.temp(&label, &out_shape, t);
     let params = [
         cin, sx[1], sx[2], cout, ho, wo, sw[2], sw[3], opt.stride, opt.pad,

@@ -55,7 +55,7 @@ pub fn conv_transpose(
         ));
     }
     epilogue.check(pb, "conv_transpose", cout, t, &out_shape, t)?;
-    let label = format!("conv_transpose({}, {})", pb.label(x), pb.label(w));
+    let label = format!("conv_transpose({}, {})", pb.short(x), pb.short(w));
     let y = pb.temp(&label, &out_shape, t);
     let binds = epilogue.binds(&[cin, h, wd, cout, s], x, w, y);
     let src = epilogue.define(source(variant, t));

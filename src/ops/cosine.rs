@@ -33,7 +33,7 @@ pub fn cosine(pb: &mut PlanBuilder, x: TensorId, v: TensorId) -> Result<TensorId
             format!("x {sx:?} and v {sv:?} must be [rows, dim] and [nv, dim]"),
         ));
     }
-    let label = format!("cosine({}, {})", pb.label(x), pb.label(v));
+    let label = format!("cosine({}, {})", pb.short(x), pb.short(v));
     let y = pb.temp(&label, &[sx[0], sv[0]], DType::F32);
     let binds = vec![
         Bind::Params(vec![sx[0] as u32, sv[0] as u32, sx[1] as u32]),

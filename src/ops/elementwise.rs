@@ -122,7 +122,7 @@ fn record(
 pub fn unary(b: &mut PlanBuilder, x: TensorId, op: Unary, out: DType) -> Result<TensorId> {
     let shape = b.shape(x).to_vec();
     let n = numel(&shape);
-    let label = format!("{op:?}({})", b.label(x));
+    let label = format!("{op:?}({})", b.short(x));
     let y = b.temp(&label, &shape, out);
     let scale = if let Unary::Scale(s) = op { s } else { 1.0 };
     let src = source(op.code(), b.dtype(x), b.dtype(x), out);
@@ -147,7 +147,7 @@ pub fn binary(pb: &mut PlanBuilder, a: TensorId, b: TensorId, op: Binary) -> Res
             format!("{op:?}: b {sb:?} is not a trailing sub-shape of a {sa:?}"),
         ));
     }
-    let label = format!("{op:?}({}, {})", pb.label(a), pb.label(b));
+    let label = format!("{op:?}({}, {})", pb.short(a), pb.short(b));
     let y = pb.temp(&label, &sa, pb.dtype(a));
     let src = source(op.code(), pb.dtype(a), pb.dtype(b), pb.dtype(a));
     record(

@@ -60,7 +60,7 @@ pub fn group_norm(
             ));
         }
     }
-    let label = format!("group_norm({})", pb.label(x));
+    let label = format!("group_norm({})", pb.short(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
     let params = Bind::Params(vec![
         c as u32,

@@ -46,7 +46,7 @@ pub fn layer_norm(
         return Err(shape_err("layer_norm", "gamma and beta differ in dtype"));
     }
     let rows = sx.iter().product::<usize>() / dim.max(1);
-    let label = format!("layer_norm({})", pb.label(x));
+    let label = format!("layer_norm({})", pb.short(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
     let params = Bind::Params(vec![rows as u32, dim as u32, eps.to_bits()]);
     let binds = vec![

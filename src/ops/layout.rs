@@ -74,7 +74,7 @@ pub fn transpose(pb: &mut PlanBuilder, x: TensorId, out_shape: &[usize]) -> Resu
             ),
         ));
     }
-    let label = format!("transpose({})", pb.label(x));
+    let label = format!("transpose({})", pb.short(x));
     let y = pb.temp(&label, out_shape, pb.dtype(x));
     copy(pb, &label, x, y, rows, cols, (cols, 0), (rows, 0), true)?;
     Ok(y)
@@ -94,7 +94,7 @@ pub fn slice_rows(
             format!("rows {start}..{} of {:?}", start + count, pb.shape(x)),
         ));
     }
-    let label = format!("rows({}, {start}..{})", pb.label(x), start + count);
+    let label = format!("rows({}, {start}..{})", pb.short(x), start + count);
     let y = pb.temp(&label, &[count, cols], pb.dtype(x));
     copy(
         pb,
@@ -133,7 +133,7 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
         "concat({})",
         parts
             .iter()
-            .map(|&p| pb.label(p).to_string())
+            .map(|&p| pb.short(p))
             .collect::<Vec<_>>()
             .join(", ")
     );
@@ -165,7 +165,7 @@ pub fn reshape(pb: &mut PlanBuilder, x: TensorId, shape: &[usize]) -> Result<Ten
             format!("{:?} cannot be viewed as {shape:?}", pb.shape(x)),
         ));
     }
-    let label = format!("reshape({})", pb.label(x));
+    let label = format!("reshape({})", pb.short(x));
     let y = pb.temp(&label, shape, pb.dtype(x));
     copy(pb, &label, x, y, 1, n, (n, 0), (n, 0), false)?;
     Ok(y)

@@ -90,7 +90,7 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let ep = &opt.epilogue;
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
-    let label = format!("matmul({}, {})", pb.label(a), pb.label(b));
+    let label = format!("matmul({}, {})", pb.short(a), pb.short(b));
     let c = pb.temp(&label, &out_shape, ty);
     let src = ep.define(source(
         opt.variant,

@@ -53,7 +53,7 @@ pub fn resize(
         ));
     }
     let (c, ho, wo) = (sx[0], size.0, size.1);
-    let label = format!("resize({})", pb.label(x));
+    let label = format!("resize({})", pb.short(x));
     let y = pb.temp(&label, &[c, ho, wo], out);
     let params = [c, sx[1], sx[2], ho, wo]
         .iter()

@@ -87,7 +87,7 @@ pub fn rope(
             ),
         ));
     }
-    let label = format!("rope({})", pb.label(x));
+    let label = format!("rope({})", pb.short(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
     let params = [sx[0], heads, sc[1], start, sc[0]]
         .iter()

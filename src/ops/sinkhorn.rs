@@ -101,7 +101,7 @@ pub fn sinkhorn(
         ));
     }
     let (n, m) = (sc[0], sc[1]);
-    let label = format!("sinkhorn({})", pb.label(cost));
+    let label = format!("sinkhorn({})", pb.short(cost));
     let plan = pb.temp(&format!("{label}.plan"), &[n, m], DType::F32);
     let state = pb.temp(&format!("{label}.state"), &[n + m + 1], DType::F32);
     let params = vec![

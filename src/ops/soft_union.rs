@@ -49,7 +49,7 @@ pub fn soft_union(
             ),
         ));
     }
-    let label = format!("soft_union({})", pb.label(s_rgb));
+    let label = format!("soft_union({})", pb.short(s_rgb));
     let nu = pb.temp(&label, &[a[1]], DType::F32);
     let binds = vec![
         Bind::Params(vec![a[0] as u32, a[1] as u32, (1.0 / t).to_bits()]),

@@ -34,7 +34,7 @@ pub fn softmax(pb: &mut PlanBuilder, x: TensorId, scale: f32, out: DType) -> Res
         ));
     }
     let rows = sx.iter().product::<usize>() / cols;
-    let label = format!("softmax({})", pb.label(x));
+    let label = format!("softmax({})", pb.short(x));
     let y = pb.temp(&label, &sx, out);
     let binds = vec![
         Bind::Params(vec![rows as u32, cols as u32, scale.to_bits()]),
