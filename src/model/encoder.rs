@@ -115,6 +115,69 @@ mod tests {
         name.starts_with("sag.") && name != "sag.anchor" || name.ends_with(".nu")
     }
 
+    /// Compares every dump of one frame; returns the worst feature rel-L2 and the worst
+    /// probability max-abs.
+    pub(crate) fn compare_dumps(
+        got: &std::collections::BTreeMap<String, HostTensor>,
+        want: &std::collections::BTreeMap<String, HostTensor>,
+    ) -> (f64, f64) {
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            want.keys().collect::<Vec<_>>()
+        );
+        let (mut worst_rel, mut worst_abs) = (0f64, 0f64);
+        for (name, w) in want {
+            if is_probability(name) {
+                // Issue 3: probabilities within 1e-3 absolute.
+                worst_abs = worst_abs.max(assert_close(name, &got[name], w, 1.0, 1e-3).max_abs);
+            } else {
+                // Issue 3: features within rel-L2 5e-3.
+                worst_rel =
+                    worst_rel.max(assert_close(name, &got[name], w, 5e-3, f64::INFINITY).rel_l2);
+            }
+        }
+        (worst_rel, worst_abs)
+    }
+
+    #[test]
+    fn running_the_encoder_again_allocates_nothing() {
+        // A context of its own, so that only this model's buffers are counted.
+        let ctx = crate::GpuContext::new().unwrap();
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &specs(&c), 5);
+        let mut rng = Rng::new(seed());
+        let s = c.image_size;
+        let (rgb, normal) = (
+            rng.tensor(&[3, s, s], 1.0, DType::F16),
+            rng.tensor(&[3, s, s], 0.3, DType::F16),
+        );
+        let mut g = GpuBackend::new(&ctx, &weights);
+        forward(&mut g, &c, &rgb, &normal).unwrap();
+        let model = g.finish().unwrap();
+        model.run(&ctx).unwrap();
+        ctx.wait().unwrap();
+        let (buffers, pipelines) = (ctx.buffers_created(), ctx.pipelines.len());
+        for _ in 0..2 {
+            model.run(&ctx).unwrap();
+        }
+        ctx.wait().unwrap();
+        assert_eq!(
+            ctx.buffers_created(),
+            buffers,
+            "frames after the first created buffers"
+        );
+        assert_eq!(
+            ctx.pipelines.len(),
+            pipelines,
+            "frames after the first compiled pipelines"
+        );
+        eprintln!(
+            "{} dispatches a frame, {} buffers in all",
+            model.plan.dispatches(),
+            buffers
+        );
+    }
+
     #[test]
     fn tiny_encoder_gpu_plan_matches_cpu_reference_for_every_dump() {
         let c = Config::tiny();
@@ -133,18 +196,36 @@ mod tests {
         model.plan.poison(gpu());
         model.run(gpu()).unwrap();
         let got = model.read_dumps(gpu()).unwrap();
-        assert_eq!(
-            got.keys().collect::<Vec<_>>(),
-            cpu.dumps.keys().collect::<Vec<_>>()
+        compare_dumps(&got, &cpu.dumps);
+    }
+
+    #[test]
+    fn real_size_encoder_one_frame_gpu_plan_matches_cpu_reference() {
+        // eva02_b16_512 with synthetic weights: one frame per executor.
+        let c = Config::eva02_b16_512();
+        let t0 = std::time::Instant::now();
+        let weights = Weights::synthetic(&c, &specs(&c), 7);
+        let mut rng = Rng::new(seed());
+        let s = c.image_size;
+        let (rgb, normal) = (
+            rng.tensor(&[3, s, s], 1.0, DType::F16),
+            rng.tensor(&[3, s, s], 0.3, DType::F16),
         );
-        for (name, want) in &cpu.dumps {
-            if is_probability(name) {
-                // Issue 3: probabilities within 1e-3 absolute.
-                assert_close(name, &got[name], want, 1.0, 1e-3);
-            } else {
-                // Issue 3: features within rel-L2 5e-3.
-                assert_close(name, &got[name], want, 5e-3, f64::INFINITY);
-            }
-        }
+        let mut g = GpuBackend::new(gpu(), &weights);
+        forward(&mut g, &c, &rgb, &normal).unwrap();
+        let model = g.finish().unwrap();
+        model.plan.poison(gpu());
+        model.run(gpu()).unwrap();
+        let got = model.read_dumps(gpu()).unwrap();
+        let t_gpu = t0.elapsed();
+        let mut cpu = CpuBackend::new(&weights);
+        forward(&mut cpu, &c, &rgb, &normal).unwrap();
+        eprintln!(
+            "GPU frame (with build) {:.1?}, CPU reference {:.1?}",
+            t_gpu,
+            t0.elapsed() - t_gpu
+        );
+        let (rel, abs) = compare_dumps(&got, &cpu.dumps);
+        eprintln!("worst feature rel-L2 {rel:.2e}, worst probability max-abs {abs:.2e}");
     }
 }

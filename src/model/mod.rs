@@ -5,6 +5,7 @@ pub mod backbone;
 pub mod backend;
 pub mod context_decoder;
 pub mod cpu;
+pub mod dump;
 pub mod encoder;
 pub mod gpu;
 pub mod ot_fusion;
