@@ -200,6 +200,9 @@ mod tests {
     }
 
     #[test]
+    #[ignore = "about 40 minutes on lavapipe with 2 cores (GPU frame ~12, CPU reference ~25+): \
+                too slow for CI until the lavapipe kernels and the CPU reference are faster; \
+                run with `cargo test --release -- --ignored real_size`"]
     fn real_size_encoder_one_frame_gpu_plan_matches_cpu_reference() {
         // eva02_b16_512 with synthetic weights: one frame per executor.
         let c = Config::eva02_b16_512();

@@ -1,11 +1,18 @@
 //! Weights by the engine's names, and deterministic synthetic weights for any config.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
 
-use crate::config::Config;
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::config::{Config, METADATA_KEY};
 use crate::error::{Error, Result};
 use crate::rng::Rng;
 use crate::tensor::{DType, HostTensor};
+
+/// Metadata key of the weight format's version, and the version this engine writes.
+pub const FORMAT_KEY: &str = "otdrive.format";
+pub const FORMAT_VERSION: &str = "1";
 
 /// How a synthetic tensor is drawn; scales follow a trained network's so every path
 /// contributes (no gate is left at zero).
@@ -99,6 +106,73 @@ impl Weights {
         }
     }
 
+    /// Writes the engine's weight file: FP16 tensors under the engine's names, with
+    /// `otdrive.format` and `otdrive.config` in the metadata.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let config = self
+            .config
+            .as_ref()
+            .ok_or_else(|| Error::Config("weights: no config to save".into()))?;
+        let bytes: Vec<(&String, Vec<u8>, &HostTensor)> = self
+            .map
+            .iter()
+            .map(|(k, t)| (k, DType::F16.encode(&t.data), t))
+            .collect();
+        let views = bytes
+            .iter()
+            .map(|(k, b, t)| {
+                TensorView::new(Dtype::F16, t.shape.clone(), b)
+                    .map(|v| (k.to_string(), v))
+                    .map_err(|e| Error::Config(format!("weights: `{k}`: {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let meta = HashMap::from([
+            (FORMAT_KEY.to_string(), FORMAT_VERSION.to_string()),
+            (METADATA_KEY.to_string(), config.to_json()),
+        ]);
+        safetensors::serialize_to_file(views, Some(meta), path)
+            .map_err(|e| Error::Config(format!("weights: writing {}: {e}", path.display())))
+    }
+
+    /// Reads a weight file written by [`Weights::save`] (or `otdrive-convert`); the config
+    /// comes from its metadata and is validated.
+    pub fn load(path: &Path) -> Result<Self> {
+        let what =
+            |e: &dyn std::fmt::Display| Error::Config(format!("weights: {}: {e}", path.display()));
+        let bytes = std::fs::read(path).map_err(|e| what(&e))?;
+        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| what(&e))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        match meta.get(FORMAT_KEY).map(String::as_str) {
+            Some(FORMAT_VERSION) => {}
+            other => {
+                return Err(what(&format!(
+                    "{FORMAT_KEY} is {other:?}, this engine reads {FORMAT_VERSION:?}"
+                )))
+            }
+        }
+        let config = Config::from_json(
+            meta.get(METADATA_KEY)
+                .ok_or_else(|| what(&format!("no {METADATA_KEY} in the metadata")))?,
+        )?;
+        let st = SafeTensors::deserialize(&bytes).map_err(|e| what(&e))?;
+        let mut map = BTreeMap::new();
+        for (name, view) in st.iter() {
+            let dtype = match view.dtype() {
+                Dtype::F16 => DType::F16,
+                Dtype::F32 => DType::F32,
+                other => return Err(what(&format!("`{name}` is {other:?}; expected F16 or F32"))),
+            };
+            map.insert(
+                name.to_string(),
+                HostTensor::new(view.shape(), dtype.decode(view.data())),
+            );
+        }
+        Ok(Weights {
+            config: Some(config),
+            map,
+        })
+    }
+
     /// The tensor named `name`.
     pub fn get(&self, name: &str) -> Result<&HostTensor> {
         self.map
@@ -126,5 +200,45 @@ impl Weights {
     /// Whether there are no tensors.
     pub fn is_empty(&self) -> bool {
         self.map.is_empty()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::encoder;
+
+    #[test]
+    fn synthetic_weights_are_deterministic_and_round_trip_with_their_config() {
+        let c = Config::tiny();
+        let specs = encoder::specs(&c);
+        let (a, b) = (
+            Weights::synthetic(&c, &specs, 9),
+            Weights::synthetic(&c, &specs, 9),
+        );
+        assert_eq!(a.map, b.map, "the same seed gives the same weights");
+        assert_ne!(a.map, Weights::synthetic(&c, &specs, 10).map);
+        for name in ["gamma", "gamma_sne"] {
+            assert!(
+                a.get(name).unwrap().data.iter().all(|&v| v != 0.0),
+                "{name} must not be left at zero"
+            );
+        }
+        let path = std::env::temp_dir().join(format!(
+            "otdrive-weights-{}.safetensors",
+            std::process::id()
+        ));
+        a.save(&path).unwrap();
+        let back = Weights::load(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        assert_eq!(back.config.as_ref(), Some(&c));
+        assert_eq!(
+            back.map, a.map,
+            "f16-representable values survive the f16 file exactly"
+        );
+        assert!(Weights::load(Path::new("/nonexistent.safetensors"))
+            .unwrap_err()
+            .to_string()
+            .contains("/nonexistent.safetensors"));
     }
 }
