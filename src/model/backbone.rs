@@ -7,6 +7,7 @@
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
 use super::backend::{Backend, ConvSpec};
+use super::layers::{linear, norm, Bias};
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -68,27 +69,6 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
-fn ln<B: Backend>(be: &mut B, x: &B::T, name: &str, eps: f32) -> Result<B::T> {
-    let (g, b) = (
-        be.weight(&format!("{name}.weight"))?,
-        be.weight(&format!("{name}.bias"))?,
-    );
-    be.layer_norm(x, &g, &b, eps)
-}
-
-fn lin<B: Backend>(
-    be: &mut B,
-    x: &B::T,
-    name: &str,
-    bias: Option<&str>,
-    act: Activation,
-    residual: Option<&B::T>,
-) -> Result<B::T> {
-    let w = be.weight(&format!("{name}.weight"))?;
-    let b = bias.map(|b| be.weight(b)).transpose()?;
-    be.linear(x, &w, b.as_ref(), act, residual)
-}
-
 /// One pre-norm block: x + proj(inner_ln(attn(rope(q), rope(k), v))), then
 /// x + w3(ffn_ln(silu(w1 h) * w2 h)).
 fn block<B: Backend>(
@@ -99,67 +79,67 @@ fn block<B: Backend>(
     rope: &(B::T, B::T),
 ) -> Result<B::T> {
     let (b, eps) = (&c.backbone, c.backbone.ln_eps);
-    let h = ln(be, x, &format!("{blk}.norm1"), eps)?;
-    let q = lin(
+    let h = norm(be, x, &format!("{blk}.norm1"), eps)?;
+    let q = linear(
         be,
         &h,
         &format!("{blk}.attn.q_proj"),
-        Some(&format!("{blk}.attn.q_bias")),
+        Bias::Named(&format!("{blk}.attn.q_bias")),
         Activation::None,
         None,
     )?;
-    let k = lin(
+    let k = linear(
         be,
         &h,
         &format!("{blk}.attn.k_proj"),
-        None,
+        Bias::None,
         Activation::None,
         None,
     )?;
-    let v = lin(
+    let v = linear(
         be,
         &h,
         &format!("{blk}.attn.v_proj"),
-        Some(&format!("{blk}.attn.v_bias")),
+        Bias::Named(&format!("{blk}.attn.v_bias")),
         Activation::None,
         None,
     )?;
     let q = be.rope(&q, &rope.0, &rope.1, b.heads, 1)?;
     let k = be.rope(&k, &rope.0, &rope.1, b.heads, 1)?;
     let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5))?;
-    let a = ln(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps)?;
-    let x = lin(
+    let a = norm(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps)?;
+    let x = linear(
         be,
         &a,
         &format!("{blk}.attn.proj"),
-        Some(&format!("{blk}.attn.proj.bias")),
+        Bias::Own,
         Activation::None,
         Some(x),
     )?;
-    let h = ln(be, &x, &format!("{blk}.norm2"), eps)?;
-    let g1 = lin(
+    let h = norm(be, &x, &format!("{blk}.norm2"), eps)?;
+    let g1 = linear(
         be,
         &h,
         &format!("{blk}.mlp.w1"),
-        Some(&format!("{blk}.mlp.w1.bias")),
+        Bias::Own,
         Activation::None,
         None,
     )?;
-    let g2 = lin(
+    let g2 = linear(
         be,
         &h,
         &format!("{blk}.mlp.w2"),
-        Some(&format!("{blk}.mlp.w2.bias")),
+        Bias::Own,
         Activation::None,
         None,
     )?;
     let g = be.binary(&g1, &g2, Binary::SwiGlu)?;
-    let g = ln(be, &g, &format!("{blk}.mlp.ffn_ln"), eps)?;
-    lin(
+    let g = norm(be, &g, &format!("{blk}.mlp.ffn_ln"), eps)?;
+    linear(
         be,
         &g,
         &format!("{blk}.mlp.w3"),
-        Some(&format!("{blk}.mlp.w3.bias")),
+        Bias::Own,
         Activation::None,
         Some(&x),
     )
@@ -203,12 +183,12 @@ pub fn forward<B: Backend>(
             feature = Some(f);
         }
     }
-    let x = ln(be, &x, &format!("{prefix}.norm"), b.ln_eps)?;
-    let x = lin(
+    let x = norm(be, &x, &format!("{prefix}.norm"), b.ln_eps)?;
+    let x = linear(
         be,
         &x,
         &format!("{prefix}.head"),
-        Some(&format!("{prefix}.head.bias")),
+        Bias::Own,
         Activation::None,
         None,
     )?;

@@ -13,6 +13,7 @@
 //! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
 
 use super::backend::Backend;
+use super::layers::{linear, norm, Bias};
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -48,31 +49,6 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
-fn ln<B: Backend>(be: &mut B, x: &B::T, name: &str, eps: f32) -> Result<B::T> {
-    let (g, b) = (
-        be.weight(&format!("{name}.weight"))?,
-        be.weight(&format!("{name}.bias"))?,
-    );
-    be.layer_norm(x, &g, &b, eps)
-}
-
-fn lin<B: Backend>(
-    be: &mut B,
-    x: &B::T,
-    name: &str,
-    bias: bool,
-    act: Activation,
-    residual: Option<&B::T>,
-) -> Result<B::T> {
-    let w = be.weight(&format!("{name}.weight"))?;
-    let b = if bias {
-        Some(be.weight(&format!("{name}.bias"))?)
-    } else {
-        None
-    };
-    be.linear(x, &w, b.as_ref(), act, residual)
-}
-
 /// `x + proj(attention(q_proj(q), k_proj(kv), v_proj(kv)))`.
 fn attend<B: Backend>(
     be: &mut B,
@@ -83,27 +59,27 @@ fn attend<B: Backend>(
     x: &B::T,
 ) -> Result<B::T> {
     let cd = &c.context;
-    let qp = lin(
+    let qp = linear(
         be,
         q,
         &format!("{name}.q_proj"),
-        false,
+        Bias::None,
         Activation::None,
         None,
     )?;
-    let kp = lin(
+    let kp = linear(
         be,
         kv,
         &format!("{name}.k_proj"),
-        false,
+        Bias::None,
         Activation::None,
         None,
     )?;
-    let vp = lin(
+    let vp = linear(
         be,
         kv,
         &format!("{name}.v_proj"),
-        false,
+        Bias::None,
         Activation::None,
         None,
     )?;
@@ -114,11 +90,11 @@ fn attend<B: Backend>(
         cd.heads,
         ((cd.width / cd.heads) as f32).powf(-0.5),
     )?;
-    lin(
+    linear(
         be,
         &a,
         &format!("{name}.proj"),
-        true,
+        Bias::Own,
         Activation::None,
         Some(x),
     )
@@ -133,49 +109,56 @@ pub fn forward<B: Backend>(
     visual: &B::T,
 ) -> Result<B::T> {
     let eps = c.context.ln_eps;
-    let m = ln(be, visual, &format!("{prefix}.memory_proj.0"), eps)?;
-    let m = lin(
+    let m = norm(be, visual, &format!("{prefix}.memory_proj.0"), eps)?;
+    let m = linear(
         be,
         &m,
         &format!("{prefix}.memory_proj.1"),
-        true,
+        Bias::Own,
         Activation::None,
         None,
     )?;
-    let m = ln(be, &m, &format!("{prefix}.memory_proj.2"), eps)?;
+    let m = norm(be, &m, &format!("{prefix}.memory_proj.2"), eps)?;
     let mem = be.cast(&m, DType::F32)?; // the text side runs in f32
-    let x = ln(be, text, &format!("{prefix}.text_proj.0"), eps)?;
-    let mut x = lin(
+    let x = norm(be, text, &format!("{prefix}.text_proj.0"), eps)?;
+    let mut x = linear(
         be,
         &x,
         &format!("{prefix}.text_proj.1"),
-        true,
+        Bias::Own,
         Activation::None,
         None,
     )?;
     for i in 0..c.context.layers {
         let l = format!("{prefix}.decoder.{i}");
-        let h = ln(be, &x, &format!("{l}.norm1"), eps)?;
+        let h = norm(be, &x, &format!("{l}.norm1"), eps)?;
         x = attend(be, c, &format!("{l}.self_attn"), &h, &h, &x)?;
-        let h = ln(be, &x, &format!("{l}.norm2"), eps)?;
+        let h = norm(be, &x, &format!("{l}.norm2"), eps)?;
         x = attend(be, c, &format!("{l}.cross_attn"), &h, &mem, &x)?;
-        let h = ln(be, &x, &format!("{l}.norm3"), eps)?;
-        let h = lin(be, &h, &format!("{l}.mlp.0"), true, Activation::Gelu, None)?;
-        x = lin(
+        let h = norm(be, &x, &format!("{l}.norm3"), eps)?;
+        let h = linear(
+            be,
+            &h,
+            &format!("{l}.mlp.0"),
+            Bias::Own,
+            Activation::Gelu,
+            None,
+        )?;
+        x = linear(
             be,
             &h,
             &format!("{l}.mlp.3"),
-            true,
+            Bias::Own,
             Activation::None,
             Some(&x),
         )?;
     }
-    let x = ln(be, &x, &format!("{prefix}.out_proj.0"), eps)?;
-    lin(
+    let x = norm(be, &x, &format!("{prefix}.out_proj.0"), eps)?;
+    linear(
         be,
         &x,
         &format!("{prefix}.out_proj.1"),
-        true,
+        Bias::Own,
         Activation::None,
         None,
     )

@@ -115,6 +115,32 @@ mod tests {
         name.starts_with("sag.") && name != "sag.anchor" || name.ends_with(".nu")
     }
 
+    /// Synthetic weights for `c` and one frame of random normalised inputs.
+    fn frame(c: &Config, weight_seed: u64) -> (Weights, HostTensor, HostTensor) {
+        let weights = Weights::synthetic(c, &specs(c), weight_seed);
+        let mut rng = Rng::new(seed());
+        let s = c.image_size;
+        let rgb = rng.tensor(&[3, s, s], 1.0, DType::F16);
+        let normal = rng.tensor(&[3, s, s], 0.3, DType::F16);
+        (weights, rgb, normal)
+    }
+
+    /// Builds the GPU plan on `ctx`, poisons its memory, runs one frame and reads the dumps.
+    fn gpu_frame(
+        ctx: &crate::GpuContext,
+        c: &Config,
+        w: &Weights,
+        rgb: &HostTensor,
+        normal: &HostTensor,
+    ) -> std::collections::BTreeMap<String, HostTensor> {
+        let mut g = GpuBackend::new(ctx, w);
+        forward(&mut g, c, rgb, normal).unwrap();
+        let model = g.finish().unwrap();
+        model.plan.poison(ctx);
+        model.run(ctx).unwrap();
+        model.read_dumps(ctx).unwrap()
+    }
+
     /// Compares every dump of one frame; returns the worst feature rel-L2 and the worst
     /// probability max-abs.
     pub(crate) fn compare_dumps(
@@ -144,13 +170,7 @@ mod tests {
         // A context of its own, so that only this model's buffers are counted.
         let ctx = crate::GpuContext::new().unwrap();
         let c = Config::tiny();
-        let weights = Weights::synthetic(&c, &specs(&c), 5);
-        let mut rng = Rng::new(seed());
-        let s = c.image_size;
-        let (rgb, normal) = (
-            rng.tensor(&[3, s, s], 1.0, DType::F16),
-            rng.tensor(&[3, s, s], 0.3, DType::F16),
-        );
+        let (weights, rgb, normal) = frame(&c, 5);
         let mut g = GpuBackend::new(&ctx, &weights);
         forward(&mut g, &c, &rgb, &normal).unwrap();
         let model = g.finish().unwrap();
@@ -172,60 +192,35 @@ mod tests {
             "frames after the first compiled pipelines"
         );
         eprintln!(
-            "{} dispatches a frame, {} buffers in all",
-            model.plan.dispatches(),
-            buffers
+            "{} dispatches a frame, {buffers} buffers in all",
+            model.plan.dispatches()
         );
     }
 
     #[test]
     fn tiny_encoder_gpu_plan_matches_cpu_reference_for_every_dump() {
         let c = Config::tiny();
-        let weights = Weights::synthetic(&c, &specs(&c), 3);
-        let mut rng = Rng::new(seed());
-        let s = c.image_size;
-        let (rgb, normal) = (
-            rng.tensor(&[3, s, s], 1.0, DType::F16),
-            rng.tensor(&[3, s, s], 0.3, DType::F16),
-        );
+        let (weights, rgb, normal) = frame(&c, 3);
         let mut cpu = CpuBackend::new(&weights);
         forward(&mut cpu, &c, &rgb, &normal).unwrap();
-        let mut g = GpuBackend::new(gpu(), &weights);
-        forward(&mut g, &c, &rgb, &normal).unwrap();
-        let model = g.finish().unwrap();
-        model.plan.poison(gpu());
-        model.run(gpu()).unwrap();
-        let got = model.read_dumps(gpu()).unwrap();
-        compare_dumps(&got, &cpu.dumps);
+        compare_dumps(&gpu_frame(gpu(), &c, &weights, &rgb, &normal), &cpu.dumps);
     }
 
     #[test]
-    #[ignore = "about 40 minutes on lavapipe with 2 cores (GPU frame ~12, CPU reference ~25+): \
+    #[ignore = "about 30 minutes here (GPU plan on lavapipe 12, CPU reference 18.5): \
                 too slow for CI until the lavapipe kernels and the CPU reference are faster; \
                 run with `cargo test --release -- --ignored real_size`"]
     fn real_size_encoder_one_frame_gpu_plan_matches_cpu_reference() {
         // eva02_b16_512 with synthetic weights: one frame per executor.
         let c = Config::eva02_b16_512();
+        let (weights, rgb, normal) = frame(&c, 7);
         let t0 = std::time::Instant::now();
-        let weights = Weights::synthetic(&c, &specs(&c), 7);
-        let mut rng = Rng::new(seed());
-        let s = c.image_size;
-        let (rgb, normal) = (
-            rng.tensor(&[3, s, s], 1.0, DType::F16),
-            rng.tensor(&[3, s, s], 0.3, DType::F16),
-        );
-        let mut g = GpuBackend::new(gpu(), &weights);
-        forward(&mut g, &c, &rgb, &normal).unwrap();
-        let model = g.finish().unwrap();
-        model.plan.poison(gpu());
-        model.run(gpu()).unwrap();
-        let got = model.read_dumps(gpu()).unwrap();
+        let got = gpu_frame(gpu(), &c, &weights, &rgb, &normal);
         let t_gpu = t0.elapsed();
         let mut cpu = CpuBackend::new(&weights);
         forward(&mut cpu, &c, &rgb, &normal).unwrap();
         eprintln!(
-            "GPU frame (with build) {:.1?}, CPU reference {:.1?}",
-            t_gpu,
+            "GPU frame (with build) {t_gpu:.1?}, CPU reference {:.1?}",
             t0.elapsed() - t_gpu
         );
         let (rel, abs) = compare_dumps(&got, &cpu.dumps);

@@ -8,6 +8,7 @@ pub mod cpu;
 pub mod dump;
 pub mod encoder;
 pub mod gpu;
+pub mod layers;
 pub mod ot_fusion;
 pub mod pyramid;
 pub mod scene_anchor;

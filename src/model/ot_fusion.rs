@@ -12,6 +12,7 @@
 //! ```
 
 use super::backend::Backend;
+use super::layers::{linear, Bias};
 use super::weights::{linear_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -105,7 +106,5 @@ pub fn fuse_level<B: Backend>(
 
 /// `text_proj(T)`: the text in the visual width, [anchors, C].
 pub fn project_text<B: Backend>(be: &mut B, text: &B::T) -> Result<B::T> {
-    let w = be.weight("text_proj.weight")?;
-    let b = be.weight("text_proj.bias")?;
-    be.linear(text, &w, Some(&b), Activation::None, None)
+    linear(be, text, "text_proj", Bias::Own, Activation::None, None)
 }
