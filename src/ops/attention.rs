@@ -11,6 +11,7 @@
 //!   2 queries against 16384 keys).
 
 use super::reduce_shader;
+use super::rows::for_each_row;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
@@ -158,10 +159,10 @@ pub fn attention_ref(
     let (nq, nk, width) = (q.shape[0], k.shape[0], q.shape[1]);
     let hd = width / heads;
     let mut o = vec![0f32; nq * width];
-    let mut scores = vec![0f32; nk];
-    for i in 0..nq {
+    for_each_row(&mut o, width, |i, out| {
         let hidden = |j: usize| mask.is_some_and(|m| m.data[i * nk + j] > 0.5);
         let row_masked = (0..nk).any(|j| !hidden(j));
+        let mut scores = vec![0f32; nk];
         for h in 0..heads {
             let qi = &q.data[i * width + h * hd..][..hd];
             for (j, s) in scores.iter_mut().enumerate() {
@@ -175,12 +176,15 @@ pub fn attention_ref(
             let m = scores.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
             let e: Vec<f32> = scores.iter().map(|s| (s - m).exp()).collect();
             let sum: f32 = e.iter().sum();
-            for d in 0..hd {
-                let acc: f32 = (0..nk).map(|j| e[j] * v.data[j * width + h * hd + d]).sum();
-                o[i * width + h * hd + d] = acc / sum;
+            let acc = &mut out[h * hd..][..hd];
+            for (j, &ej) in e.iter().enumerate() {
+                for (a, &vv) in acc.iter_mut().zip(&v.data[j * width + h * hd..][..hd]) {
+                    *a += ej * vv;
+                }
             }
+            acc.iter_mut().for_each(|a| *a /= sum);
         }
-    }
+    });
     HostTensor::new(&q.shape, o)
 }
 

@@ -7,6 +7,8 @@
 
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
+use super::layout::transpose_ref;
+use super::rows::for_each_row;
 use crate::error::{shape_err, Result};
 use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
@@ -121,8 +123,9 @@ pub fn conv2d_ref(
     let (ho, wo) = out_size(&x.shape, &w.shape, stride, pad).expect("conv2d_ref: bad shapes");
     let (cin, h, wd) = (x.shape[0], x.shape[1], x.shape[2]);
     let (cout, kh, kw) = (w.shape[0], w.shape[2], w.shape[3]);
+    // Channel-major first, one output channel per row; token-major is a transpose after.
     let mut y = vec![0f32; cout * ho * wo];
-    for co in 0..cout {
+    for_each_row(&mut y, ho * wo, |co, plane| {
         for oy in 0..ho {
             for ox in 0..wo {
                 let mut acc = 0f32;
@@ -142,21 +145,16 @@ pub fn conv2d_ref(
                         }
                     }
                 }
-                let i = if out_tokens {
-                    (oy * wo + ox) * cout + co
-                } else {
-                    (co * ho + oy) * wo + ox
-                };
-                y[i] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
+                plane[oy * wo + ox] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
             }
         }
-    }
-    let shape = if out_tokens {
-        vec![ho * wo, cout]
+    });
+    let chw = HostTensor::new(&[cout, ho, wo], y);
+    if out_tokens {
+        transpose_ref(&chw, &[ho * wo, cout])
     } else {
-        vec![cout, ho, wo]
-    };
-    HostTensor::new(&shape, y)
+        chw
+    }
 }
 
 #[cfg(test)]

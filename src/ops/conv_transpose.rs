@@ -6,6 +6,7 @@
 
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
+use super::rows::for_each_row;
 use crate::error::{shape_err, Result};
 use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
@@ -74,7 +75,7 @@ pub fn conv_transpose_ref(
     let (cin, h, wd, cout) = (x.shape[0], x.shape[1], x.shape[2], w.shape[1]);
     let (ho, wo) = (h * s, wd * s);
     let mut y = vec![0f32; cout * ho * wo];
-    for co in 0..cout {
+    for_each_row(&mut y, ho * wo, |co, plane| {
         for oy in 0..ho {
             for ox in 0..wo {
                 let (iy, ix, dy, dx) = (oy / s, ox / s, oy % s, ox % s);
@@ -83,11 +84,10 @@ pub fn conv_transpose_ref(
                     acc += x.data[(ci * h + iy) * wd + ix]
                         * w.data[((ci * cout + co) * s + dy) * s + dx];
                 }
-                y[(co * ho + oy) * wo + ox] =
-                    Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
+                plane[oy * wo + ox] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
             }
         }
-    }
+    });
     HostTensor::new(&[cout, ho, wo], y)
 }
 

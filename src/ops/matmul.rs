@@ -7,6 +7,7 @@
 
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
+use super::rows::for_each_row;
 use crate::error::{shape_err, Result};
 use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
@@ -105,7 +106,7 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     Ok(c)
 }
 
-/// CPU reference of [`matmul`], plain loops in f32.
+/// CPU reference of [`matmul`], plain loops in f32 (rows shared out over the cores).
 pub fn matmul_ref(
     a: &HostTensor,
     b: &HostTensor,
@@ -119,28 +120,27 @@ pub fn matmul_ref(
     let mut out_shape = a.shape.clone();
     *out_shape.last_mut().unwrap() = n;
     let mut c = vec![0f32; batch * m * n];
-    for bt in 0..batch {
-        let ab = &a.data[bt * m * k..][..m * k];
+    for_each_row(&mut c, n, |r, row| {
+        let (bt, i) = (r / m, r % m);
+        let ar = &a.data[(bt * m + i) * k..][..k];
         let bb = &b.data[if batched { bt * k * n } else { 0 }..][..k * n];
-        for i in 0..m {
-            let row = &mut c[(bt * m + i) * n..][..n];
-            for kk in 0..k {
-                let av = ab[i * k + kk];
-                for (j, out) in row.iter_mut().enumerate() {
-                    let bv = if trans_b {
-                        bb[j * k + kk]
-                    } else {
-                        bb[kk * n + j]
-                    };
+        if trans_b {
+            // b is [N, K]: each output is the dot product of two rows.
+            for (j, out) in row.iter_mut().enumerate() {
+                *out = ar.iter().zip(&bb[j * k..][..k]).map(|(x, y)| x * y).sum();
+            }
+        } else {
+            for (kk, &av) in ar.iter().enumerate() {
+                for (out, &bv) in row.iter_mut().zip(&bb[kk * n..][..n]) {
                     *out += av * bv;
                 }
             }
-            for (j, out) in row.iter_mut().enumerate() {
-                let r = residual.map(|r| r.data[(bt * m + i) * n + j]);
-                *out = Epilogue::apply(act, *out, bias.map(|b| b.data[j]), r);
-            }
         }
-    }
+        for (j, out) in row.iter_mut().enumerate() {
+            let res = residual.map(|t| t.data[r * n + j]);
+            *out = Epilogue::apply(act, *out, bias.map(|b| b.data[j]), res);
+        }
+    });
     HostTensor::new(&out_shape, c)
 }
 

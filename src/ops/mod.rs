@@ -15,6 +15,7 @@ pub mod layout;
 pub mod matmul;
 pub mod resize;
 pub mod rope;
+pub mod rows;
 pub mod sinkhorn;
 pub mod soft_union;
 pub mod softmax;
