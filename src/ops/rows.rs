@@ -4,7 +4,7 @@
 
 /// Calls `f(row_index, row)` for every `row_len`-long row of `out`, in parallel.
 pub fn for_each_row(out: &mut [f32], row_len: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    let rows = if row_len == 0 { 0 } else { out.len() / row_len };
+    let rows = out.len().checked_div(row_len).unwrap_or(0);
     let threads = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .min(rows.max(1));
