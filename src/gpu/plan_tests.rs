@@ -1,0 +1,98 @@
+//! Tests of plans: reuse without allocation, and the errors a bad graph gets.
+
+use super::*;
+use crate::ops::elementwise::{unary, Unary};
+use crate::ops::layer_norm::layer_norm;
+use crate::ops::matmul::{matmul, Matmul};
+use crate::testing::{gpu, Rng};
+
+/// A chain x -> matmul -> gelu -> layer_norm -> scale: four temporaries.
+fn chain(pb: &mut PlanBuilder) -> (TensorId, TensorId) {
+    let mut rng = Rng::new(7);
+    let x = pb.input("x", &[33, 40], DType::F16);
+    let w = pb.constant("w", &rng.tensor(&[40, 24], 0.2, DType::F16), DType::F16);
+    let g = pb.constant("g", &rng.tensor(&[24], 1.0, DType::F16), DType::F16);
+    let h = matmul(pb, x, w, &Matmul::default()).unwrap();
+    let h = unary(pb, h, Unary::Gelu, DType::F16).unwrap();
+    let h = layer_norm(pb, h, g, g, 1e-5).unwrap();
+    let y = unary(pb, h, Unary::Scale(0.5), DType::F32).unwrap();
+    pb.keep(y);
+    (x, y)
+}
+
+#[test]
+fn running_a_built_plan_again_allocates_nothing() {
+    // A context of its own, so no other test's buffers are counted.
+    let ctx = GpuContext::new().unwrap();
+    let mut pb = PlanBuilder::new(&ctx);
+    let (x, y) = chain(&mut pb);
+    let plan = pb.finish().unwrap();
+    assert!(
+        plan.arena.slot_bytes.len() < 4,
+        "four chained temporaries need fewer than four buffers"
+    );
+    let input = Rng::new(8).tensor(&[33, 40], 1.0, DType::F16);
+    plan.write(&ctx, x, &input.data).unwrap();
+    let (buffers, pipelines) = (ctx.buffers_created(), ctx.pipelines.len());
+    for _ in 0..2 {
+        plan.run(&ctx).unwrap();
+    }
+    ctx.wait().unwrap();
+    assert_eq!(ctx.buffers_created(), buffers, "run() created buffers");
+    assert_eq!(ctx.pipelines.len(), pipelines, "run() compiled pipelines");
+    let first = plan.read(&ctx, y).unwrap();
+    plan.poison(&ctx);
+    plan.run(&ctx).unwrap();
+    assert_eq!(
+        plan.read(&ctx, y).unwrap(),
+        first,
+        "a second run must give the same result"
+    );
+}
+
+#[test]
+fn binding_one_tensor_read_only_and_read_write_is_refused() {
+    let mut pb = PlanBuilder::new(gpu());
+    let t = pb.temp("t", &[4], DType::F32);
+    let src = ShaderSource::new("any", "main", &[]);
+    let e = pb
+        .dispatch("bad", src, vec![Bind::Read(t), Bind::Write(t)], [1, 1, 1])
+        .unwrap_err();
+    assert!(
+        e.to_string().contains("both read-only and read-write"),
+        "{e}"
+    );
+}
+
+#[test]
+fn writing_an_input_and_reading_before_writing_are_refused() {
+    let mut pb = PlanBuilder::new(gpu());
+    let x = pb.input("x", &[4], DType::F32);
+    let src = ShaderSource::new("any", "main", &[]);
+    let e = pb
+        .dispatch("w", src.clone(), vec![Bind::Write(x)], [1, 1, 1])
+        .unwrap_err();
+    assert!(e.to_string().contains("input or constant"), "{e}");
+    let t = pb.temp("t", &[4], DType::F32);
+    let u = pb.temp("u", &[4], DType::F32);
+    pb.dispatch("r", src, vec![Bind::Read(t), Bind::Write(u)], [1, 1, 1])
+        .unwrap();
+    let e = pb
+        .finish()
+        .err()
+        .expect("read before write must fail")
+        .to_string();
+    assert!(e.contains("reads `t` before any dispatch writes it"), "{e}");
+}
+
+#[test]
+fn unkept_temporaries_cannot_be_read() {
+    let mut pb = PlanBuilder::new(gpu());
+    let x = pb.input("x", &[8], DType::F16);
+    let h = unary(&mut pb, x, Unary::Gelu, DType::F16).unwrap();
+    let y = unary(&mut pb, h, Unary::Silu, DType::F16).unwrap();
+    pb.keep(y);
+    let plan = pb.finish().unwrap();
+    let e = plan.read(gpu(), h).unwrap_err().to_string();
+    assert!(e.contains("was not kept"), "{e}");
+}
