@@ -207,7 +207,7 @@ mod tests {
     }
 
     #[test]
-    #[ignore = "about 30 minutes here (GPU plan on lavapipe 12, CPU reference 18.5): \
+    #[ignore = "about 16 minutes here (GPU plan on lavapipe 12, CPU reference 3.5): \
                 too slow for CI until the lavapipe kernels and the CPU reference are faster; \
                 run with `cargo test --release -- --ignored real_size`"]
     fn real_size_encoder_one_frame_gpu_plan_matches_cpu_reference() {
