@@ -52,14 +52,7 @@ pub fn group_norm(
         ));
     }
     let c = sx[0];
-    for (what, id) in [("gamma", gamma), ("beta", beta)] {
-        if pb.shape(id) != [c] || pb.dtype(id) != pb.dtype(gamma) {
-            return Err(shape_err(
-                "group_norm",
-                format!("{what} {:?} must be [{c}] for x {sx:?}", pb.shape(id)),
-            ));
-        }
-    }
+    super::check_affine(pb, "group_norm", gamma, beta, c, &sx)?;
     let label = format!("group_norm({})", pb.short(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
     let params = Bind::Params(vec![

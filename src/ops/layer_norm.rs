@@ -34,17 +34,7 @@ pub fn layer_norm(
     let dim = *sx
         .last()
         .ok_or_else(|| shape_err("layer_norm", "x is a scalar"))?;
-    for (what, id) in [("gamma", gamma), ("beta", beta)] {
-        if pb.shape(id) != [dim] {
-            return Err(shape_err(
-                "layer_norm",
-                format!("{what} {:?} must be [{dim}] for x {sx:?}", pb.shape(id)),
-            ));
-        }
-    }
-    if pb.dtype(gamma) != pb.dtype(beta) {
-        return Err(shape_err("layer_norm", "gamma and beta differ in dtype"));
-    }
+    super::check_affine(pb, "layer_norm", gamma, beta, dim, &sx)?;
     let rows = sx.iter().product::<usize>() / dim.max(1);
     let label = format!("layer_norm({})", pb.short(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));

@@ -20,7 +20,34 @@ pub mod sinkhorn;
 pub mod soft_union;
 pub mod softmax;
 
-use crate::gpu::ShaderSource;
+use crate::error::{shape_err, Result};
+use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
+
+/// Checks a norm's affine parameters: `gamma` and `beta` both [len], of one dtype.
+pub(crate) fn check_affine(
+    pb: &PlanBuilder,
+    op: &'static str,
+    gamma: TensorId,
+    beta: TensorId,
+    len: usize,
+    x_shape: &[usize],
+) -> Result<()> {
+    for (what, id) in [("gamma", gamma), ("beta", beta)] {
+        if pb.shape(id) != [len] {
+            return Err(shape_err(
+                op,
+                format!(
+                    "{what} {:?} must be [{len}] for x {x_shape:?}",
+                    pb.shape(id)
+                ),
+            ));
+        }
+    }
+    if pb.dtype(gamma) != pb.dtype(beta) {
+        return Err(shape_err(op, "gamma and beta differ in dtype"));
+    }
+    Ok(())
+}
 
 /// Workgroup sum and max over 256 invocations (`shaders/reduce.wgsl`), a part that
 /// reduction kernels put before their own file.
