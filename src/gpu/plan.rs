@@ -12,7 +12,7 @@ use super::shader::ShaderSource;
 use super::tensor::{padded_bytes, GpuTensor, TENSOR_USAGE};
 use super::timing::Timer;
 use crate::error::{Error, Result};
-use crate::tensor::{numel, DType, HostTensor};
+use crate::tensor::{DType, HostTensor};
 
 /// Names a tensor of a plan under construction, and of the plan built from it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -487,11 +487,6 @@ impl Plan {
             .map(|d| padded_bytes(&d.shape, d.dtype))
             .sum();
         own + self.arena_bytes()
-    }
-
-    /// Number of elements of `id`.
-    pub fn numel(&self, id: TensorId) -> usize {
-        numel(&self.descs[id.0].shape)
     }
 }
 

@@ -70,12 +70,6 @@ impl GpuTensor {
         Ok(())
     }
 
-    /// Fills the tensor's bytes with `byte` (0xFF makes NaN in f16 and f32).
-    pub fn fill_bytes(&self, ctx: &GpuContext, byte: u8) {
-        ctx.queue
-            .write_buffer(&self.buffer, 0, &vec![byte; self.bytes() as usize]);
-    }
-
     /// Copies the tensor back to the host as f32. Waits for the device.
     pub fn download(&self, ctx: &GpuContext) -> Result<HostTensor> {
         let size = self.bytes();
