@@ -7,6 +7,7 @@ pub mod barycentric;
 pub mod conv2d;
 pub mod conv_transpose;
 pub mod cosine;
+pub mod deform_attn;
 pub mod elementwise;
 pub mod gemm;
 pub mod group_norm;
@@ -73,6 +74,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(barycentric::shader_variants());
     v.extend(layout::shader_variants());
     v.extend(soft_union::shader_variants());
+    v.extend(deform_attn::shader_variants());
     v
 }
 

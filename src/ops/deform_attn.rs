@@ -1,0 +1,222 @@
+//! Multi-scale deformable attention (Deformable DETR's MSDeformAttn core, as mmcv's
+//! `multi_scale_deformable_attn_pytorch` computes it): every query samples `points`
+//! locations on each level around its reference point and sums them with softmax weights.
+//!
+//! - `value`: [sum_l H_l W_l, heads * head_dim], the levels' tokens one after another,
+//!   row-major within a level (the `value_proj` output).
+//! - `offsets`: [Nq, heads * levels * points * 2], (x, y) in pixels of the level
+//!   (`sampling_offsets` output, viewed as [heads, levels, points, 2]).
+//! - `logits`: [Nq, heads * levels * points] (`attention_weights` output); the softmax
+//!   runs jointly over levels x points, per head.
+//! - `refs`: [Nq, 2] f32, reference points (x, y) normalised to [0, 1].
+//! - Output: [Nq, heads * head_dim], `value`'s dtype.
+//!
+//! Sampling location `ref + offset / (W_l, H_l)`, read like `grid_sample(bilinear, zeros,
+//! align_corners=False)`: pixel `loc * (W_l, H_l) - 0.5`, corners outside the map are 0.
+
+use super::rows::for_each_row;
+use crate::error::{shape_err, Result};
+use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::tensor::{DType, HostTensor};
+
+const SHADER: &str = include_str!("../../shaders/deform_attn.wgsl");
+
+/// Most levels the kernel takes.
+pub const MAX_LEVELS: usize = 4;
+/// Invocations per workgroup (one per query and head).
+const WG: u32 = 64;
+
+/// The geometry of one deformable attention.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DeformAttn {
+    pub heads: usize,
+    pub points: usize,
+    /// (H_l, W_l) of each level, in the order of `value`'s rows.
+    pub levels: Vec<(usize, usize)>,
+}
+
+impl DeformAttn {
+    /// Rows of `value`: sum of H_l W_l.
+    pub fn values(&self) -> usize {
+        self.levels.iter().map(|(h, w)| h * w).sum()
+    }
+
+    /// Sampling points per query and head: levels x points.
+    pub fn samples(&self) -> usize {
+        self.levels.len() * self.points
+    }
+
+    /// Checks the four inputs' shapes; returns (Nq, head_dim).
+    fn check(
+        &self,
+        sv: &[usize],
+        so: &[usize],
+        sl: &[usize],
+        sr: &[usize],
+    ) -> Result<(usize, usize)> {
+        let (h, s) = (self.heads, self.samples());
+        let bad = |d: &str| {
+            shape_err(
+                "deform_attn",
+                format!("value {sv:?}, offsets {so:?}, logits {sl:?}, refs {sr:?}, {self:?}: {d}"),
+            )
+        };
+        if h == 0 || self.points == 0 || self.levels.is_empty() || self.levels.len() > MAX_LEVELS {
+            return Err(bad("need heads and points > 0 and 1..=4 levels"));
+        }
+        if self.levels.iter().any(|&(a, b)| a == 0 || b == 0) {
+            return Err(bad("every level needs a non-empty map"));
+        }
+        if sv.len() != 2
+            || sv[0] != self.values()
+            || sv[1] % h != 0
+            || !(sv[1] / h).is_multiple_of(4)
+        {
+            return Err(bad(
+                "value must be [sum H_l W_l, heads * head_dim], head_dim a multiple of 4",
+            ));
+        }
+        let nq = sr.first().copied().unwrap_or(0);
+        if sr != [nq, 2] || nq == 0 || so != [nq, h * s * 2] || sl != [nq, h * s] {
+            return Err(bad(
+                "need refs [Nq, 2], offsets [Nq, heads*L*P*2], logits [Nq, heads*L*P]",
+            ));
+        }
+        Ok((nq, sv[1] / h))
+    }
+}
+
+fn source(head_dim: usize, t: DType) -> ShaderSource {
+    ShaderSource::new("deform_attn", "main", &[SHADER])
+        .u32("HEAD_DIM", head_dim as u32)
+        .alias("T", t.wgsl())
+}
+
+/// The variants the model uses (head dims 16 and 32), for shader validation.
+pub fn shader_variants() -> Vec<ShaderSource> {
+    [16, 32, 64]
+        .iter()
+        .flat_map(|&d| [source(d, DType::F16), source(d, DType::F32)])
+        .collect()
+}
+
+/// Records the deformable attention; see the module doc for the layouts.
+pub fn deform_attn(
+    pb: &mut PlanBuilder,
+    value: TensorId,
+    offsets: TensorId,
+    logits: TensorId,
+    refs: TensorId,
+    opt: &DeformAttn,
+) -> Result<TensorId> {
+    let (nq, head_dim) = opt.check(
+        pb.shape(value),
+        pb.shape(offsets),
+        pb.shape(logits),
+        pb.shape(refs),
+    )?;
+    let t = pb.dtype(value);
+    if pb.dtype(offsets) != t || pb.dtype(logits) != t || pb.dtype(refs) != DType::F32 {
+        return Err(shape_err(
+            "deform_attn",
+            "value, offsets and logits must share a dtype, and refs be f32",
+        ));
+    }
+    let label = format!("deform_attn({}, {})", pb.short(value), pb.short(offsets));
+    let out = pb.temp(&label, &[nq, opt.heads * head_dim], t);
+    let mut params = vec![
+        nq as u32,
+        opt.heads as u32,
+        opt.levels.len() as u32,
+        opt.points as u32,
+    ];
+    let mut start = 0;
+    for l in 0..MAX_LEVELS {
+        let (h, w) = opt.levels.get(l).copied().unwrap_or((0, 0));
+        params.extend([h as u32, w as u32, start as u32, 0]);
+        start += h * w;
+    }
+    let binds = vec![
+        Bind::Params(params),
+        Bind::Read(value),
+        Bind::Read(offsets),
+        Bind::Read(logits),
+        Bind::Read(refs),
+        Bind::Write(out),
+    ];
+    let groups = grid_1d(pb.ctx(), ((nq * opt.heads) as u32).div_ceil(WG));
+    pb.dispatch(&label, source(head_dim, t), binds, groups)?;
+    Ok(out)
+}
+
+/// CPU reference of [`deform_attn`], f32, in the reference's order of operations.
+pub fn deform_attn_ref(
+    value: &HostTensor,
+    offsets: &HostTensor,
+    logits: &HostTensor,
+    refs: &HostTensor,
+    opt: &DeformAttn,
+) -> Result<HostTensor> {
+    let (nq, d) = opt.check(&value.shape, &offsets.shape, &logits.shape, &refs.shape)?;
+    let (heads, s, p) = (opt.heads, opt.samples(), opt.points);
+    let row = heads * d;
+    let mut starts = vec![0];
+    for (h, w) in &opt.levels {
+        starts.push(starts.last().unwrap() + h * w);
+    }
+    let mut out = vec![0f32; nq * row];
+    for_each_row(&mut out, row, |q, o| {
+        let (rx, ry) = (refs.data[2 * q], refs.data[2 * q + 1]);
+        for h in 0..heads {
+            let lg = &logits.data[(q * heads + h) * s..][..s];
+            let mx = lg.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+            let den: f32 = lg.iter().map(|v| (v - mx).exp()).sum();
+            let acc = &mut o[h * d..][..d];
+            for (l, &(hl, wl)) in opt.levels.iter().enumerate() {
+                let (fw, fh) = (wl as f32, hl as f32);
+                for pt in 0..p {
+                    let j = l * p + pt;
+                    let a = (lg[j] - mx).exp() / den;
+                    let off = &offsets.data[((q * heads + h) * s + j) * 2..][..2];
+                    let x = (rx + off[0] / fw) * fw - 0.5;
+                    let y = (ry + off[1] / fh) * fh - 0.5;
+                    let (x0, y0) = (x.floor(), y.floor());
+                    let (fx, fy) = (x - x0, y - y0);
+                    for (dy, wy) in [(0, 1.0 - fy), (1, fy)] {
+                        for (dx, wx) in [(0, 1.0 - fx), (1, fx)] {
+                            let (cx, cy) = (x0 as i64 + dx, y0 as i64 + dy);
+                            if cx < 0 || cy < 0 || cx >= wl as i64 || cy >= hl as i64 {
+                                continue;
+                            }
+                            let r = starts[l] + cy as usize * wl + cx as usize;
+                            let v = &value.data[r * row + h * d..][..d];
+                            for (o, v) in acc.iter_mut().zip(v) {
+                                *o += a * wx * wy * v;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    });
+    Ok(HostTensor::new(&[nq, row], out))
+}
+
+/// Reference points (x + 0.5) / W, (y + 0.5) / H of every token of every level, in
+/// `value`'s order: the pixel decoder's self-attention queries.
+pub fn reference_points(levels: &[(usize, usize)]) -> HostTensor {
+    let mut v = Vec::new();
+    for &(h, w) in levels {
+        for y in 0..h {
+            for x in 0..w {
+                v.push((x as f32 + 0.5) / w as f32);
+                v.push((y as f32 + 0.5) / h as f32);
+            }
+        }
+    }
+    HostTensor::new(&[v.len() / 2, 2], v)
+}
+
+#[cfg(test)]
+#[path = "deform_attn_tests.rs"]
+mod tests;

@@ -1,0 +1,167 @@
+use super::*;
+use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+
+/// Random inputs for `opt` with `nq` queries; offsets of `spread` pixels push some
+/// sampling points outside their maps.
+fn inputs(opt: &DeformAttn, nq: usize, head_dim: usize, spread: f32, t: DType) -> [HostTensor; 4] {
+    let mut rng = Rng::new(seed());
+    let (h, s) = (opt.heads, opt.samples());
+    let refs = HostTensor::new(&[nq, 2], (0..2 * nq).map(|_| rng.uniform()).collect());
+    [
+        rng.tensor(&[opt.values(), h * head_dim], 1.0, t),
+        rng.tensor(&[nq, h * s * 2], spread, t),
+        rng.tensor(&[nq, h * s], 1.0, t),
+        refs,
+    ]
+}
+
+fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType) -> HostTensor {
+    let mut pb = PlanBuilder::new(gpu());
+    let ids = [
+        pb.input("value", &x[0].shape, t),
+        pb.input("offsets", &x[1].shape, t),
+        pb.input("logits", &x[2].shape, t),
+        pb.input("refs", &x[3].shape, DType::F32),
+    ];
+    let out = deform_attn(&mut pb, ids[0], ids[1], ids[2], ids[3], opt).unwrap();
+    pb.keep(out);
+    let plan = pb.finish().unwrap();
+    let feed: Vec<(TensorId, &HostTensor)> = ids.iter().copied().zip(x.iter()).collect();
+    run_plan(&plan, &feed, out)
+}
+
+#[test]
+fn cpu_reference_matches_torch_grid_sample_fixture() {
+    // tests/fixtures/deform_attn_torch.json: tools/make_deform_attn_fixture.py, PyTorch's
+    // F.grid_sample(bilinear, zeros, align_corners=False) on three non-square levels.
+    let fx: serde_json::Value =
+        serde_json::from_str(include_str!("../../tests/fixtures/deform_attn_torch.json")).unwrap();
+    let nums = |k: &str| -> Vec<f32> {
+        fx[k]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect()
+    };
+    let levels: Vec<(usize, usize)> = fx["levels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|l| {
+            (
+                l[0].as_u64().unwrap() as usize,
+                l[1].as_u64().unwrap() as usize,
+            )
+        })
+        .collect();
+    let opt = DeformAttn {
+        heads: fx["heads"].as_u64().unwrap() as usize,
+        points: fx["points"].as_u64().unwrap() as usize,
+        levels,
+    };
+    assert!(fx["points_partly_outside"].as_u64().unwrap() > 0);
+    let refs = nums("refs");
+    let nq = refs.len() / 2;
+    let (h, s) = (opt.heads, opt.samples());
+    let value = nums("value");
+    let row = value.len() / opt.values();
+    let x = [
+        HostTensor::new(&[opt.values(), row], value),
+        HostTensor::new(&[nq, h * s * 2], nums("offsets")),
+        HostTensor::new(&[nq, h * s], nums("logits")),
+        HostTensor::new(&[nq, 2], refs),
+    ];
+    let want = HostTensor::new(&[nq, row], nums("out"));
+    let got = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
+    // Both f32; the sums run in a different order.
+    assert_close("deform_attn_ref vs torch", &got, &want, 1e-5, 1e-5);
+    // The GPU kernel in f32 on the same fixture.
+    let gpu_out = run_gpu(&opt, &x, DType::F32);
+    assert_close("deform_attn gpu f32 vs torch", &gpu_out, &want, 1e-5, 1e-5);
+}
+
+#[test]
+fn matches_reference_at_the_pixel_decoders_shapes() {
+    // The real pixel decoder: 16x16, 32x32, 64x64, 8 heads x 32, 4 points, 5376 queries;
+    // and an odd geometry (levels not multiples of anything, 3 queries short of a
+    // workgroup multiple).
+    let cases = [
+        (
+            DeformAttn {
+                heads: 8,
+                points: 4,
+                levels: vec![(16, 16), (32, 32), (64, 64)],
+            },
+            32,
+            None,
+        ),
+        (
+            DeformAttn {
+                heads: 3,
+                points: 3,
+                levels: vec![(5, 7), (3, 2), (9, 4)],
+            },
+            16,
+            Some(61),
+        ),
+    ];
+    for (opt, head_dim, nq) in cases {
+        let nq = nq.unwrap_or(opt.values());
+        let x = inputs(&opt, nq, head_dim, 4.0, DType::F16);
+        let got = run_gpu(&opt, &x, DType::F16);
+        let want = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
+        // f16 output of an f32 sum of a dozen f16 terms.
+        assert_close(
+            &format!("deform_attn {:?}", opt.levels),
+            &got,
+            &want,
+            2e-3,
+            1e-2,
+        );
+    }
+}
+
+#[test]
+fn points_far_outside_every_map_give_zero() {
+    let opt = DeformAttn {
+        heads: 2,
+        points: 2,
+        levels: vec![(4, 4), (2, 2)],
+    };
+    let mut x = inputs(&opt, 5, 8, 1.0, DType::F32);
+    for v in x[1].data.iter_mut() {
+        *v = 1e4 * v.signum();
+    }
+    let got = run_gpu(&opt, &x, DType::F32);
+    assert!(got.data.iter().all(|&v| v == 0.0), "{:?}", &got.data[..8]);
+}
+
+#[test]
+fn reference_points_are_pixel_centres() {
+    let r = reference_points(&[(2, 4)]);
+    assert_eq!(r.shape, [8, 2]);
+    assert_eq!(&r.data[..4], &[0.125, 0.25, 0.375, 0.25]);
+    assert_eq!(&r.data[14..], &[0.875, 0.75]);
+}
+
+#[test]
+fn bad_shapes_are_errors() {
+    let opt = DeformAttn {
+        heads: 2,
+        points: 4,
+        levels: vec![(4, 4)],
+    };
+    let mut pb = PlanBuilder::new(gpu());
+    let v = pb.input("v", &[15, 16], DType::F16);
+    let o = pb.input("o", &[3, 16], DType::F16);
+    let l = pb.input("l", &[3, 8], DType::F16);
+    let r = pb.input("r", &[3, 2], DType::F32);
+    let e = deform_attn(&mut pb, v, o, l, r, &opt)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("deform_attn:") && e.contains("[15, 16]"),
+        "{e}"
+    );
+}
