@@ -69,7 +69,7 @@ impl DeformAttn {
         }
         if sv.len() != 2
             || sv[0] != self.values()
-            || sv[1] % h != 0
+            || !sv[1].is_multiple_of(h)
             || !(sv[1] / h).is_multiple_of(4)
         {
             return Err(bad(
