@@ -19,6 +19,7 @@ const OP_SIGMOID: u32 = 2u;
 const OP_SILU: u32 = 3u;
 const OP_SCALE: u32 = 4u;
 const OP_ONE_MINUS: u32 = 5u;
+const OP_SIGMOID_BELOW_HALF: u32 = 6u;
 const OP_ADD: u32 = 16u;
 const OP_MUL: u32 = 17u;
 const OP_SWIGLU: u32 = 18u;
@@ -42,6 +43,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         r = x * p.scale;
     } else if (OP == OP_ONE_MINUS) {
         r = 1.0 - x;
+    } else if (OP == OP_SIGMOID_BELOW_HALF) {
+        r = select(0.0, 1.0, sigmoid(x) < 0.5);
     } else if (OP >= OP_ADD) {
         let v = f32(b[i % p.nb]);
         if (OP == OP_ADD) {

@@ -66,6 +66,26 @@ pub struct OtConfig {
     pub levels: Vec<usize>,
 }
 
+/// The Mask2Former-style decode head: the pixel decoder (deformable attention over the
+/// three coarsest levels p4, p3, p2, then an FPN step onto p1) and the transformer decoder
+/// (one query per text anchor).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DecodeHeadConfig {
+    pub width: usize,
+    /// Heads of every attention in the head (deformable, cross and self).
+    pub heads: usize,
+    pub ffn_hidden: usize,
+    pub pixel_layers: usize,
+    pub decoder_layers: usize,
+    /// Sampling points per level of the deformable attention.
+    pub points: usize,
+    pub gn_groups: usize,
+    pub gn_eps: f32,
+    pub ln_eps: f32,
+    /// Sine positional encoding: `temperature^(2 (i / 2) / (width / 2))`.
+    pub pos_temperature: f32,
+}
+
 /// The whole model.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Config {
@@ -77,6 +97,7 @@ pub struct Config {
     pub context: ContextDecoderConfig,
     pub scene: SceneConfig,
     pub ot: OtConfig,
+    pub decode: DecodeHeadConfig,
     /// CLIP normalisation of 0..255 RGB.
     pub rgb_mean: [f32; 3],
     pub rgb_std: [f32; 3],
@@ -126,6 +147,18 @@ impl Config {
                 lambda: 0.5,
                 levels: vec![2, 3, 4],
             },
+            decode: DecodeHeadConfig {
+                width: 256,
+                heads: 8,
+                ffn_hidden: 1536,
+                pixel_layers: 6,
+                decoder_layers: 9,
+                points: 4,
+                gn_groups: 32,
+                gn_eps: 1e-5,
+                ln_eps: 1e-5,
+                pos_temperature: 10000.0,
+            },
             rgb_mean: [
                 0.481_454_66 * 255.0,
                 0.457_827_5 * 255.0,
@@ -162,6 +195,15 @@ impl Config {
             mlp_hidden: 32,
             ln_eps: 1e-5,
         };
+        c.decode = DecodeHeadConfig {
+            width: 32,
+            heads: 2,
+            ffn_hidden: 48,
+            pixel_layers: 2,
+            decoder_layers: 3,
+            gn_groups: 8,
+            ..c.decode
+        };
         c
     }
 
@@ -190,6 +232,7 @@ impl Config {
     pub fn validate(&self) -> Result<()> {
         let b = &self.backbone;
         let c = &self.context;
+        let d = &self.decode;
         let checks = [
             (
                 self.patch_size > 0 && self.image_size.is_multiple_of(self.patch_size),
@@ -224,6 +267,29 @@ impl Config {
                 "OT levels are pyramid levels 1..=4",
             ),
             (self.ot.eps > 0.0, "OT eps must be positive"),
+            (
+                d.heads > 0
+                    && d.width.is_multiple_of(d.heads)
+                    && (d.width / d.heads.max(1)).is_multiple_of(4),
+                "decode width must divide by heads into multiples of 4",
+            ),
+            (
+                d.gn_groups > 0 && d.width.is_multiple_of(d.gn_groups),
+                "decode width must divide by gn_groups",
+            ),
+            (
+                d.width.is_multiple_of(4),
+                "decode width must be a multiple of 4 (sine encoding: sin/cos pairs per axis)",
+            ),
+            (
+                self.grid().is_multiple_of(2) && d.points > 0,
+                "the token grid must be even (p4 is half of it) and points positive",
+            ),
+            (
+                (1..=crate::ops::seg_map::MAX_QUERIES).contains(&self.scene.anchors)
+                    && self.class_names.len() == self.scene.anchors,
+                "one query per class, at most 16",
+            ),
         ];
         for (ok, what) in checks {
             if !ok {

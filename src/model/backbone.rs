@@ -106,7 +106,7 @@ fn block<B: Backend>(
     )?;
     let q = be.rope(&q, &rope.0, &rope.1, b.heads, 1)?;
     let k = be.rope(&k, &rope.0, &rope.1, b.heads, 1)?;
-    let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5))?;
+    let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5), None)?;
     let a = norm(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps)?;
     let x = linear(
         be,

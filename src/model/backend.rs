@@ -4,6 +4,7 @@
 
 use crate::error::Result;
 use crate::ops::activation::Activation;
+use crate::ops::deform_attn::DeformAttn;
 use crate::ops::elementwise::{Binary, Unary};
 use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::Sinkhorn;
@@ -61,7 +62,8 @@ pub trait Backend {
         beta: &Self::T,
         eps: f32,
     ) -> Result<Self::T>;
-    /// Fused multi-head attention without a mask; `scale` multiplies q . k.
+    /// Fused multi-head attention; `scale` multiplies q . k. `mask` [Nq, Nk]: 1 hides a
+    /// key (a query with every key hidden attends to all), shared by the heads.
     fn attention(
         &mut self,
         q: &Self::T,
@@ -69,7 +71,29 @@ pub trait Backend {
         v: &Self::T,
         heads: usize,
         scale: f32,
+        mask: Option<&Self::T>,
     ) -> Result<Self::T>;
+    /// `act(GroupNorm(groups)(x))` of a [C, H, W] map.
+    fn group_norm(
+        &mut self,
+        x: &Self::T,
+        gamma: &Self::T,
+        beta: &Self::T,
+        groups: usize,
+        eps: f32,
+        act: Activation,
+    ) -> Result<Self::T>;
+    /// Multi-scale deformable attention, layouts of [`crate::ops::deform_attn`].
+    fn deform_attn(
+        &mut self,
+        value: &Self::T,
+        offsets: &Self::T,
+        logits: &Self::T,
+        refs: &Self::T,
+        opt: &DeformAttn,
+    ) -> Result<Self::T>;
+    /// `softmax(cls)[:, :C] . sigmoid(mask)`: [Q, C+1] x [Q, H, W] -> [C, H, W] f32.
+    fn seg_map(&mut self, cls: &Self::T, mask: &Self::T) -> Result<Self::T>;
     /// EVA02 RoPE on tokens `start..start + cos rows`.
     fn rope(
         &mut self,

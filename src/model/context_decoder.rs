@@ -89,6 +89,7 @@ fn attend<B: Backend>(
         &vp,
         cd.heads,
         ((cd.width / cd.heads) as f32).powf(-0.5),
+        None,
     )?;
     linear(
         be,

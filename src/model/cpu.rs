@@ -7,12 +7,13 @@ use super::backend::{Backend, ConvSpec};
 use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
+use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary_ref, unary_ref, Binary, Unary};
 use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::{log_ref, Sinkhorn};
 use crate::ops::{
-    attention, barycentric, conv2d, conv_transpose, cosine, layer_norm, layout, matmul, resize,
-    rope, soft_union, softmax,
+    attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
+    resize, rope, seg_map, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -101,8 +102,36 @@ impl Backend for CpuBackend<'_> {
         v: &HostTensor,
         heads: usize,
         scale: f32,
+        mask: Option<&HostTensor>,
     ) -> Result<HostTensor> {
-        Ok(attention::attention_ref(q, k, v, heads, scale, None))
+        Ok(attention::attention_ref(q, k, v, heads, scale, mask))
+    }
+
+    fn group_norm(
+        &mut self,
+        x: &HostTensor,
+        gamma: &HostTensor,
+        beta: &HostTensor,
+        groups: usize,
+        eps: f32,
+        act: Activation,
+    ) -> Result<HostTensor> {
+        Ok(group_norm::group_norm_ref(x, gamma, beta, groups, eps, act))
+    }
+
+    fn deform_attn(
+        &mut self,
+        value: &HostTensor,
+        offsets: &HostTensor,
+        logits: &HostTensor,
+        refs: &HostTensor,
+        opt: &DeformAttn,
+    ) -> Result<HostTensor> {
+        deform_attn::deform_attn_ref(value, offsets, logits, refs, opt)
+    }
+
+    fn seg_map(&mut self, cls: &HostTensor, mask: &HostTensor) -> Result<HostTensor> {
+        seg_map::seg_map_ref(cls, mask)
     }
 
     fn rope(

@@ -8,13 +8,14 @@ use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
+use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary, unary, Binary, Unary};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
-    attention, barycentric, conv2d, conv_transpose, cosine, layer_norm, layout, matmul, resize,
-    rope, sinkhorn, soft_union, softmax,
+    attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
+    resize, rope, seg_map, sinkhorn, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -172,14 +173,42 @@ impl Backend for GpuBackend<'_, '_> {
         v: &TensorId,
         heads: usize,
         scale: f32,
+        mask: Option<&TensorId>,
     ) -> Result<TensorId> {
         let opt = attention::Attention {
             heads,
             scale,
-            mask: None,
+            mask: mask.copied(),
             kernel: attention::Kernel::Auto,
         };
         attention::attention(&mut self.pb, *q, *k, *v, &opt)
+    }
+
+    fn group_norm(
+        &mut self,
+        x: &TensorId,
+        gamma: &TensorId,
+        beta: &TensorId,
+        groups: usize,
+        eps: f32,
+        act: Activation,
+    ) -> Result<TensorId> {
+        group_norm::group_norm(&mut self.pb, *x, *gamma, *beta, groups, eps, act)
+    }
+
+    fn deform_attn(
+        &mut self,
+        value: &TensorId,
+        offsets: &TensorId,
+        logits: &TensorId,
+        refs: &TensorId,
+        opt: &DeformAttn,
+    ) -> Result<TensorId> {
+        deform_attn::deform_attn(&mut self.pb, *value, *offsets, *logits, *refs, opt)
+    }
+
+    fn seg_map(&mut self, cls: &TensorId, mask: &TensorId) -> Result<TensorId> {
+        seg_map::seg_map(&mut self.pb, *cls, *mask)
     }
 
     fn rope(
@@ -199,6 +228,9 @@ impl Backend for GpuBackend<'_, '_> {
     }
 
     fn cast(&mut self, x: &TensorId, dtype: DType) -> Result<TensorId> {
+        if self.pb.dtype(*x) == dtype {
+            return Ok(*x);
+        }
         unary(&mut self.pb, *x, Unary::Cast, dtype)
     }
 

@@ -38,3 +38,66 @@ pub fn linear<B: Backend>(
     };
     be.linear(x, &w, b.as_ref(), act, residual)
 }
+
+/// `residual + out_proj(attention(q_proj(q), k_proj(k), v_proj(v)))`, PyTorch's
+/// `nn.MultiheadAttention` (its packed `in_proj` stored as `{name}.{q,k,v}_proj`, all
+/// with biases), scale head_dim^-0.5. `mask`: see [`Backend::attention`].
+#[allow(clippy::too_many_arguments)]
+pub fn mha<B: Backend>(
+    be: &mut B,
+    name: &str,
+    q: &B::T,
+    k: &B::T,
+    v: &B::T,
+    heads: usize,
+    mask: Option<&B::T>,
+    residual: &B::T,
+) -> Result<B::T> {
+    let proj = |be: &mut B, x: &B::T, p: &str| {
+        linear(
+            be,
+            x,
+            &format!("{name}.{p}"),
+            Bias::Own,
+            Activation::None,
+            None,
+        )
+    };
+    let (qp, kp, vp) = (
+        proj(be, q, "q_proj")?,
+        proj(be, k, "k_proj")?,
+        proj(be, v, "v_proj")?,
+    );
+    let width = be.shape(&qp)[1];
+    let scale = ((width / heads) as f32).powf(-0.5);
+    let a = be.attention(&qp, &kp, &vp, heads, scale, mask)?;
+    linear(
+        be,
+        &a,
+        &format!("{name}.out_proj"),
+        Bias::Own,
+        Activation::None,
+        Some(residual),
+    )
+}
+
+/// mmcv's FFN with identity: `x + fc2(relu(fc1(x)))`, `{name}.layers.0.0` and
+/// `{name}.layers.1`.
+pub fn ffn<B: Backend>(be: &mut B, name: &str, x: &B::T) -> Result<B::T> {
+    let h = linear(
+        be,
+        x,
+        &format!("{name}.layers.0.0"),
+        Bias::Own,
+        Activation::Relu,
+        None,
+    )?;
+    linear(
+        be,
+        &h,
+        &format!("{name}.layers.1"),
+        Bias::Own,
+        Activation::None,
+        Some(x),
+    )
+}

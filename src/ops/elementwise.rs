@@ -24,6 +24,9 @@ pub enum Unary {
     Scale(f32),
     /// 1 - x: the cosine cost of OT.
     OneMinus,
+    /// 1 where sigmoid(x) < 0.5, else 0: the keys a Mask2Former layer hides, from the
+    /// previous mask logits.
+    SigmoidBelowHalf,
 }
 
 /// Two-input ops; `b` repeats over `a`'s leading dims.
@@ -44,6 +47,7 @@ impl Unary {
             Unary::Silu => 3,
             Unary::Scale(_) => 4,
             Unary::OneMinus => 5,
+            Unary::SigmoidBelowHalf => 6,
         }
     }
 
@@ -56,6 +60,7 @@ impl Unary {
             Unary::Silu => silu(x),
             Unary::Scale(s) => x * s,
             Unary::OneMinus => 1.0 - x,
+            Unary::SigmoidBelowHalf => f32::from(sigmoid(x) < 0.5),
         }
     }
 }
@@ -90,7 +95,7 @@ fn source(code: u32, ta: DType, tb: DType, ty: DType) -> ShaderSource {
 /// Every variant the ops below can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
-    for code in [0, 1, 2, 3, 4, 5, 16, 17, 18] {
+    for code in [0, 1, 2, 3, 4, 5, 6, 16, 17, 18] {
         for (ta, ty) in [
             (DType::F16, DType::F16),
             (DType::F16, DType::F32),
@@ -210,6 +215,7 @@ mod tests {
             Unary::Scale(0.125),
             Unary::Cast,
             Unary::OneMinus,
+            Unary::SigmoidBelowHalf,
         ] {
             check_unary(op, &[1000, 37], DType::F16, &mut rng);
         }

@@ -17,6 +17,7 @@ pub mod matmul;
 pub mod resize;
 pub mod rope;
 pub mod rows;
+pub mod seg_map;
 pub mod sinkhorn;
 pub mod soft_union;
 pub mod softmax;
@@ -75,6 +76,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(layout::shader_variants());
     v.extend(soft_union::shader_variants());
     v.extend(deform_attn::shader_variants());
+    v.extend(seg_map::shader_variants());
     v
 }
 

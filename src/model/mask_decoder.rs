@@ -1,0 +1,218 @@
+//! The transformer decoder and prediction heads (`decode_head`, tqt's `tqtHead` on
+//! Mask2Former): one query per text anchor, masked cross-attention to the pixel
+//! decoder's memory levels in turn, and the semantic map.
+//!
+//! ```text
+//! query = text_proj(T)   (Linear, ReLU, Linear);  qpos = query_embed
+//! level l: src_l = memory_l + level_embed[l], key_l = src_l + sine(H_l, W_l)
+//! head(query) -> class = cls_embed(post_norm(query)),
+//!                mask  = mask_embed(post_norm(query)) . mask_features,
+//!                hide  = sigmoid(bilinear(mask -> next level's size)) < 0.5
+//! layer i (level i % 3):
+//!   query = LN0(MHA(q = query + qpos, k = key_l, v = src_l, hide))
+//!   query = LN1(MHA(q = k = query + qpos, v = query))
+//!   query = LN2(FFN(query))
+//! seg = softmax(class)[:, :C] . sigmoid(mask)     after the last layer
+//! ```
+//! Prediction i (`dec.{i}.class` [Q, C + 1], `dec.{i}.mask` [Q, H1, W1]) is made after
+//! i layers. A query whose mask hides every key attends to all of them.
+
+use super::backend::Backend;
+use super::layers::{ffn, linear, mha, norm, Bias};
+use super::pixel_decoder::{embedding_row, ffn_specs, mha_specs, position, PixelOut};
+use super::weights::{linear_specs, norm_specs, Init, Spec};
+use crate::config::Config;
+use crate::error::Result;
+use crate::ops::activation::Activation;
+use crate::ops::elementwise::{Binary, Unary};
+use crate::ops::resize::Mode;
+use crate::tensor::DType;
+
+const PREFIX: &str = "decode_head";
+
+/// Every weight of the transformer decoder and the heads.
+pub fn specs(c: &Config) -> Vec<Spec> {
+    let (d, e, q) = (&c.decode, c.backbone.embed_dim, c.scene.anchors);
+    let w = d.width;
+    let mut s = Vec::new();
+    linear_specs(&mut s, &format!("{PREFIX}.text_proj.0"), e, w, true);
+    linear_specs(&mut s, &format!("{PREFIX}.text_proj.2"), w, w, true);
+    s.push(Spec::new(
+        format!("{PREFIX}.query_embed.weight"),
+        &[q, w],
+        Init::Normal(1.0),
+    ));
+    s.push(Spec::new(
+        format!("{PREFIX}.level_embed.weight"),
+        &[3, w],
+        Init::Normal(1.0),
+    ));
+    for i in 0..d.decoder_layers {
+        let ln = format!("{PREFIX}.transformer_decoder.layers.{i}");
+        mha_specs(&mut s, &format!("{ln}.attentions.0"), w);
+        mha_specs(&mut s, &format!("{ln}.attentions.1"), w);
+        ffn_specs(&mut s, &format!("{ln}.ffns.0"), w, d.ffn_hidden);
+        for n in 0..3 {
+            norm_specs(&mut s, &format!("{ln}.norms.{n}"), w);
+        }
+    }
+    norm_specs(
+        &mut s,
+        &format!("{PREFIX}.transformer_decoder.post_norm"),
+        w,
+    );
+    linear_specs(
+        &mut s,
+        &format!("{PREFIX}.cls_embed"),
+        w,
+        c.class_names.len() + 1,
+        true,
+    );
+    for m in [0, 2, 4] {
+        linear_specs(&mut s, &format!("{PREFIX}.mask_embed.{m}"), w, w, true);
+    }
+    s
+}
+
+/// One prediction: class logits [Q, C + 1], mask logits [Q, H1, W1], and, when `hide_at`
+/// names a level size, the keys the next layer hides there [Q, H_l * W_l].
+struct Prediction<T> {
+    class: T,
+    mask: T,
+    hide: Option<T>,
+}
+
+fn predict<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    query: &B::T,
+    mask_features: &B::T,
+    hide_at: Option<(usize, usize)>,
+) -> Result<Prediction<B::T>> {
+    let h = norm(
+        be,
+        query,
+        &format!("{PREFIX}.transformer_decoder.post_norm"),
+        c.decode.ln_eps,
+    )?;
+    let class = linear(
+        be,
+        &h,
+        &format!("{PREFIX}.cls_embed"),
+        Bias::Own,
+        Activation::None,
+        None,
+    )?;
+    let mut m = h;
+    for (i, act) in [
+        (0, Activation::Relu),
+        (2, Activation::Relu),
+        (4, Activation::None),
+    ] {
+        m = linear(
+            be,
+            &m,
+            &format!("{PREFIX}.mask_embed.{i}"),
+            Bias::Own,
+            act,
+            None,
+        )?;
+    }
+    let fs = be.shape(mask_features);
+    let flat = be.reshape(mask_features, &[fs[0], fs[1] * fs[2]])?;
+    let q = be.shape(query)[0];
+    let mask = be.matmul(&m, &flat)?;
+    let mask = be.reshape(&mask, &[q, fs[1], fs[2]])?;
+    let hide = match hide_at {
+        Some((hl, wl)) => {
+            let small = be.resize(&mask, (hl, wl), Mode::Bilinear)?;
+            let small = be.reshape(&small, &[q, hl * wl])?;
+            Some(be.unary(&small, Unary::SigmoidBelowHalf)?)
+        }
+        None => None,
+    };
+    Ok(Prediction { class, mask, hide })
+}
+
+/// Runs the decoder on the pixel decoder's output and the refined text T [anchors, E];
+/// dumps `dec.{i}.class`, `dec.{i}.mask` and `seg.logits128`. Returns the semantic map
+/// [C, H1, W1] f32.
+pub fn forward<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    px: &PixelOut<B::T>,
+    text: &B::T,
+) -> Result<B::T> {
+    let d = &c.decode;
+    let mut src = Vec::new();
+    let mut key = Vec::new();
+    for (l, &(h, w)) in px.sizes.iter().enumerate() {
+        let lvl = embedding_row(be, &format!("{PREFIX}.level_embed.weight"), l)?;
+        let s = be.binary(&px.memory[l], &lvl, Binary::Add)?;
+        let p = position(be, c, &format!("{PREFIX}.position.{l}"), h, w)?;
+        key.push(be.binary(&s, &p, Binary::Add)?);
+        src.push(s);
+    }
+    let q = linear(
+        be,
+        text,
+        &format!("{PREFIX}.text_proj.0"),
+        Bias::Own,
+        Activation::Relu,
+        None,
+    )?;
+    let q = linear(
+        be,
+        &q,
+        &format!("{PREFIX}.text_proj.2"),
+        Bias::Own,
+        Activation::None,
+        None,
+    )?;
+    let mut query = be.cast(&q, DType::F16)?;
+    let qpos = be.weight(&format!("{PREFIX}.query_embed.weight"))?;
+    let levels = px.sizes.len();
+    let dump = |be: &mut B, i: usize, p: &Prediction<B::T>| -> Result<()> {
+        be.dump(&format!("dec.{i}.class"), &p.class)?;
+        be.dump(&format!("dec.{i}.mask"), &p.mask)
+    };
+    let hide_at = |i: usize| (i < d.decoder_layers).then(|| px.sizes[i % levels]);
+    let mut pred = predict(be, c, &query, &px.mask_features, hide_at(0))?;
+    dump(be, 0, &pred)?;
+    for i in 0..d.decoder_layers {
+        let l = i % levels;
+        let ln = format!("{PREFIX}.transformer_decoder.layers.{i}");
+        let qp = be.binary(&query, &qpos, Binary::Add)?;
+        let hide = pred.hide.as_ref();
+        query = mha(
+            be,
+            &format!("{ln}.attentions.0"),
+            &qp,
+            &key[l],
+            &src[l],
+            d.heads,
+            hide,
+            &query,
+        )?;
+        query = norm(be, &query, &format!("{ln}.norms.0"), d.ln_eps)?;
+        let qp = be.binary(&query, &qpos, Binary::Add)?;
+        query = mha(
+            be,
+            &format!("{ln}.attentions.1"),
+            &qp,
+            &qp,
+            &query,
+            d.heads,
+            None,
+            &query,
+        )?;
+        query = norm(be, &query, &format!("{ln}.norms.1"), d.ln_eps)?;
+        query = ffn(be, &format!("{ln}.ffns.0"), &query)?;
+        query = norm(be, &query, &format!("{ln}.norms.2"), d.ln_eps)?;
+        pred = predict(be, c, &query, &px.mask_features, hide_at(i + 1))?;
+        dump(be, i + 1, &pred)?;
+    }
+    let seg = be.seg_map(&pred.class, &pred.mask)?;
+    be.dump("seg.logits128", &seg)?;
+    Ok(seg)
+}

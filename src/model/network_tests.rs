@@ -1,0 +1,287 @@
+//! The network on both executors: every dumped tensor of a frame, GPU plan vs CPU
+//! reference, on the tiny config and (one frame each) at real size.
+
+use std::collections::BTreeMap;
+
+use super::*;
+use crate::model::cpu::CpuBackend;
+use crate::model::gpu::GpuBackend;
+use crate::model::weights::Weights;
+use crate::ops::resize::resize_ref;
+use crate::tensor::DType;
+use crate::testing::{assert_close, gpu, seed, stats, Rng};
+
+type Dumps = BTreeMap<String, HostTensor>;
+
+/// A frame of the original size that the final map is resized to (not square, odd).
+const FRAME: (usize, usize) = (45, 80);
+
+/// Synthetic weights for `c` and one frame of random normalised inputs.
+fn frame(c: &Config, weight_seed: u64) -> (Weights, HostTensor, HostTensor) {
+    let weights = Weights::synthetic(c, &specs(c), weight_seed);
+    let mut rng = Rng::new(seed());
+    let s = c.image_size;
+    let rgb = rng.tensor(&[3, s, s], 1.0, DType::F16);
+    let normal = rng.tensor(&[3, s, s], 0.3, DType::F16);
+    (weights, rgb, normal)
+}
+
+/// Builds the GPU plan on `ctx`, poisons its memory, runs one frame and reads the dumps.
+fn gpu_frame(
+    ctx: &crate::GpuContext,
+    c: &Config,
+    w: &Weights,
+    rgb: &HostTensor,
+    normal: &HostTensor,
+) -> Dumps {
+    let mut g = GpuBackend::new(ctx, w);
+    forward(&mut g, c, rgb, normal, FRAME).unwrap();
+    let model = g.finish().unwrap();
+    model.plan.poison(ctx);
+    model.run(ctx).unwrap();
+    model.read_dumps(ctx).unwrap()
+}
+
+fn cpu_frame(c: &Config, w: &Weights, rgb: &HostTensor, normal: &HostTensor) -> Dumps {
+    let mut cpu = CpuBackend::new(w);
+    forward(&mut cpu, c, rgb, normal, FRAME).unwrap();
+    cpu.dumps
+}
+
+/// How a dump is compared.
+#[derive(Debug, PartialEq)]
+enum Kind {
+    /// Issue 3: probabilities within 1e-3 absolute.
+    Probability,
+    /// Issue 4: the output maps within 1e-2 absolute, argmax agreeing on >= 99.5%.
+    Output,
+    /// Class logits [Q, C + 1] within 1e-2 absolute: they feed a softmax, where 1e-2 moves
+    /// a probability by at most 2.5e-3 (rel-L2 of six logits near zero says little).
+    Logits,
+    /// Issues 3 and 4: features within rel-L2 5e-3. Transport plans count as features: a
+    /// plan entry moves by about plan (1 - plan) dC / eps, so the f16 features' cost error
+    /// (~1e-3) is amplified 20-fold at eps 0.05. So do the OT masses nu: they are
+    /// softmax(log softmax(s / T) / T) summed over pixels, 1 / T^2 = 100 times as
+    /// sensitive to the cosine scores s as a probability of them, and on the tiny config's
+    /// 8x8 grid their max-abs error reaches 1.8e-3 (seen over many seeds).
+    Feature,
+}
+
+fn kind(name: &str) -> Kind {
+    if name.starts_with("seg.") {
+        Kind::Output
+    } else if name.starts_with("dec.") && name.ends_with(".class") {
+        Kind::Logits
+    } else if name.starts_with("sag.") && name != "sag.anchor" {
+        Kind::Probability
+    } else {
+        Kind::Feature
+    }
+}
+
+/// Share of pixels where channel 1 > channel 0 agrees between two [2, H, W] maps.
+fn argmax_agreement(a: &HostTensor, b: &HostTensor) -> f64 {
+    let n = a.numel() / 2;
+    let same = (0..n)
+        .filter(|&i| (a.data[n + i] > a.data[i]) == (b.data[n + i] > b.data[i]))
+        .count();
+    same as f64 / n as f64
+}
+
+/// Attention-mask entries (sigmoid < 0.5 after resizing prediction i to the level that
+/// layer i reads) that differ between the executors, per layer.
+fn flipped_mask_entries(c: &Config, got: &Dumps, want: &Dumps) -> Vec<usize> {
+    let sizes = pixel_decoder::level_sizes(c);
+    (0..c.decode.decoder_layers)
+        .map(|i| {
+            let name = format!("dec.{i}.mask");
+            let size = sizes[i % 3];
+            let g = resize_ref(&got[&name], size, Mode::Bilinear);
+            let w = resize_ref(&want[&name], size, Mode::Bilinear);
+            g.data
+                .iter()
+                .zip(&w.data)
+                .filter(|(a, b)| (**a < 0.0) != (**b < 0.0))
+                .count()
+        })
+        .collect()
+}
+
+/// Prediction index of a `dec.{i}.*` dump.
+fn prediction_index(name: &str) -> Option<usize> {
+    name.strip_prefix("dec.")?.split('.').next()?.parse().ok()
+}
+
+/// Bounds on what is computed after a flipped attention-mask entry, rel-L2 for decoder
+/// features and max-abs for class logits and the output maps. A flip adds or removes one
+/// key of one query at one layer (of 16 to 4096 keys), so what follows parts by more
+/// than rounding, but boundedly; the argmax bound holds regardless.
+const AFTER_FLIP: f64 = 5e-2;
+
+/// Worst figures of a frame's comparison.
+#[derive(Default)]
+struct Worst {
+    feature: (f64, String),
+    probability: f64,
+    logits: f64,
+    output: f64,
+    agreement: f64,
+    /// Flipped attention-mask entries per decoder layer.
+    flips: Vec<usize>,
+}
+
+/// Compares every dump of one frame with its kind's bound. Flipped mask entries are
+/// counted first; decoder predictions made after the first flip, and the output maps when
+/// any entry flipped, are held to [`AFTER_FLIP`] instead (and reported as such).
+fn compare(c: &Config, got: &Dumps, want: &Dumps) -> Worst {
+    assert_eq!(
+        got.keys().collect::<Vec<_>>(),
+        want.keys().collect::<Vec<_>>()
+    );
+    let flips = flipped_mask_entries(c, got, want);
+    let first_flip = flips.iter().position(|&f| f > 0);
+    let after_flip =
+        |name: &str| matches!((prediction_index(name), first_flip), (Some(i), Some(f)) if i > f);
+    eprintln!("flipped attention-mask entries per decoder layer: {flips:?}");
+    let mut w = Worst {
+        flips,
+        agreement: 1.0,
+        ..Default::default()
+    };
+    for (name, b) in want {
+        let a = &got[name];
+        match kind(name) {
+            Kind::Probability => {
+                w.probability = w
+                    .probability
+                    .max(assert_close(name, a, b, 1.0, 1e-3).max_abs)
+            }
+            Kind::Output => {
+                let s = stats(&a.data, &b.data);
+                let agree = argmax_agreement(a, b);
+                eprintln!(
+                    "{name}: max_abs {:.3e} (tol 1e-2), argmax agreement {:.4}% (tol 99.5%)",
+                    s.max_abs,
+                    100.0 * agree
+                );
+                assert_eq!(s.non_finite, 0, "{name}: non-finite outputs");
+                let bound = if first_flip.is_some() {
+                    AFTER_FLIP
+                } else {
+                    1e-2
+                };
+                assert!(
+                    s.max_abs <= bound,
+                    "{name}: max_abs {:.3e} > {bound:.0e}",
+                    s.max_abs
+                );
+                assert!(agree >= 0.995, "{name}: argmax agreement {agree}");
+                w.output = w.output.max(s.max_abs);
+                w.agreement = w.agreement.min(agree);
+            }
+            Kind::Logits => {
+                let bound = if after_flip(name) { AFTER_FLIP } else { 1e-2 };
+                let s = assert_close(name, a, b, f64::INFINITY, bound);
+                w.logits = w.logits.max(s.max_abs);
+            }
+            Kind::Feature => {
+                let after_flip = after_flip(name);
+                let bound = if after_flip { AFTER_FLIP } else { 5e-3 };
+                let rel = assert_close(name, a, b, bound, f64::INFINITY).rel_l2;
+                if !after_flip && rel > w.feature.0 {
+                    w.feature = (rel, name.clone());
+                }
+            }
+        }
+    }
+    eprintln!(
+        "worst feature rel-L2 {:.2e} ({}), worst probability max-abs {:.2e}, class logits \
+         max-abs {:.2e}, output max-abs {:.2e}, argmax agreement {:.3}%, flipped mask \
+         entries {:?}",
+        w.feature.0,
+        w.feature.1,
+        w.probability,
+        w.logits,
+        w.output,
+        100.0 * w.agreement,
+        w.flips
+    );
+    w
+}
+
+#[test]
+fn tiny_network_gpu_plan_matches_cpu_reference_for_every_dump() {
+    let c = Config::tiny();
+    let (weights, rgb, normal) = frame(&c, 3);
+    let got = gpu_frame(gpu(), &c, &weights, &rgb, &normal);
+    let want = cpu_frame(&c, &weights, &rgb, &normal);
+    let names = [
+        "input.rgb",
+        "rgb.block2", // the tiny config's feature block
+        "ot.l2.plan_rgb",
+        "text.refined",
+        "pixel.memory.2",
+        "pixel.mask_features",
+        "dec.0.mask",
+        "dec.3.class",
+        "seg.logits128",
+        "seg.prob",
+    ];
+    for n in names {
+        assert!(want.contains_key(n), "no dump `{n}`");
+    }
+    assert_eq!(want["seg.prob"].shape, [2, FRAME.0, FRAME.1]);
+    assert_eq!(want["pixel.mask_features"].shape, [32, 32, 32]);
+    let _ = compare(&c, &got, &want);
+}
+
+#[test]
+fn running_the_network_again_allocates_nothing() {
+    // A context of its own, so that only this model's buffers are counted.
+    let ctx = crate::GpuContext::new().unwrap();
+    let c = Config::tiny();
+    let (weights, rgb, normal) = frame(&c, 5);
+    let mut g = GpuBackend::new(&ctx, &weights);
+    forward(&mut g, &c, &rgb, &normal, FRAME).unwrap();
+    let model = g.finish().unwrap();
+    model.run(&ctx).unwrap();
+    ctx.wait().unwrap();
+    let (buffers, pipelines) = (ctx.buffers_created(), ctx.pipelines.len());
+    for _ in 0..2 {
+        model.run(&ctx).unwrap();
+    }
+    ctx.wait().unwrap();
+    assert_eq!(
+        ctx.buffers_created(),
+        buffers,
+        "frames after the first created buffers"
+    );
+    assert_eq!(
+        ctx.pipelines.len(),
+        pipelines,
+        "frames after the first compiled pipelines"
+    );
+    eprintln!(
+        "{} dispatches a frame, {buffers} buffers in all",
+        model.plan.dispatches()
+    );
+}
+
+#[test]
+#[ignore = "about 16 minutes here (GPU plan on lavapipe 12, CPU reference 3.5): \
+            too slow for CI until the lavapipe kernels and the CPU reference are faster; \
+            run with `cargo test --release -- --ignored real_size`"]
+fn real_size_network_one_frame_gpu_plan_matches_cpu_reference() {
+    // eva02_b16_512 with synthetic weights: one frame per executor.
+    let c = Config::eva02_b16_512();
+    let (weights, rgb, normal) = frame(&c, 7);
+    let t0 = std::time::Instant::now();
+    let got = gpu_frame(gpu(), &c, &weights, &rgb, &normal);
+    let t_gpu = t0.elapsed();
+    let want = cpu_frame(&c, &weights, &rgb, &normal);
+    eprintln!(
+        "GPU frame (with build) {t_gpu:.1?}, CPU reference {:.1?}",
+        t0.elapsed() - t_gpu
+    );
+    let _ = compare(&c, &got, &want);
+}
