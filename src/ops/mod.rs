@@ -7,6 +7,7 @@ pub mod barycentric;
 pub mod conv2d;
 pub mod conv_transpose;
 pub mod cosine;
+pub mod d2nt;
 pub mod deform_attn;
 pub mod elementwise;
 pub mod gemm;
@@ -77,6 +78,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(soft_union::shader_variants());
     v.extend(deform_attn::shader_variants());
     v.extend(seg_map::shader_variants());
+    v.extend(d2nt::shader_variants());
     v
 }
 
