@@ -66,7 +66,7 @@ fn missing_depth_gives_the_zero_normal() {
         let hw = 600;
         for (i, &z) in depth.data.iter().enumerate() {
             let enc = [got.data[i], got.data[hw + i], got.data[2 * hw + i]];
-            if !(z > 0.0) {
+            if !valid(z) {
                 assert_eq!(enc, [0.5; 3], "{v:?} pixel {i} (depth {z})");
             } else {
                 let n = decode(&got, i);
