@@ -28,6 +28,9 @@ pub enum Error {
     /// A plan was used in a way its construction does not allow.
     #[error("plan: {0}")]
     Plan(String),
+    /// A file could not be read, decoded or written; the message names it.
+    #[error("{0}")]
+    Io(String),
 }
 
 /// Short for `std::result::Result<T, otdrive::Error>`.

@@ -10,7 +10,7 @@ pub mod tensor;
 pub mod timing;
 
 pub use context::GpuContext;
-pub use plan::{Bind, Plan, PlanBuilder, TensorId};
+pub use plan::{stage_of, Bind, Plan, PlanBuilder, TensorId};
 pub use shader::ShaderSource;
 pub use tensor::GpuTensor;
 

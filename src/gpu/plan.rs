@@ -58,11 +58,17 @@ struct Pending {
     groups: [u32; 3],
 }
 
+/// The stage of a dispatch label made under [`PlanBuilder::set_stage`] (`""` if none).
+pub fn stage_of(label: &str) -> &str {
+    label.split_once('/').map_or("", |(s, _)| s)
+}
+
 /// Records tensors and dispatches; [`PlanBuilder::finish`] turns them into a [`Plan`].
 pub struct PlanBuilder<'c> {
     ctx: &'c GpuContext,
     tensors: Vec<Desc>,
     pending: Vec<Pending>,
+    stage: String,
 }
 
 impl<'c> PlanBuilder<'c> {
@@ -71,7 +77,14 @@ impl<'c> PlanBuilder<'c> {
             ctx,
             tensors: Vec::new(),
             pending: Vec::new(),
+            stage: String::new(),
         }
+    }
+
+    /// Names the model stage of the dispatches recorded from now on: their labels read
+    /// `stage/op`, which profiles group by ([`stage_of`]).
+    pub fn set_stage(&mut self, stage: &str) {
+        self.stage = stage.to_string();
     }
 
     /// The context the plan is built for (limits, features).
@@ -193,8 +206,13 @@ impl<'c> PlanBuilder<'c> {
                 )));
             }
         }
+        let label = if self.stage.is_empty() {
+            label.to_string()
+        } else {
+            format!("{}/{label}", self.stage)
+        };
         self.pending.push(Pending {
-            label: label.into(),
+            label,
             src,
             binds,
             groups,
@@ -455,6 +473,21 @@ impl Plan {
                 }
             }
             ctx.queue.submit([enc.finish()]);
+        })
+    }
+
+    /// Encodes every dispatch as [`Plan::run`] does and drops the commands unsubmitted:
+    /// the host's encoding cost of a frame, for benchmarks.
+    pub fn encode_only(&self, ctx: &GpuContext) -> Result<()> {
+        ctx.checked("encoding the plan", || {
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                for s in &self.steps {
+                    s.encode(&mut pass);
+                }
+            }
+            drop(enc.finish());
         })
     }
 

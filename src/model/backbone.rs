@@ -221,10 +221,10 @@ mod tests {
         let s = c.image_size;
         let image = rng.tensor(&[3, s, s], 1.0, DType::F16);
         let mut cpu = CpuBackend::new(&weights);
-        let x = cpu.input("rgb", &image).unwrap();
+        let x = cpu.input("rgb", &image, DType::F16).unwrap();
         forward(&mut cpu, &c, "backbone", "rgb", &x).unwrap();
         let mut g = GpuBackend::new(gpu(), &weights);
-        let x = g.input("rgb", &image).unwrap();
+        let x = g.input("rgb", &image, DType::F16).unwrap();
         forward(&mut g, &c, "backbone", "rgb", &x).unwrap();
         let model = g.finish().unwrap();
         model.plan.poison(gpu());

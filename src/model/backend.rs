@@ -4,8 +4,10 @@
 
 use crate::error::Result;
 use crate::ops::activation::Activation;
+use crate::ops::d2nt::{Intrinsics, Version};
 use crate::ops::deform_attn::DeformAttn;
 use crate::ops::elementwise::{Binary, Unary};
+use crate::ops::preprocess::NormalLayout;
 use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::tensor::{DType, HostTensor};
@@ -27,14 +29,16 @@ pub trait Backend {
     /// A tensor of this executor: host data, or a tensor id in a plan.
     type T: Clone;
 
+    /// Names the model stage of the ops recorded from now on (for GPU profiles).
+    fn stage(&mut self, _name: &str) {}
     /// The weight named `name` (the engine's name), an error if absent.
     fn weight(&mut self, name: &str) -> Result<Self::T>;
     /// A scalar weight (a temperature), read on the host at build time.
     fn scalar(&mut self, name: &str) -> Result<f32>;
     /// A constant computed by the model itself (RoPE tables), stored in f32.
     fn constant(&mut self, name: &str, value: &HostTensor) -> Result<Self::T>;
-    /// A per-frame input.
-    fn input(&mut self, name: &str, value: &HostTensor) -> Result<Self::T>;
+    /// A per-frame input, stored as `dtype` on the GPU.
+    fn input(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<Self::T>;
     fn shape(&self, t: &Self::T) -> Vec<usize>;
     /// Records `t` under `name` for the intermediate dump, reshaped to `shape`.
     fn dump_as(&mut self, name: &str, t: &Self::T, shape: &[usize]) -> Result<()>;
@@ -94,6 +98,23 @@ pub trait Backend {
     ) -> Result<Self::T>;
     /// `softmax(cls)[:, :C] . sigmoid(mask)`: [Q, C+1] x [Q, H, W] -> [C, H, W] f32.
     fn seg_map(&mut self, cls: &Self::T, mask: &Self::T) -> Result<Self::T>;
+    /// The RGB input from a frame [H0, W0, 3] (0..255), see [`crate::ops::preprocess`].
+    fn preprocess_rgb(
+        &mut self,
+        x: &Self::T,
+        size: usize,
+        mean: [f32; 3],
+        std: [f32; 3],
+    ) -> Result<Self::T>;
+    /// The normal input from a 16-bit PNG or a D2NT map, see [`crate::ops::preprocess`].
+    fn preprocess_normal(
+        &mut self,
+        x: &Self::T,
+        size: usize,
+        layout: NormalLayout,
+    ) -> Result<Self::T>;
+    /// D2NT of a depth map [H, W] f32, see [`crate::ops::d2nt`].
+    fn d2nt(&mut self, depth: &Self::T, k: &Intrinsics, version: Version) -> Result<Self::T>;
     /// EVA02 RoPE on tokens `start..start + cos rows`.
     fn rope(
         &mut self,

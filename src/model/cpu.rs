@@ -7,8 +7,10 @@ use super::backend::{Backend, ConvSpec};
 use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
+use crate::ops::d2nt::{self, Intrinsics, Version};
 use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary_ref, unary_ref, Binary, Unary};
+use crate::ops::preprocess::{self, NormalLayout};
 use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::{log_ref, Sinkhorn};
 use crate::ops::{
@@ -47,7 +49,7 @@ impl Backend for CpuBackend<'_> {
         Ok(value.clone())
     }
 
-    fn input(&mut self, _name: &str, value: &HostTensor) -> Result<HostTensor> {
+    fn input(&mut self, _name: &str, value: &HostTensor, _dtype: DType) -> Result<HostTensor> {
         Ok(value.clone())
     }
 
@@ -132,6 +134,29 @@ impl Backend for CpuBackend<'_> {
 
     fn seg_map(&mut self, cls: &HostTensor, mask: &HostTensor) -> Result<HostTensor> {
         seg_map::seg_map_ref(cls, mask)
+    }
+
+    fn preprocess_rgb(
+        &mut self,
+        x: &HostTensor,
+        size: usize,
+        mean: [f32; 3],
+        std: [f32; 3],
+    ) -> Result<HostTensor> {
+        Ok(preprocess::rgb_ref(x, size, mean, std))
+    }
+
+    fn preprocess_normal(
+        &mut self,
+        x: &HostTensor,
+        size: usize,
+        layout: NormalLayout,
+    ) -> Result<HostTensor> {
+        Ok(preprocess::normal_ref(x, size, layout))
+    }
+
+    fn d2nt(&mut self, depth: &HostTensor, k: &Intrinsics, version: Version) -> Result<HostTensor> {
+        Ok(d2nt::d2nt_ref(depth, k, version))
     }
 
     fn rope(

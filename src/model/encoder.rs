@@ -8,7 +8,6 @@ use super::{backbone, context_decoder, ot_fusion, pyramid, scene_anchor};
 use crate::config::Config;
 use crate::error::Result;
 use crate::ops::elementwise::Binary;
-use crate::tensor::HostTensor;
 
 /// Levels p1..p4 after fusion ([C, H, W]); the refined text T [anchors, E].
 pub struct Encoded<T> {
@@ -39,24 +38,19 @@ fn score_map<B: Backend>(be: &mut B, c: &Config, tokens: &B::T, text: &B::T) -> 
     be.transpose(&s, &[c.scene.anchors, g, g])
 }
 
-/// Runs the encoder on normalised inputs `rgb` and `normal` ([3, S, S] each) and dumps
-/// every DESIGN §2 tensor of these stages.
-pub fn forward<B: Backend>(
-    be: &mut B,
-    c: &Config,
-    rgb: &HostTensor,
-    normal: &HostTensor,
-) -> Result<Encoded<B::T>> {
+/// Runs the encoder on the normalised inputs `x` (RGB) and `n` (normals), [3, S, S] f16
+/// each, and dumps every DESIGN §2 tensor of these stages after `input.*`.
+pub fn forward<B: Backend>(be: &mut B, c: &Config, x: &B::T, n: &B::T) -> Result<Encoded<B::T>> {
     c.validate()?;
-    let x = be.input("input.rgb", rgb)?;
-    let n = be.input("input.normal", normal)?;
-    be.dump("input.rgb", &x)?;
-    be.dump("input.normal", &n)?;
-    let r = backbone::forward(be, c, "backbone", "rgb", &x)?;
-    let s = backbone::forward(be, c, "sne_backbone", "sne", &n)?;
+    be.stage("backbone.rgb");
+    let r = backbone::forward(be, c, "backbone", "rgb", x)?;
+    be.stage("backbone.sne");
+    let s = backbone::forward(be, c, "sne_backbone", "sne", n)?;
+    be.stage("pyramid");
     let pr = pyramid::forward(be, c, "rgb", &r.feature, true)?;
     let ps = pyramid::forward(be, c, "sne", &s.feature, false)?;
 
+    be.stage("scene+context");
     let anchor = scene_anchor::forward(be, c, &r.cls)?;
     let visual = be.concat_rows(&[&r.cls, &r.tokens])?;
     let visual_sne = be.concat_rows(&[&s.cls, &s.tokens])?;
@@ -69,6 +63,7 @@ pub fn forward<B: Backend>(
     let text = be.binary(&text, &d_sne, Binary::Add)?;
     be.dump("text.refined", &text)?;
 
+    be.stage("ot_fusion");
     let score_rgb = score_map(be, c, &r.tokens, &text)?;
     let score_sne = score_map(be, c, &s.tokens, &text)?;
     be.dump("score.rgb", &score_rgb)?;

@@ -8,9 +8,11 @@ use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
+use crate::ops::d2nt::{self, Intrinsics, Version};
 use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary, unary, Binary, Unary};
 use crate::ops::gemm::{Epilogue, Variant};
+use crate::ops::preprocess::{self, NormalLayout};
 use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
@@ -24,7 +26,7 @@ pub struct GpuBackend<'c, 'w> {
     pb: PlanBuilder<'c>,
     weights: &'w Weights,
     uploaded: HashMap<String, TensorId>,
-    inputs: Vec<(TensorId, HostTensor)>,
+    inputs: Vec<(String, TensorId, HostTensor)>,
     dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
 }
 
@@ -52,17 +54,49 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
 /// A built network: its plan, input slots and dumped tensors.
 pub struct GpuModel {
     pub plan: Plan,
-    inputs: Vec<(TensorId, HostTensor)>,
+    inputs: Vec<(String, TensorId, HostTensor)>,
     dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
 }
 
 impl GpuModel {
     /// Writes the recorded inputs and runs one frame.
     pub fn run(&self, ctx: &GpuContext) -> Result<()> {
-        for (id, value) in &self.inputs {
+        self.write_inputs(ctx)?;
+        self.plan.run(ctx)
+    }
+
+    /// Uploads the current input values.
+    pub fn write_inputs(&self, ctx: &GpuContext) -> Result<()> {
+        for (_, id, value) in &self.inputs {
             self.plan.write(ctx, *id, &value.data)?;
         }
-        self.plan.run(ctx)
+        Ok(())
+    }
+
+    /// Replaces the value of the input `name` for the following runs; same shape only.
+    pub fn set_input(&mut self, name: &str, value: &HostTensor) -> Result<()> {
+        let (_, _, v) = self
+            .inputs
+            .iter_mut()
+            .find(|(n, _, _)| n == name)
+            .ok_or_else(|| Error::Plan(format!("the plan has no input `{name}`")))?;
+        if v.shape != value.shape {
+            return Err(Error::Plan(format!(
+                "input `{name}`: the plan was built for {:?}, got {:?}",
+                v.shape, value.shape
+            )));
+        }
+        v.data.clone_from(&value.data);
+        Ok(())
+    }
+
+    /// One dumped tensor, read back as f32 in its dump shape.
+    pub fn read_dump(&self, ctx: &GpuContext, name: &str) -> Result<HostTensor> {
+        let (id, shape) = self
+            .dumps
+            .get(name)
+            .ok_or_else(|| Error::Plan(format!("the plan dumps no `{name}`")))?;
+        Ok(HostTensor::new(shape, self.plan.read(ctx, *id)?.data))
     }
 
     /// Every dumped tensor, read back as f32 in its dump shape.
@@ -82,6 +116,10 @@ impl GpuModel {
 impl Backend for GpuBackend<'_, '_> {
     type T = TensorId;
 
+    fn stage(&mut self, name: &str) {
+        self.pb.set_stage(name);
+    }
+
     fn weight(&mut self, name: &str) -> Result<TensorId> {
         if let Some(&id) = self.uploaded.get(name) {
             return Ok(id);
@@ -99,9 +137,9 @@ impl Backend for GpuBackend<'_, '_> {
         Ok(self.pb.constant(name, value, DType::F32))
     }
 
-    fn input(&mut self, name: &str, value: &HostTensor) -> Result<TensorId> {
-        let id = self.pb.input(name, &value.shape, DType::F16);
-        self.inputs.push((id, value.clone()));
+    fn input(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<TensorId> {
+        let id = self.pb.input(name, &value.shape, dtype);
+        self.inputs.push((name.to_string(), id, value.clone()));
         Ok(id)
     }
 
@@ -209,6 +247,29 @@ impl Backend for GpuBackend<'_, '_> {
 
     fn seg_map(&mut self, cls: &TensorId, mask: &TensorId) -> Result<TensorId> {
         seg_map::seg_map(&mut self.pb, *cls, *mask)
+    }
+
+    fn preprocess_rgb(
+        &mut self,
+        x: &TensorId,
+        size: usize,
+        mean: [f32; 3],
+        std: [f32; 3],
+    ) -> Result<TensorId> {
+        preprocess::rgb(&mut self.pb, *x, size, mean, std)
+    }
+
+    fn preprocess_normal(
+        &mut self,
+        x: &TensorId,
+        size: usize,
+        layout: NormalLayout,
+    ) -> Result<TensorId> {
+        preprocess::normal(&mut self.pb, *x, size, layout)
+    }
+
+    fn d2nt(&mut self, depth: &TensorId, k: &Intrinsics, version: Version) -> Result<TensorId> {
+        d2nt::d2nt(&mut self.pb, *depth, k, version)
     }
 
     fn rope(

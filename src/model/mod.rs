@@ -7,6 +7,7 @@ pub mod context_decoder;
 pub mod cpu;
 pub mod dump;
 pub mod encoder;
+pub mod frame;
 pub mod gpu;
 pub mod layers;
 pub mod mask_decoder;

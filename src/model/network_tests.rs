@@ -4,11 +4,14 @@
 use std::collections::BTreeMap;
 
 use super::*;
+use crate::model::backend::Backend;
 use crate::model::cpu::CpuBackend;
+use crate::model::frame::{self, Frame, NormalSource};
 use crate::model::gpu::GpuBackend;
 use crate::model::weights::Weights;
+use crate::ops::d2nt::Version;
 use crate::ops::resize::resize_ref;
-use crate::tensor::DType;
+use crate::tensor::{DType, HostTensor};
 use crate::testing::{assert_close, gpu, seed, stats, Rng};
 
 type Dumps = BTreeMap<String, HostTensor>;
@@ -16,35 +19,61 @@ type Dumps = BTreeMap<String, HostTensor>;
 /// A frame of the original size that the final map is resized to (not square, odd).
 const FRAME: (usize, usize) = (45, 80);
 
-/// Synthetic weights for `c` and one frame of random normalised inputs.
-fn frame(c: &Config, weight_seed: u64) -> (Weights, HostTensor, HostTensor) {
-    let weights = Weights::synthetic(c, &specs(c), weight_seed);
+/// What one test frame feeds the network.
+enum Input {
+    /// Random already-normalised [3, S, S] inputs (every input value the kernels may see).
+    Prepared(HostTensor, HostTensor),
+    /// A camera frame: preprocessing (and D2NT) on the executor.
+    Camera(Frame),
+}
+
+/// Random normalised inputs for `c`.
+fn prepared(c: &Config) -> Input {
     let mut rng = Rng::new(seed());
     let s = c.image_size;
-    let rgb = rng.tensor(&[3, s, s], 1.0, DType::F16);
-    let normal = rng.tensor(&[3, s, s], 0.3, DType::F16);
-    (weights, rgb, normal)
+    Input::Prepared(
+        rng.tensor(&[3, s, s], 1.0, DType::F16),
+        rng.tensor(&[3, s, s], 0.3, DType::F16),
+    )
+}
+
+/// A synthetic camera frame of `size` with depth (sky missing), its colours and D2NT
+/// version drawn from the test seed.
+fn camera(size: (usize, usize)) -> Input {
+    let mut f = Frame::synthetic(size.0, size.1, seed());
+    if let NormalSource::Depth { version, .. } = &mut f.normal {
+        *version = [Version::Basic, Version::V2, Version::V3][(seed() % 3) as usize];
+    }
+    Input::Camera(f)
+}
+
+/// Records the network on `input`.
+fn record<B: Backend>(be: &mut B, c: &Config, input: &Input) {
+    match input {
+        Input::Prepared(rgb, normal) => {
+            let x = be.input("rgb", rgb, DType::F16).unwrap();
+            let n = be.input("normal", normal, DType::F16).unwrap();
+            forward(be, c, &x, &n, FRAME).unwrap();
+        }
+        Input::Camera(f) => {
+            frame::forward(be, c, f).unwrap();
+        }
+    }
 }
 
 /// Builds the GPU plan on `ctx`, poisons its memory, runs one frame and reads the dumps.
-fn gpu_frame(
-    ctx: &crate::GpuContext,
-    c: &Config,
-    w: &Weights,
-    rgb: &HostTensor,
-    normal: &HostTensor,
-) -> Dumps {
+fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input: &Input) -> Dumps {
     let mut g = GpuBackend::new(ctx, w);
-    forward(&mut g, c, rgb, normal, FRAME).unwrap();
+    record(&mut g, c, input);
     let model = g.finish().unwrap();
     model.plan.poison(ctx);
     model.run(ctx).unwrap();
     model.read_dumps(ctx).unwrap()
 }
 
-fn cpu_frame(c: &Config, w: &Weights, rgb: &HostTensor, normal: &HostTensor) -> Dumps {
+fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {
     let mut cpu = CpuBackend::new(w);
-    forward(&mut cpu, c, rgb, normal, FRAME).unwrap();
+    record(&mut cpu, c, input);
     cpu.dumps
 }
 
@@ -58,18 +87,29 @@ enum Kind {
     /// Class logits [Q, C + 1] within 1e-2 absolute: they feed a softmax, where 1e-2 moves
     /// a probability by at most 2.5e-3 (rel-L2 of six logits near zero says little).
     Logits,
+    /// Score maps, cosines in [-1, 1]: within 5e-3 absolute. A cosine moves by about the
+    /// relative errors of its two vectors, so the features' 5e-3 applies absolutely
+    /// (rel-L2 of cosines near 0, as random weights give, says little).
+    Cosine,
+    /// The OT target masses nu: within 1e-3 absolute, or within what the measured error
+    /// of the score maps s accounts for. With two anchors a pixel's share is
+    /// softmax(log softmax(s / T) / T) = sigmoid((s1 - s0) / T^2), whose slope is at most
+    /// 1 / (4 T^2), so |d nu| <= max |d s| / (2 T^2): 50x the score error at T = 0.1.
+    /// On the tiny config's 8x8 grid that reaches 1.8e-3 (seen over many seeds).
+    Mass,
     /// Issues 3 and 4: features within rel-L2 5e-3. Transport plans count as features: a
     /// plan entry moves by about plan (1 - plan) dC / eps, so the f16 features' cost error
-    /// (~1e-3) is amplified 20-fold at eps 0.05. So do the OT masses nu: they are
-    /// softmax(log softmax(s / T) / T) summed over pixels, 1 / T^2 = 100 times as
-    /// sensitive to the cosine scores s as a probability of them, and on the tiny config's
-    /// 8x8 grid their max-abs error reaches 1.8e-3 (seen over many seeds).
+    /// (~1e-3) is amplified 20-fold at eps 0.05.
     Feature,
 }
 
 fn kind(name: &str) -> Kind {
     if name.starts_with("seg.") {
         Kind::Output
+    } else if name.starts_with("score.") {
+        Kind::Cosine
+    } else if name.starts_with("ot.") && name.ends_with(".nu") {
+        Kind::Mass
     } else if name.starts_with("dec.") && name.ends_with(".class") {
         Kind::Logits
     } else if name.starts_with("sag.") && name != "sag.anchor" {
@@ -123,6 +163,8 @@ const AFTER_FLIP: f64 = 5e-2;
 struct Worst {
     feature: (f64, String),
     probability: f64,
+    mass: f64,
+    cosine: f64,
     logits: f64,
     output: f64,
     agreement: f64,
@@ -133,7 +175,14 @@ struct Worst {
 /// Compares every dump of one frame with its kind's bound. Flipped mask entries are
 /// counted first; decoder predictions made after the first flip, and the output maps when
 /// any entry flipped, are held to [`AFTER_FLIP`] instead (and reported as such).
-fn compare(c: &Config, got: &Dumps, want: &Dumps) -> Worst {
+fn compare(c: &Config, weights: &Weights, got: &Dumps, want: &Dumps) -> Worst {
+    let t_ot = weights.scalar("ot_score_prior_temperature").unwrap() as f64;
+    let score_err = ["score.rgb", "score.sne"]
+        .iter()
+        .map(|n| stats(&got[*n].data, &want[*n].data).max_abs)
+        .fold(0.0, f64::max);
+    let mass_bound = 1e-3f64.max(score_err / (2.0 * t_ot * t_ot));
+    eprintln!("score maps max-abs {score_err:.2e}: nu bound {mass_bound:.2e}");
     assert_eq!(
         got.keys().collect::<Vec<_>>(),
         want.keys().collect::<Vec<_>>()
@@ -151,6 +200,14 @@ fn compare(c: &Config, got: &Dumps, want: &Dumps) -> Worst {
     for (name, b) in want {
         let a = &got[name];
         match kind(name) {
+            Kind::Cosine => {
+                let s = assert_close(name, a, b, f64::INFINITY, 5e-3);
+                w.cosine = w.cosine.max(s.max_abs);
+            }
+            Kind::Mass => {
+                let s = assert_close(name, a, b, f64::INFINITY, mass_bound);
+                w.mass = w.mass.max(s.max_abs);
+            }
             Kind::Probability => {
                 w.probability = w
                     .probability
@@ -195,12 +252,15 @@ fn compare(c: &Config, got: &Dumps, want: &Dumps) -> Worst {
         }
     }
     eprintln!(
-        "worst feature rel-L2 {:.2e} ({}), worst probability max-abs {:.2e}, class logits \
+        "worst feature rel-L2 {:.2e} ({}), worst probability max-abs {:.2e}, nu max-abs {:.2e}, score max-abs {:.2e}, \
+         class logits \
          max-abs {:.2e}, output max-abs {:.2e}, argmax agreement {:.3}%, flipped mask \
          entries {:?}",
         w.feature.0,
         w.feature.1,
         w.probability,
+        w.mass,
+        w.cosine,
         w.logits,
         w.output,
         100.0 * w.agreement,
@@ -212,9 +272,10 @@ fn compare(c: &Config, got: &Dumps, want: &Dumps) -> Worst {
 #[test]
 fn tiny_network_gpu_plan_matches_cpu_reference_for_every_dump() {
     let c = Config::tiny();
-    let (weights, rgb, normal) = frame(&c, 3);
-    let got = gpu_frame(gpu(), &c, &weights, &rgb, &normal);
-    let want = cpu_frame(&c, &weights, &rgb, &normal);
+    let weights = Weights::synthetic(&c, &specs(&c), 3);
+    let input = prepared(&c);
+    let got = gpu_frame(gpu(), &c, &weights, &input);
+    let want = cpu_frame(&c, &weights, &input);
     let names = [
         "input.rgb",
         "rgb.block2", // the tiny config's feature block
@@ -232,7 +293,19 @@ fn tiny_network_gpu_plan_matches_cpu_reference_for_every_dump() {
     }
     assert_eq!(want["seg.prob"].shape, [2, FRAME.0, FRAME.1]);
     assert_eq!(want["pixel.mask_features"].shape, [32, 32, 32]);
-    let _ = compare(&c, &got, &want);
+    let _ = compare(&c, &weights, &got, &want);
+}
+
+#[test]
+fn tiny_camera_frame_gpu_matches_cpu_reference_for_every_dump() {
+    // Preprocessing and D2NT on each executor, then the network.
+    let c = Config::tiny();
+    let weights = Weights::synthetic(&c, &specs(&c), 4);
+    let input = camera(FRAME);
+    let got = gpu_frame(gpu(), &c, &weights, &input);
+    let want = cpu_frame(&c, &weights, &input);
+    assert_eq!(want["input.normal"].shape, [3, 128, 128]);
+    let _ = compare(&c, &weights, &got, &want);
 }
 
 #[test]
@@ -240,9 +313,9 @@ fn running_the_network_again_allocates_nothing() {
     // A context of its own, so that only this model's buffers are counted.
     let ctx = crate::GpuContext::new().unwrap();
     let c = Config::tiny();
-    let (weights, rgb, normal) = frame(&c, 5);
+    let weights = Weights::synthetic(&c, &specs(&c), 5);
     let mut g = GpuBackend::new(&ctx, &weights);
-    forward(&mut g, &c, &rgb, &normal, FRAME).unwrap();
+    record(&mut g, &c, &camera(FRAME));
     let model = g.finish().unwrap();
     model.run(&ctx).unwrap();
     ctx.wait().unwrap();
@@ -272,16 +345,18 @@ fn running_the_network_again_allocates_nothing() {
             too slow for CI until the lavapipe kernels and the CPU reference are faster; \
             run with `cargo test --release -- --ignored real_size`"]
 fn real_size_network_one_frame_gpu_plan_matches_cpu_reference() {
-    // eva02_b16_512 with synthetic weights: one frame per executor.
+    // eva02_b16_512 with synthetic weights: one ORFD-sized camera frame with depth per
+    // executor, preprocessing and D2NT included.
     let c = Config::eva02_b16_512();
-    let (weights, rgb, normal) = frame(&c, 7);
+    let weights = Weights::synthetic(&c, &specs(&c), 7);
+    let input = camera((720, 1280));
     let t0 = std::time::Instant::now();
-    let got = gpu_frame(gpu(), &c, &weights, &rgb, &normal);
+    let got = gpu_frame(gpu(), &c, &weights, &input);
     let t_gpu = t0.elapsed();
-    let want = cpu_frame(&c, &weights, &rgb, &normal);
+    let want = cpu_frame(&c, &weights, &input);
     eprintln!(
         "GPU frame (with build) {t_gpu:.1?}, CPU reference {:.1?}",
         t0.elapsed() - t_gpu
     );
-    let _ = compare(&c, &got, &want);
+    let _ = compare(&c, &weights, &got, &want);
 }

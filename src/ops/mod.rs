@@ -15,6 +15,7 @@ pub mod group_norm;
 pub mod layer_norm;
 pub mod layout;
 pub mod matmul;
+pub mod preprocess;
 pub mod resize;
 pub mod rope;
 pub mod rows;
@@ -79,6 +80,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(deform_attn::shader_variants());
     v.extend(seg_map::shader_variants());
     v.extend(d2nt::shader_variants());
+    v.extend(preprocess::shader_variants());
     v
 }
 
