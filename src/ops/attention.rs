@@ -11,7 +11,7 @@
 //!   2 queries against 16384 keys).
 
 use super::reduce_shader;
-use super::rows::for_each_row;
+use super::rows::{dot, for_each_row};
 use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
@@ -170,7 +170,7 @@ pub fn attention_ref(
                 *s = if row_masked && hidden(j) {
                     f32::NEG_INFINITY
                 } else {
-                    qi.iter().zip(kj).map(|(a, b)| a * b).sum::<f32>() * scale
+                    dot(qi, kj) * scale
                 };
             }
             let m = scores.iter().cloned().fold(f32::NEG_INFINITY, f32::max);

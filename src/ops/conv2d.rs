@@ -126,27 +126,30 @@ pub fn conv2d_ref(
     // Channel-major first, one output channel per row; token-major is a transpose after.
     let mut y = vec![0f32; cout * ho * wo];
     for_each_row(&mut y, ho * wo, |co, plane| {
-        for oy in 0..ho {
-            for ox in 0..wo {
-                let mut acc = 0f32;
-                for ci in 0..cin {
-                    for ky in 0..kh {
+        // Each output sums over (ci, ky, kx) in order, skipping taps in the padding; the
+        // taps are the outer loops so that the inner one runs along an output row.
+        for ci in 0..cin {
+            for ky in 0..kh {
+                for kx in 0..kw {
+                    let wv = w.data[((co * cin + ci) * kh + ky) * kw + kx];
+                    for oy in 0..ho {
                         let iy = (oy * stride + ky) as isize - pad as isize;
                         if iy < 0 || iy >= h as isize {
                             continue;
                         }
-                        for kx in 0..kw {
+                        let xr = &x.data[(ci * h + iy as usize) * wd..][..wd];
+                        for (ox, out) in plane[oy * wo..][..wo].iter_mut().enumerate() {
                             let ix = (ox * stride + kx) as isize - pad as isize;
-                            if ix < 0 || ix >= wd as isize {
-                                continue;
+                            if ix >= 0 && ix < wd as isize {
+                                *out += xr[ix as usize] * wv;
                             }
-                            let xv = x.data[(ci * h + iy as usize) * wd + ix as usize];
-                            acc += xv * w.data[((co * cin + ci) * kh + ky) * kw + kx];
                         }
                     }
                 }
-                plane[oy * wo + ox] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
             }
+        }
+        for v in plane.iter_mut() {
+            *v = Epilogue::apply(act, *v, bias.map(|b| b.data[co]), None);
         }
     });
     let chw = HostTensor::new(&[cout, ho, wo], y);

@@ -76,16 +76,20 @@ pub fn conv_transpose_ref(
     let (ho, wo) = (h * s, wd * s);
     let mut y = vec![0f32; cout * ho * wo];
     for_each_row(&mut y, ho * wo, |co, plane| {
-        for oy in 0..ho {
-            for ox in 0..wo {
-                let (iy, ix, dy, dx) = (oy / s, ox / s, oy % s, ox % s);
-                let mut acc = 0f32;
-                for ci in 0..cin {
-                    acc += x.data[(ci * h + iy) * wd + ix]
-                        * w.data[((ci * cout + co) * s + dy) * s + dx];
+        // Each output sums over ci in order; ci is the outer loop so that the inner one
+        // runs along contiguous rows of x and of the output.
+        for ci in 0..cin {
+            let xc = &x.data[ci * h * wd..][..h * wd];
+            let wc = &w.data[(ci * cout + co) * s * s..][..s * s];
+            for oy in 0..ho {
+                let (xr, wr) = (&xc[(oy / s) * wd..][..wd], &wc[(oy % s) * s..][..s]);
+                for (ox, out) in plane[oy * wo..][..wo].iter_mut().enumerate() {
+                    *out += xr[ox / s] * wr[ox % s];
                 }
-                plane[oy * wo + ox] = Epilogue::apply(act, acc, bias.map(|b| b.data[co]), None);
             }
+        }
+        for v in plane.iter_mut() {
+            *v = Epilogue::apply(act, *v, bias.map(|b| b.data[co]), None);
         }
     });
     HostTensor::new(&[cout, ho, wo], y)

@@ -7,7 +7,7 @@
 
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
-use super::rows::for_each_row;
+use super::rows::{dot, for_each_row};
 use crate::error::{shape_err, Result};
 use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
@@ -127,7 +127,7 @@ pub fn matmul_ref(
         if trans_b {
             // b is [N, K]: each output is the dot product of two rows.
             for (j, out) in row.iter_mut().enumerate() {
-                *out = ar.iter().zip(&bb[j * k..][..k]).map(|(x, y)| x * y).sum();
+                *out = dot(ar, &bb[j * k..][..k]);
             }
         } else {
             for (kk, &av) in ar.iter().enumerate() {
