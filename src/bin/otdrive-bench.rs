@@ -38,6 +38,12 @@ fn main() -> ExitCode {
     }
 }
 
+/// Three significant digits, however small (a CPU adapter's FPS is far below 1).
+fn sig3(v: f64) -> String {
+    let digits = (2 - v.abs().log10().floor() as i32).max(0) as usize;
+    format!("{v:.digits$}")
+}
+
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() - 1) as f64 * p).round() as usize;
     sorted[i]
@@ -179,10 +185,10 @@ fn run(args: &[String]) -> Result<()> {
     );
     println!("frames: {warmup} warm-up, {frames} timed (upload + GPU + reading the map back)");
     println!(
-        "fps: median {:.3} ({:.1} ms), p90 {:.3} ({:.1} ms)",
-        1.0 / median,
+        "fps: median {} ({:.1} ms), p90 {} ({:.1} ms)",
+        sig3(1.0 / median),
         median * 1e3,
-        1.0 / p90,
+        sig3(1.0 / p90),
         p90 * 1e3
     );
     println!(

@@ -8,6 +8,8 @@ pub mod cpu;
 pub mod dump;
 pub mod encoder;
 pub mod frame;
+#[cfg(test)]
+pub(crate) mod golden_tests;
 pub mod gpu;
 pub mod layers;
 pub mod mask_decoder;

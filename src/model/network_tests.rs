@@ -7,6 +7,7 @@ use super::*;
 use crate::model::backend::Backend;
 use crate::model::cpu::CpuBackend;
 use crate::model::frame::{self, Frame, NormalSource};
+use crate::model::golden_tests as golden;
 use crate::model::gpu::GpuBackend;
 use crate::model::weights::Weights;
 use crate::ops::d2nt::Version;
@@ -340,23 +341,57 @@ fn running_the_network_again_allocates_nothing() {
     );
 }
 
-#[test]
-#[ignore = "about 16 minutes here (GPU plan on lavapipe 12, CPU reference 3.5): \
-            too slow for CI until the lavapipe kernels and the CPU reference are faster; \
-            run with `cargo test --release -- --ignored real_size`"]
-fn real_size_network_one_frame_gpu_plan_matches_cpu_reference() {
-    // eva02_b16_512 with synthetic weights: one ORFD-sized camera frame with depth per
-    // executor, preprocessing and D2NT included.
+/// The real-size frame both executors run once, shared by the real-size checks: the
+/// authors' golden checkpoint and inputs (512x512 PNGs) where the folder is present,
+/// else synthetic weights and an ORFD-sized 1280x720 frame with depth.
+fn real_size_case() -> (Config, Weights, Input, Option<std::path::PathBuf>) {
     let c = Config::eva02_b16_512();
-    let weights = Weights::synthetic(&c, &specs(&c), 7);
-    let input = camera((720, 1280));
+    match golden::find() {
+        Some(dir) => {
+            let w = golden::weights(&dir);
+            assert_eq!(
+                w.config.as_ref(),
+                Some(&c),
+                "the golden checkpoint converts to eva02_b16_512"
+            );
+            (c, w, Input::Camera(golden::frame(&dir)), Some(dir))
+        }
+        None => {
+            eprintln!("skipped: authors' golden not found (set OTDRIVE_AUTHORS_GOLDEN); running synthetic weights on a 1280x720 frame instead");
+            let w = Weights::synthetic(&c, &specs(&c), 7);
+            (c, w, camera((720, 1280)), None)
+        }
+    }
+}
+
+#[test]
+fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
+    // Issues 3 and 4: GPU plan vs CPU reference at real size, every dump; issue 5: both
+    // against the authors' recorded forward pass (CPU rel-L2 1e-4 and final map 1e-4;
+    // GPU 1e-2 and 1e-2).
+    let (c, weights, input, golden_dir) = real_size_case();
     let t0 = std::time::Instant::now();
-    let got = gpu_frame(gpu(), &c, &weights, &input);
-    let t_gpu = t0.elapsed();
     let want = cpu_frame(&c, &weights, &input);
+    let t_cpu = t0.elapsed();
+    if let Some(dir) = &golden_dir {
+        golden::compare(dir, &want, 1e-4, 1e-4, "CPU");
+    }
+    let t1 = std::time::Instant::now();
+    let got = gpu_frame(gpu(), &c, &weights, &input);
     eprintln!(
-        "GPU frame (with build) {t_gpu:.1?}, CPU reference {:.1?}",
-        t0.elapsed() - t_gpu
+        "CPU reference {t_cpu:.1?}, GPU frame (with build) {:.1?}",
+        t1.elapsed()
     );
     let _ = compare(&c, &weights, &got, &want);
+    if let Some(dir) = &golden_dir {
+        golden::compare(dir, &got, 1e-2, 1e-2, "GPU");
+    }
+}
+
+#[test]
+#[ignore = "a debugging aid: the CPU reference alone against the authors' golden (2 minutes)"]
+fn authors_golden_cpu_reference_only() {
+    let (c, weights, input, golden_dir) = real_size_case();
+    let dir = golden_dir.expect("the authors' golden folder");
+    golden::compare(&dir, &cpu_frame(&c, &weights, &input), 1e-4, 1e-4, "CPU");
 }

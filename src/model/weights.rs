@@ -106,22 +106,45 @@ impl Weights {
         }
     }
 
-    /// Writes the engine's weight file: FP16 tensors under the engine's names, with
-    /// `otdrive.format` and `otdrive.config` in the metadata.
+    /// Weights of `config` from tensors already under the engine's names.
+    pub fn from_map(config: Config, map: BTreeMap<String, HostTensor>) -> Self {
+        Weights {
+            config: Some(config),
+            map,
+        }
+    }
+
+    /// Every tensor by name.
+    pub fn tensors(&self) -> &BTreeMap<String, HostTensor> {
+        &self.map
+    }
+
+    /// Writes the engine's weight file: tensors under the engine's names, with
+    /// `otdrive.format` and `otdrive.config` in the metadata. A tensor is stored as FP16
+    /// when f16 holds its values exactly (every trained weight of an f16-exact checkpoint
+    /// and every synthetic one), else as F32 (values the converter derives, such as
+    /// BN-folded convolutions), so the f32 reference keeps their precision; the GPU
+    /// rounds every weight to f16 at upload either way.
     pub fn save(&self, path: &Path) -> Result<()> {
         let config = self
             .config
             .as_ref()
             .ok_or_else(|| Error::Config("weights: no config to save".into()))?;
-        let bytes: Vec<(&String, Vec<u8>, &HostTensor)> = self
+        let bytes: Vec<(&String, Vec<u8>, Dtype, &HostTensor)> = self
             .map
             .iter()
-            .map(|(k, t)| (k, DType::F16.encode(&t.data), t))
+            .map(|(k, t)| {
+                if DType::F16.round(&t.data) == t.data {
+                    (k, DType::F16.encode(&t.data), Dtype::F16, t)
+                } else {
+                    (k, DType::F32.encode(&t.data), Dtype::F32, t)
+                }
+            })
             .collect();
         let views = bytes
             .iter()
-            .map(|(k, b, t)| {
-                TensorView::new(Dtype::F16, t.shape.clone(), b)
+            .map(|(k, b, dtype, t)| {
+                TensorView::new(*dtype, t.shape.clone(), b)
                     .map(|v| (k.to_string(), v))
                     .map_err(|e| Error::Config(format!("weights: `{k}`: {e}")))
             })

@@ -1,0 +1,292 @@
+//! The authors' own forward pass at real size (`../shared/golden`, or the folder named by
+//! `OTDRIVE_AUTHORS_GOLDEN`): its checkpoint regenerated with its numpy script, converted
+//! with `otdrive-convert`'s code, its two PNGs as the frame, and every recorded tensor
+//! mapped to the engine's dump names (the folder's README table).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use crate::convert::{convert, Source};
+use crate::io;
+use crate::model::dump;
+use crate::model::frame::{Frame, NormalSource};
+use crate::model::weights::Weights;
+use crate::tensor::HostTensor;
+use crate::testing::stats;
+
+/// The golden folder, if present.
+pub fn find() -> Option<PathBuf> {
+    let p = std::env::var_os("OTDRIVE_AUTHORS_GOLDEN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/golden"));
+    p.join("make_weights.py").exists().then_some(p)
+}
+
+/// Regenerates the checkpoint in a temporary folder (about 865 MB, removed after
+/// reading), converts it and returns the engine's weights.
+pub fn weights(dir: &Path) -> Weights {
+    let tmp = std::env::temp_dir().join(format!("otdrive-golden-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).unwrap();
+    let ckpt = tmp.join("tqt.safetensors");
+    let status = std::process::Command::new("python3")
+        .arg(dir.join("make_weights.py"))
+        .arg(&ckpt)
+        .status()
+        .expect("running python3 (with numpy) for make_weights.py");
+    assert!(status.success(), "make_weights.py failed");
+    let src = Source::read(&ckpt);
+    std::fs::remove_dir_all(&tmp).unwrap();
+    let conv = convert(&src.unwrap(), None).unwrap();
+    eprintln!(
+        "golden checkpoint: {} tensors converted, {} ignored",
+        conv.rows.len(),
+        conv.ignored.len()
+    );
+    conv.weights
+}
+
+/// The recorded inputs as a frame: `rgb.png` and the 16-bit `normal.png`, 512x512.
+pub fn frame(dir: &Path) -> Frame {
+    Frame {
+        rgb: io::load_rgb(&dir.join("rgb.png")).unwrap(),
+        normal: NormalSource::Png(io::load_normal_png(&dir.join("normal.png")).unwrap()),
+    }
+}
+
+/// How a golden tensor is cut from a dump.
+enum View {
+    /// The same values.
+    Same,
+    /// The first `rows` rows of a [C, H, W] map.
+    Rows(usize),
+    /// The first `c` channels of a [C, H, W] map.
+    Channels(usize),
+    /// The first `c` columns of tokens [G * G, C], as [c, G, G].
+    TokenChannels(usize),
+}
+
+/// (golden name, dump name, view), after the golden folder's README.
+fn mapping() -> Vec<(String, String, View)> {
+    let mut m: Vec<(String, String, View)> = Vec::new();
+    let mut add = |g: &str, d: &str, v: View| m.push((g.to_string(), d.to_string(), v));
+    add("input.rgb@r32", "input.rgb", View::Rows(32));
+    add("input.sne@r32", "input.normal", View::Rows(32));
+    for b in ["rgb", "sne"] {
+        add(&format!("{b}.cls"), &format!("{b}.cls"), View::Same);
+        add(
+            &format!("{b}.patch_emb@c16"),
+            &format!("{b}.tokens"),
+            View::TokenChannels(16),
+        );
+        add(
+            &format!("{b}.block7@c16"),
+            &format!("{b}.block7"),
+            View::TokenChannels(16),
+        );
+        add(
+            &format!("{b}.pyr.l1@c16"),
+            &format!("{b}.p2"),
+            View::Channels(16),
+        );
+        add(
+            &format!("{b}.pyr.l3@c16"),
+            &format!("{b}.p4"),
+            View::Channels(16),
+        );
+    }
+    add("rgb.pyr.l0@c16", "rgb.p1", View::Channels(16));
+    for a in ["weather", "light", "road"] {
+        add(&format!("sag.{a}.probs"), &format!("sag.{a}"), View::Same);
+    }
+    add("sag.joint_probs", "sag.joint", View::Same);
+    add("text.anchor_sag", "sag.anchor", View::Same);
+    add("text.anchor_after_cd", "text.refined", View::Same);
+    add("score.img", "score.rgb", View::Same);
+    add("score.sne", "score.sne", View::Same);
+    for l in 1..=3 {
+        let e = l + 1;
+        add(
+            &format!("ot.l{l}.img.nu"),
+            &format!("ot.l{e}.nu"),
+            View::Same,
+        );
+        add(
+            &format!("ot.l{l}.img.pi_norm"),
+            &format!("ot.l{e}.plan_rgb"),
+            View::Same,
+        );
+        add(
+            &format!("ot.l{l}.sne.pi_norm"),
+            &format!("ot.l{e}.plan_sne"),
+            View::Same,
+        );
+        add(
+            &format!("ot.l{l}.fused@c16"),
+            &format!("ot.l{e}.fused"),
+            View::Channels(16),
+        );
+    }
+    add(
+        "pd.mask_features@c16",
+        "pixel.mask_features",
+        View::Channels(16),
+    );
+    for i in 0..3 {
+        add(
+            &format!("pd.memory.l{i}@c16"),
+            &format!("pixel.memory.{i}"),
+            View::Channels(16),
+        );
+    }
+    for i in 0..10 {
+        add(
+            &format!("dec.layer{i}.cls"),
+            &format!("dec.{i}.class"),
+            View::Same,
+        );
+        add(
+            &format!("dec.layer{i}.mask"),
+            &format!("dec.{i}.mask"),
+            View::Same,
+        );
+    }
+    add("seg.logits_128", "seg.logits128", View::Same);
+    add("seg.logits_out", "seg.prob", View::Same);
+    m
+}
+
+fn cut(t: &HostTensor, v: &View) -> Vec<f32> {
+    match *v {
+        View::Same => t.data.clone(),
+        View::Rows(r) => {
+            let (c, h, w) = (t.shape[0], t.shape[1], t.shape[2]);
+            (0..c)
+                .flat_map(|ch| t.data[ch * h * w..][..r * w].to_vec())
+                .collect()
+        }
+        View::Channels(c) => {
+            let plane = t.shape[1] * t.shape[2];
+            t.data[..c * plane].to_vec()
+        }
+        View::TokenChannels(c) => {
+            let (n, width) = (t.shape[0], t.shape[1]);
+            (0..c)
+                .flat_map(|ch| (0..n).map(move |i| (i, ch)))
+                .map(|(i, ch)| t.data[i * width + ch])
+                .collect()
+        }
+    }
+}
+
+/// Worst figures against the golden.
+pub struct GoldenWorst {
+    pub rel_l2: (f64, String),
+    pub final_abs: f64,
+    pub agreement: f64,
+    /// Attention-mask entries (sigmoid < 0.5 at the level each layer reads) that differ
+    /// from the authors' run, per decoder layer.
+    pub flips: Vec<usize>,
+}
+
+/// Compares `dumps` with the golden tensors; asserts rel-L2 <= `rel` per tensor and the
+/// final maps within `abs` (decoder tensors after a flipped mask entry are reported, not
+/// bounded; the final map's bound holds regardless).
+pub fn compare(
+    dir: &Path,
+    dumps: &BTreeMap<String, HostTensor>,
+    rel: f64,
+    abs: f64,
+    who: &str,
+) -> GoldenWorst {
+    let golden = dump::read(&dir.join("golden.safetensors")).unwrap();
+    let sizes = [(16, 16), (32, 32), (64, 64)];
+    let flips: Vec<usize> = (0..9)
+        .map(|i| {
+            let name = format!("dec.{i}.mask");
+            let g = &golden[&format!("dec.layer{i}.mask")];
+            let g = HostTensor::new(&dumps[&name].shape, g.data.clone());
+            let (a, b) = (
+                crate::ops::resize::resize_ref(
+                    &dumps[&name],
+                    sizes[i % 3],
+                    crate::ops::resize::Mode::Bilinear,
+                ),
+                crate::ops::resize::resize_ref(
+                    &g,
+                    sizes[i % 3],
+                    crate::ops::resize::Mode::Bilinear,
+                ),
+            );
+            a.data
+                .iter()
+                .zip(&b.data)
+                .filter(|(x, y)| (**x < 0.0) != (**y < 0.0))
+                .count()
+        })
+        .collect();
+    let first_flip = flips.iter().position(|&f| f > 0);
+    let mut w = GoldenWorst {
+        rel_l2: (0.0, String::new()),
+        final_abs: 0.0,
+        agreement: 1.0,
+        flips,
+    };
+    for (gname, dname, view) in mapping() {
+        let g = golden
+            .get(&gname)
+            .unwrap_or_else(|| panic!("golden lacks `{gname}`"));
+        let d = dumps
+            .get(&dname)
+            .unwrap_or_else(|| panic!("{who}: no dump `{dname}`"));
+        let got = cut(d, &view);
+        assert_eq!(got.len(), g.data.len(), "{gname} vs {dname}: sizes");
+        let s = stats(&got, &g.data);
+        assert_eq!(s.non_finite, 0, "{who} {dname}: non-finite");
+        let after_flip = matches!((dname.strip_prefix("dec.").and_then(|r| r.split('.').next()?.parse::<usize>().ok()), first_flip), (Some(i), Some(f)) if i > f);
+        if dname.starts_with("seg.") {
+            let n = got.len() / 2;
+            let agree = (0..n)
+                .filter(|&i| (got[n + i] > got[i]) == (g.data[n + i] > g.data[i]))
+                .count() as f64
+                / n as f64;
+            eprintln!(
+                "{who} {dname} vs {gname}: max_abs {:.2e} (tol {abs:.0e}), argmax agreement {:.3}%",
+                s.max_abs,
+                100.0 * agree
+            );
+            assert!(
+                s.max_abs <= abs,
+                "{who} {dname}: max_abs {:.3e} > {abs:.0e}",
+                s.max_abs
+            );
+            w.final_abs = w.final_abs.max(s.max_abs);
+            w.agreement = w.agreement.min(agree);
+        } else {
+            eprintln!(
+                "{who} {dname} vs {gname}: rel_l2 {:.2e} (tol {rel:.0e}{}), max_abs {:.2e}",
+                s.rel_l2,
+                if after_flip {
+                    ", after a flip: reported"
+                } else {
+                    ""
+                },
+                s.max_abs
+            );
+            if !after_flip {
+                assert!(
+                    s.rel_l2 <= rel,
+                    "{who} {dname} vs {gname}: rel_l2 {:.3e} > {rel:.0e}",
+                    s.rel_l2
+                );
+                if s.rel_l2 > w.rel_l2.0 {
+                    w.rel_l2 = (s.rel_l2, dname.clone());
+                }
+            }
+        }
+    }
+    eprintln!(
+        "{who} vs the authors' golden: worst rel-L2 {:.2e} ({}), final map max-abs {:.2e}, argmax agreement {:.3}%, flipped mask entries per layer {:?}",
+        w.rel_l2.0, w.rel_l2.1, w.final_abs, 100.0 * w.agreement, w.flips
+    );
+    w
+}
