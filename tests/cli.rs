@@ -249,3 +249,35 @@ fn bench_prints_a_complete_report() {
     assert!(json["median_fps"].as_f64().unwrap() > 0.0);
     assert_eq!(json["timed_frames"], 1);
 }
+
+#[test]
+fn convert_errors_name_the_file_and_the_problem() {
+    let d = scratch("convert");
+    let convert = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_otdrive-convert"))
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    let cut = d.join("cut.safetensors");
+    std::fs::write(&cut, b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();
+    let pth = d.join("model.pth");
+    std::fs::write(&pth, b"PK").unwrap();
+    let cases = [
+        (vec![cut.to_str().unwrap(), "--check"], "cut.safetensors"),
+        (
+            vec![pth.to_str().unwrap(), "--check"],
+            "not implemented yet",
+        ),
+        (vec![cut.to_str().unwrap()], "-o OUT.safetensors"),
+    ];
+    for (args, needle) in cases {
+        let out = convert(&args);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success() && err.contains(needle),
+            "{args:?}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&d).unwrap();
+}
