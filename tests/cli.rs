@@ -265,10 +265,7 @@ fn convert_errors_name_the_file_and_the_problem() {
     std::fs::write(&pth, b"PK").unwrap();
     let cases = [
         (vec![cut.to_str().unwrap(), "--check"], "cut.safetensors"),
-        (
-            vec![pth.to_str().unwrap(), "--check"],
-            "not implemented yet",
-        ),
+        (vec![pth.to_str().unwrap(), "--check"], "model.pth"),
         (vec![cut.to_str().unwrap()], "-o OUT.safetensors"),
     ];
     for (args, needle) in cases {

@@ -10,8 +10,8 @@ use otdrive::{Error, Result};
 
 const USAGE: &str = "usage: otdrive-convert IN -o OUT.safetensors [options]
 
-IN is a tqt checkpoint: .safetensors in f32, f16 or bf16, with the weights at the top
-level or under state_dict, optional `module.` prefixes. It must carry the deploy-time
+IN is a tqt checkpoint: .pth (torch.save's zip format) or .safetensors, in f32, f16 or
+bf16, with the weights at the top level or under state_dict, optional `module.` prefixes. It must carry the deploy-time
 buffers of switch_to_deploy() (cached_prototypes, cached_{weather,light,road}_embs).
 
 options:

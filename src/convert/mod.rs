@@ -19,6 +19,7 @@
 //! error.
 
 pub mod pos_embed;
+pub mod pth;
 pub mod source;
 
 use std::collections::BTreeSet;

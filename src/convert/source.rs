@@ -1,6 +1,6 @@
-//! Reading a trained checkpoint's tensors: safetensors in f32, f16 or bf16, with the
-//! weights at the top level or under `state_dict.`, and optional `module.` prefixes.
-//! PyTorch's `.pth` zip format is not read yet: the error says how to export safetensors.
+//! Reading a trained checkpoint's tensors: safetensors, or PyTorch's `.pth` zip format
+//! ([`super::pth`]), in f32, f16 or bf16, with the weights at the top level or under
+//! `state_dict`, and optional `module.` prefixes.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -48,17 +48,31 @@ impl Source {
     pub fn read(path: &Path) -> Result<Self> {
         match path.extension().and_then(|e| e.to_str()) {
             Some("safetensors") => Self::read_safetensors(path),
-            Some("pth") | Some("pt") | Some("ckpt") => Err(Error::Io(format!(
-                "{}: reading PyTorch's .pth format is not implemented yet; export the \
-                 state_dict with safetensors.torch.save_file({{k: v.contiguous() for k, v \
-                 in ckpt['state_dict'].items()}}, 'model.safetensors') and convert that",
-                path.display()
-            ))),
+            Some("pth") | Some("pt") | Some("ckpt") => Self::read_pth(path),
             _ => Err(Error::Io(format!(
                 "{}: unknown checkpoint type (expected .safetensors or .pth)",
                 path.display()
             ))),
         }
+    }
+
+    /// Reads a `torch.save` zip checkpoint; a truncated or corrupted file is an error
+    /// naming it.
+    pub fn read_pth(path: &Path) -> Result<Self> {
+        let bytes =
+            std::fs::read(path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))?;
+        let (mut tensors, mut dtypes) = (BTreeMap::new(), BTreeMap::new());
+        for (key, t, dtype) in super::pth::read(&bytes, &path.display().to_string())? {
+            let k = strip_key(&key).to_string();
+            dtypes.insert(k.clone(), dtype);
+            if tensors.insert(k.clone(), t).is_some() {
+                return Err(Error::Io(format!(
+                    "{}: `{k}` appears twice once prefixes are stripped",
+                    path.display()
+                )));
+            }
+        }
+        Ok(Source { tensors, dtypes })
     }
 
     /// Reads a safetensors checkpoint; a truncated or corrupted file is an error naming it.

@@ -243,6 +243,6 @@ fn safetensors_in_f32_f16_and_bf16_with_prefixes_convert_alike() {
         .err()
         .unwrap()
         .to_string()
-        .contains("not implemented yet"));
+        .contains("x.pth"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
