@@ -119,3 +119,13 @@ pub fn run_plan_on(
     plan.run(ctx).expect("running the plan");
     plan.read(ctx, out).expect("reading the output")
 }
+
+/// The numbers of array `key` of a JSON fixture, as f32.
+pub fn json_f32s(fixture: &serde_json::Value, key: &str) -> Vec<f32> {
+    fixture[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("fixture has no array `{key}`"))
+        .iter()
+        .map(|x| x.as_f64().expect("a number") as f32)
+        .collect()
+}

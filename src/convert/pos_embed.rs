@@ -88,20 +88,14 @@ pub fn resize_pos_embed(pe: &HostTensor, g: usize, key: &str) -> Result<HostTens
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::json_f32s;
 
     #[test]
     fn matches_torch_bicubic_up_and_down() {
         // tests/fixtures/bicubic_torch.json: tools/make_bicubic_fixture.py.
         let fx: serde_json::Value =
             serde_json::from_str(include_str!("../../tests/fixtures/bicubic_torch.json")).unwrap();
-        let nums = |k: &str| -> Vec<f32> {
-            fx[k]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap() as f32)
-                .collect()
-        };
+        let nums = |k: &str| json_f32s(&fx, k);
         let (g0, dim) = (
             fx["grid"].as_u64().unwrap() as usize,
             fx["dim"].as_u64().unwrap() as usize,

@@ -6,11 +6,14 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use crate::config::Config;
 use crate::convert::{convert, Source};
 use crate::io;
 use crate::model::dump;
 use crate::model::frame::{Frame, NormalSource};
+use crate::model::pixel_decoder::level_sizes;
 use crate::model::weights::Weights;
+use crate::ops::resize::{resize_ref, Mode};
 use crate::tensor::HostTensor;
 use crate::testing::stats;
 
@@ -178,6 +181,29 @@ fn cut(t: &HostTensor, v: &View) -> Vec<f32> {
     }
 }
 
+/// Attention-mask entries (sigmoid < 0.5 after resizing prediction i to the level that
+/// layer i reads) that differ between two runs' `dec.{i}.mask` dumps, per layer.
+pub fn flipped_mask_entries(
+    c: &Config,
+    a: &BTreeMap<String, HostTensor>,
+    b: &BTreeMap<String, HostTensor>,
+) -> Vec<usize> {
+    let sizes = level_sizes(c);
+    (0..c.decode.decoder_layers)
+        .map(|i| {
+            let name = format!("dec.{i}.mask");
+            let size = sizes[i % 3];
+            let x = resize_ref(&a[&name], size, Mode::Bilinear);
+            let y = resize_ref(&b[&name], size, Mode::Bilinear);
+            x.data
+                .iter()
+                .zip(&y.data)
+                .filter(|(p, q)| (**p < 0.0) != (**q < 0.0))
+                .count()
+        })
+        .collect()
+}
+
 /// Worst figures against the golden.
 pub struct GoldenWorst {
     pub rel_l2: (f64, String),
@@ -192,6 +218,7 @@ pub struct GoldenWorst {
 /// final maps within `abs` (decoder tensors after a flipped mask entry are reported, not
 /// bounded; the final map's bound holds regardless).
 pub fn compare(
+    c: &Config,
     dir: &Path,
     dumps: &BTreeMap<String, HostTensor>,
     rel: f64,
@@ -199,31 +226,18 @@ pub fn compare(
     who: &str,
 ) -> GoldenWorst {
     let golden = dump::read(&dir.join("golden.safetensors")).unwrap();
-    let sizes = [(16, 16), (32, 32), (64, 64)];
-    let flips: Vec<usize> = (0..9)
+    // The golden masks under the dump names, for the flip count.
+    let masks: BTreeMap<String, HostTensor> = (0..c.decode.decoder_layers)
         .map(|i| {
             let name = format!("dec.{i}.mask");
             let g = &golden[&format!("dec.layer{i}.mask")];
-            let g = HostTensor::new(&dumps[&name].shape, g.data.clone());
-            let (a, b) = (
-                crate::ops::resize::resize_ref(
-                    &dumps[&name],
-                    sizes[i % 3],
-                    crate::ops::resize::Mode::Bilinear,
-                ),
-                crate::ops::resize::resize_ref(
-                    &g,
-                    sizes[i % 3],
-                    crate::ops::resize::Mode::Bilinear,
-                ),
-            );
-            a.data
-                .iter()
-                .zip(&b.data)
-                .filter(|(x, y)| (**x < 0.0) != (**y < 0.0))
-                .count()
+            (
+                name.clone(),
+                HostTensor::new(&dumps[&name].shape, g.data.clone()),
+            )
         })
         .collect();
+    let flips = flipped_mask_entries(c, dumps, &masks);
     let first_flip = flips.iter().position(|&f| f > 0);
     let mut w = GoldenWorst {
         rel_l2: (0.0, String::new()),

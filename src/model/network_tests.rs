@@ -11,7 +11,6 @@ use crate::model::golden_tests as golden;
 use crate::model::gpu::GpuBackend;
 use crate::model::weights::Weights;
 use crate::ops::d2nt::Version;
-use crate::ops::resize::resize_ref;
 use crate::tensor::{DType, HostTensor};
 use crate::testing::{assert_close, gpu, seed, stats, Rng};
 
@@ -129,25 +128,6 @@ fn argmax_agreement(a: &HostTensor, b: &HostTensor) -> f64 {
     same as f64 / n as f64
 }
 
-/// Attention-mask entries (sigmoid < 0.5 after resizing prediction i to the level that
-/// layer i reads) that differ between the executors, per layer.
-fn flipped_mask_entries(c: &Config, got: &Dumps, want: &Dumps) -> Vec<usize> {
-    let sizes = pixel_decoder::level_sizes(c);
-    (0..c.decode.decoder_layers)
-        .map(|i| {
-            let name = format!("dec.{i}.mask");
-            let size = sizes[i % 3];
-            let g = resize_ref(&got[&name], size, Mode::Bilinear);
-            let w = resize_ref(&want[&name], size, Mode::Bilinear);
-            g.data
-                .iter()
-                .zip(&w.data)
-                .filter(|(a, b)| (**a < 0.0) != (**b < 0.0))
-                .count()
-        })
-        .collect()
-}
-
 /// Prediction index of a `dec.{i}.*` dump.
 fn prediction_index(name: &str) -> Option<usize> {
     name.strip_prefix("dec.")?.split('.').next()?.parse().ok()
@@ -188,7 +168,7 @@ fn compare(c: &Config, weights: &Weights, got: &Dumps, want: &Dumps) -> Worst {
         got.keys().collect::<Vec<_>>(),
         want.keys().collect::<Vec<_>>()
     );
-    let flips = flipped_mask_entries(c, got, want);
+    let flips = golden::flipped_mask_entries(c, got, want);
     let first_flip = flips.iter().position(|&f| f > 0);
     let after_flip =
         |name: &str| matches!((prediction_index(name), first_flip), (Some(i), Some(f)) if i > f);
@@ -374,7 +354,7 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     let want = cpu_frame(&c, &weights, &input);
     let t_cpu = t0.elapsed();
     if let Some(dir) = &golden_dir {
-        golden::compare(dir, &want, 1e-4, 1e-4, "CPU");
+        golden::compare(&c, dir, &want, 1e-4, 1e-4, "CPU");
     }
     let t1 = std::time::Instant::now();
     let got = gpu_frame(gpu(), &c, &weights, &input);
@@ -384,7 +364,7 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     );
     let _ = compare(&c, &weights, &got, &want);
     if let Some(dir) = &golden_dir {
-        golden::compare(dir, &got, 1e-2, 1e-2, "GPU");
+        golden::compare(&c, dir, &got, 1e-2, 1e-2, "GPU");
     }
 }
 
@@ -393,5 +373,12 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
 fn authors_golden_cpu_reference_only() {
     let (c, weights, input, golden_dir) = real_size_case();
     let dir = golden_dir.expect("the authors' golden folder");
-    golden::compare(&dir, &cpu_frame(&c, &weights, &input), 1e-4, 1e-4, "CPU");
+    golden::compare(
+        &c,
+        &dir,
+        &cpu_frame(&c, &weights, &input),
+        1e-4,
+        1e-4,
+        "CPU",
+    );
 }

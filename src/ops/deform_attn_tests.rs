@@ -1,5 +1,5 @@
 use super::*;
-use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+use crate::testing::{assert_close, gpu, json_f32s, run_plan, seed, Rng};
 
 /// Random inputs for `opt` with `nq` queries; offsets of `spread` pixels push some
 /// sampling points outside their maps.
@@ -36,14 +36,7 @@ fn cpu_reference_matches_torch_grid_sample_fixture() {
     // F.grid_sample(bilinear, zeros, align_corners=False) on three non-square levels.
     let fx: serde_json::Value =
         serde_json::from_str(include_str!("../../tests/fixtures/deform_attn_torch.json")).unwrap();
-    let nums = |k: &str| -> Vec<f32> {
-        fx[k]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_f64().unwrap() as f32)
-            .collect()
-    };
+    let nums = |k: &str| json_f32s(&fx, k);
     let levels: Vec<(usize, usize)> = fx["levels"]
         .as_array()
         .unwrap()

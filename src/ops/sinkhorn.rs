@@ -240,7 +240,7 @@ pub fn log_ref(cost: &HostTensor, nu: &[f32], opt: &Sinkhorn) -> Solution {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{gpu, run_plan, seed, stats, Rng};
+    use crate::testing::{gpu, json_f32s, run_plan, seed, stats, Rng};
 
     fn random_problem(n: usize, m: usize, rng: &mut Rng) -> (HostTensor, Vec<f32>) {
         // Costs 1 - cos in [0, 2]; nu a soft-union prior: positive, summing to 1.
@@ -383,14 +383,7 @@ mod tests {
         // run to convergence (stopThr 1e-12) on a 64 x 2 cosine cost.
         let text = include_str!("../../tests/fixtures/sinkhorn_pot.json");
         let fx: serde_json::Value = serde_json::from_str(text).unwrap();
-        let nums = |k: &str| -> Vec<f32> {
-            fx[k]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|x| x.as_f64().unwrap() as f32)
-                .collect()
-        };
+        let nums = |k: &str| json_f32s(&fx, k);
         let (n, m) = (
             fx["n"].as_u64().unwrap() as usize,
             fx["m"].as_u64().unwrap() as usize,
