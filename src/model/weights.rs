@@ -1,9 +1,9 @@
 //! Weights by the engine's names, and deterministic synthetic weights for any config.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::config::{Config, METADATA_KEY};
 use crate::error::{Error, Result};
@@ -125,35 +125,46 @@ impl Weights {
     /// and every synthetic one), else as F32 (values the converter derives, such as
     /// BN-folded convolutions), so the f32 reference keeps their precision; the GPU
     /// rounds every weight to f16 at upload either way.
+    ///
+    /// The file is the same bytes for the same weights: the header's keys are sorted and
+    /// the data follows in name order (safetensors' own writer orders the metadata by a
+    /// randomly seeded hash map).
     pub fn save(&self, path: &Path) -> Result<()> {
         let config = self
             .config
             .as_ref()
             .ok_or_else(|| Error::Config("weights: no config to save".into()))?;
-        let bytes: Vec<(&String, Vec<u8>, Dtype, &HostTensor)> = self
-            .map
-            .iter()
-            .map(|(k, t)| {
-                if DType::F16.round(&t.data) == t.data {
-                    (k, DType::F16.encode(&t.data), Dtype::F16, t)
-                } else {
-                    (k, DType::F32.encode(&t.data), Dtype::F32, t)
-                }
-            })
-            .collect();
-        let views = bytes
-            .iter()
-            .map(|(k, b, dtype, t)| {
-                TensorView::new(*dtype, t.shape.clone(), b)
-                    .map(|v| (k.to_string(), v))
-                    .map_err(|e| Error::Config(format!("weights: `{k}`: {e}")))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let meta = HashMap::from([
-            (FORMAT_KEY.to_string(), FORMAT_VERSION.to_string()),
-            (METADATA_KEY.to_string(), config.to_json()),
-        ]);
-        safetensors::serialize_to_file(views, Some(meta), path)
+        // serde_json's default map is ordered by key.
+        let mut header = serde_json::Map::new();
+        header.insert(
+            "__metadata__".into(),
+            serde_json::json!({ FORMAT_KEY: FORMAT_VERSION, METADATA_KEY: config.to_json() }),
+        );
+        let mut data = Vec::new();
+        for (name, t) in &self.map {
+            let (dtype, bytes) = if DType::F16.round(&t.data) == t.data {
+                ("F16", DType::F16.encode(&t.data))
+            } else {
+                ("F32", DType::F32.encode(&t.data))
+            };
+            header.insert(
+                name.clone(),
+                serde_json::json!({
+                    "dtype": dtype,
+                    "shape": t.shape,
+                    "data_offsets": [data.len(), data.len() + bytes.len()],
+                }),
+            );
+            data.extend_from_slice(&bytes);
+        }
+        let mut text = serde_json::Value::Object(header).to_string();
+        while !text.len().is_multiple_of(8) {
+            text.push(' '); // the format pads the header to 8 bytes
+        }
+        let mut file = (text.len() as u64).to_le_bytes().to_vec();
+        file.extend_from_slice(text.as_bytes());
+        file.extend_from_slice(&data);
+        std::fs::write(path, file)
             .map_err(|e| Error::Config(format!("weights: writing {}: {e}", path.display())))
     }
 
