@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use otdrive::cli::Args;
-use otdrive::convert::{convert, Source};
+use otdrive::convert::{convert, ignore_reason, Source};
 use otdrive::{Error, Result};
 
 const USAGE: &str = "usage: otdrive-convert IN -o OUT.safetensors [options]
@@ -79,7 +79,7 @@ fn run(args: &[String]) -> Result<()> {
         }
     }
     for k in &conv.ignored {
-        eprintln!("ignored (training-only): {k}");
+        eprintln!("ignored: {k} ({})", ignore_reason(k));
     }
     eprintln!(
         "{}: {} tensors for config `{}`, {} source keys ignored",

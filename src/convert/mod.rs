@@ -14,8 +14,8 @@
 //! Values keep the checkpoint's precision; the weight file stores f16-exact tensors as
 //! FP16 and derived ones (folded BN, a resized table) as F32 (see `Weights::save`).
 //!
-//! RoPE tables (`rope.freqs_*`) are recomputed by the engine; training-only keys are
-//! reported as ignored. Unknown, missing and wrongly shaped keys are listed together in one
+//! RoPE tables (`rope.freqs_*`) are recomputed by the engine, after checking that the
+//! checkpoint's equal them; they and training-only keys are reported as ignored. Unknown, missing and wrongly shaped keys are listed together in one
 //! error.
 
 pub mod pos_embed;
@@ -30,6 +30,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::model::network;
 use crate::model::weights::Weights;
+use crate::ops::rope::eva02_tables;
 use crate::tensor::HostTensor;
 
 /// The deploy-time buffers `switch_to_deploy()` creates.
@@ -71,6 +72,53 @@ const IGNORED_SUFFIXES: [&str; 3] = [".num_batches_tracked", "rope.freqs_cos", "
 fn ignored(key: &str) -> bool {
     IGNORED_PREFIXES.iter().any(|p| key.starts_with(p))
         || IGNORED_SUFFIXES.iter().any(|s| key.ends_with(s))
+}
+
+/// Why a source key the engine does not read is left out, for the converter's report.
+pub fn ignore_reason(key: &str) -> &'static str {
+    if key.contains("rope.freqs_") {
+        "RoPE table: the engine computes its own, checked equal"
+    } else {
+        "training-only"
+    }
+}
+
+/// The RoPE tables a checkpoint carries against the ones the engine computes for `c`:
+/// a problem per table of another shape or with values off by more than bf16 rounding
+/// (another grid or `pt_seq_len` than the config's).
+fn check_rope(src: &Source, c: &Config, problems: &mut Problems) -> Result<()> {
+    let b = &c.backbone;
+    let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
+    for (k, t) in &src.tensors {
+        let want = if k.ends_with("rope.freqs_cos") {
+            &cos
+        } else if k.ends_with("rope.freqs_sin") {
+            &sin
+        } else {
+            continue;
+        };
+        if t.data.len() != want.data.len() {
+            problems.shapes.push(format!(
+                "{k} {:?}: the engine's RoPE table is {:?}",
+                t.shape, want.shape
+            ));
+            continue;
+        }
+        let worst = t
+            .data
+            .iter()
+            .zip(&want.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        if worst > 1e-2 {
+            problems.shapes.push(format!(
+                "{k}: differs from EVA02's table for a {g}x{g} grid, pt_seq_len {} (by up to {worst:.3})",
+                b.rope_pt_seq_len,
+                g = c.grid()
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// One converted tensor, for `--report`.
@@ -211,6 +259,7 @@ pub fn convert(src: &Source, preset: Option<&str>) -> Result<Converted> {
     }
     let mut used = BTreeSet::new();
     let mut problems = Problems::default();
+    check_rope(src, &c, &mut problems)?;
     let mut map = std::collections::BTreeMap::new();
     let mut rows = Vec::new();
     let mut folded = std::collections::BTreeMap::new();

@@ -69,10 +69,8 @@ fn tqt_state_dict() -> (Weights, BTreeMap<String, HostTensor>) {
         "text_encoder.token_embedding.weight".into(),
         HostTensor::new(&[4, 2], vec![0.0; 8]),
     );
-    sd.insert(
-        "backbone.rope.freqs_cos".into(),
-        HostTensor::new(&[2, 2], vec![1.0; 4]),
-    );
+    let (cos, _) = eva02_tables(c.grid(), c.head_dim(), 16.0, 10000.0).unwrap();
+    sd.insert("backbone.rope.freqs_cos".into(), cos);
     (w, sd)
 }
 
@@ -125,6 +123,29 @@ fn every_rule_inverts_to_the_engine_weights() {
         .contains(&"text_encoder.token_embedding.weight".to_string()));
     assert!(out.ignored.contains(&"backbone.rope.freqs_cos".to_string()));
     assert_eq!(out.rows.len(), w.len());
+}
+
+#[test]
+fn a_rope_table_for_another_grid_or_scale_is_an_error() {
+    let (_, mut sd) = tqt_state_dict();
+    let c = Config::tiny();
+    // Positions scaled by another pt_seq_len than EVA02's 16.
+    let (cos, _) = eva02_tables(c.grid(), c.head_dim(), 14.0, 10000.0).unwrap();
+    sd.insert("sne_backbone.blocks.1.attn.rope.freqs_cos".into(), cos);
+    let e = convert(&source(&sd), None).unwrap_err().to_string();
+    assert!(
+        e.contains("sne_backbone.blocks.1.attn.rope.freqs_cos: differs from EVA02's table"),
+        "{e}"
+    );
+    sd.insert(
+        "backbone.rope.freqs_sin".into(),
+        HostTensor::new(&[2, 2], vec![0.0; 4]),
+    );
+    let e = convert(&source(&sd), None).unwrap_err().to_string();
+    assert!(
+        e.contains("backbone.rope.freqs_sin [2, 2]: the engine's RoPE table is [64, 16]"),
+        "{e}"
+    );
 }
 
 #[test]
