@@ -3,6 +3,8 @@
 
 pub mod backbone;
 pub mod backend;
+#[cfg(test)]
+mod conformance_tests;
 pub mod context_decoder;
 pub mod cpu;
 pub mod dump;

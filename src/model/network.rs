@@ -41,4 +41,4 @@ pub fn forward<B: Backend>(
 
 #[cfg(test)]
 #[path = "network_tests.rs"]
-mod tests;
+pub(crate) mod tests;

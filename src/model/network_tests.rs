@@ -20,7 +20,7 @@ type Dumps = BTreeMap<String, HostTensor>;
 const FRAME: (usize, usize) = (45, 80);
 
 /// What one test frame feeds the network.
-enum Input {
+pub(crate) enum Input {
     /// Random already-normalised [3, S, S] inputs (every input value the kernels may see).
     Prepared(HostTensor, HostTensor),
     /// A camera frame: preprocessing (and D2NT) on the executor.
@@ -62,7 +62,7 @@ fn record<B: Backend>(be: &mut B, c: &Config, input: &Input) {
 }
 
 /// Builds the GPU plan on `ctx`, poisons its memory, runs one frame and reads the dumps.
-fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input: &Input) -> Dumps {
+pub(crate) fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input: &Input) -> Dumps {
     let mut g = GpuBackend::new(ctx, w);
     record(&mut g, c, input);
     let model = g.finish().unwrap();
@@ -71,7 +71,7 @@ fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input: &Input) ->
     model.read_dumps(ctx).unwrap()
 }
 
-fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {
+pub(crate) fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {
     let mut cpu = CpuBackend::new(w);
     record(&mut cpu, c, input);
     cpu.dumps
@@ -84,8 +84,11 @@ enum Kind {
     Probability,
     /// Issue 4: the output maps within 1e-2 absolute, argmax agreeing on >= 99.5%.
     Output,
-    /// Class logits [Q, C + 1] within 1e-2 absolute: they feed a softmax, where 1e-2 moves
-    /// a probability by at most 2.5e-3 (rel-L2 of six logits near zero says little).
+    /// Class logits [Q, C + 1] within 1e-2 + 5e-3 max|logit| (a normwise mixed bound with
+    /// the features' relative one): near zero 1e-2 absolute, which moves a softmax
+    /// probability by at most 2.5e-3 (rel-L2 of six logits near zero says little). A
+    /// logit's error scales with |h| |w| of its head, not with its own value, so where
+    /// trained-like weights make logits large (~9) a small one among them is off by ~1e-2.
     Logits,
     /// Score maps, cosines in [-1, 1]: within 5e-3 absolute. A cosine moves by about the
     /// relative errors of its two vectors, so the features' 5e-3 applies absolutely
@@ -139,30 +142,68 @@ fn prediction_index(name: &str) -> Option<usize> {
 /// than rounding, but boundedly; the argmax bound holds regardless.
 const AFTER_FLIP: f64 = 5e-2;
 
-/// Worst figures of a frame's comparison.
-#[derive(Default)]
-struct Worst {
-    feature: (f64, String),
-    probability: f64,
-    mass: f64,
-    cosine: f64,
-    logits: f64,
-    output: f64,
-    agreement: f64,
-    /// Flipped attention-mask entries per decoder layer.
-    flips: Vec<usize>,
+/// The bounds of one comparison, by kind of dump (see [`Kind`]).
+pub(crate) struct Bounds {
+    pub feature: f64,
+    pub probability: f64,
+    pub cosine: f64,
+    /// The floor of the nu bound.
+    pub mass: f64,
+    pub logits: f64,
+    pub output: f64,
 }
 
-/// Compares every dump of one frame with its kind's bound. Flipped mask entries are
-/// counted first; decoder predictions made after the first flip, and the output maps when
-/// any entry flipped, are held to [`AFTER_FLIP`] instead (and reported as such).
-fn compare(c: &Config, weights: &Weights, got: &Dumps, want: &Dumps) -> Worst {
+impl Bounds {
+    /// The GPU plan (FP16 activations) against an f32 run: issues 3-5.
+    pub const F16: Bounds = Bounds {
+        feature: 5e-3,
+        probability: 1e-3,
+        cosine: 5e-3,
+        mass: 1e-3,
+        logits: 1e-2,
+        output: 1e-2,
+    };
+    /// Two f32 runs (the CPU reference against PyTorch): issue 5's 1e-4 for every kind.
+    pub const F32: Bounds = Bounds {
+        feature: 1e-4,
+        probability: 1e-4,
+        cosine: 1e-4,
+        mass: 1e-4,
+        logits: 1e-4,
+        output: 1e-4,
+    };
+}
+
+/// Worst figures of a frame's comparison.
+#[derive(Default)]
+pub(crate) struct Worst {
+    pub feature: (f64, String),
+    pub probability: f64,
+    pub mass: f64,
+    pub cosine: f64,
+    pub logits: f64,
+    pub output: f64,
+    pub agreement: f64,
+    /// Flipped attention-mask entries per decoder layer.
+    pub flips: Vec<usize>,
+}
+
+/// Compares every dump of one frame with its kind's bound in `b`. Flipped mask entries
+/// are counted first; decoder predictions made after the first flip, and the output maps
+/// when any entry flipped, are held to [`AFTER_FLIP`] instead (and reported as such).
+pub(crate) fn compare(
+    c: &Config,
+    weights: &Weights,
+    got: &Dumps,
+    want: &Dumps,
+    bounds: &Bounds,
+) -> Worst {
     let t_ot = weights.scalar("ot_score_prior_temperature").unwrap() as f64;
     let score_err = ["score.rgb", "score.sne"]
         .iter()
         .map(|n| stats(&got[*n].data, &want[*n].data).max_abs)
         .fold(0.0, f64::max);
-    let mass_bound = 1e-3f64.max(score_err / (2.0 * t_ot * t_ot));
+    let mass_bound = bounds.mass.max(score_err / (2.0 * t_ot * t_ot));
     eprintln!("score maps max-abs {score_err:.2e}: nu bound {mass_bound:.2e}");
     assert_eq!(
         got.keys().collect::<Vec<_>>(),
@@ -178,11 +219,11 @@ fn compare(c: &Config, weights: &Weights, got: &Dumps, want: &Dumps) -> Worst {
         agreement: 1.0,
         ..Default::default()
     };
-    for (name, b) in want {
-        let a = &got[name];
+    for (name, want) in want {
+        let (a, b) = (&got[name], want);
         match kind(name) {
             Kind::Cosine => {
-                let s = assert_close(name, a, b, f64::INFINITY, 5e-3);
+                let s = assert_close(name, a, b, f64::INFINITY, bounds.cosine);
                 w.cosine = w.cosine.max(s.max_abs);
             }
             Kind::Mass => {
@@ -192,22 +233,22 @@ fn compare(c: &Config, weights: &Weights, got: &Dumps, want: &Dumps) -> Worst {
             Kind::Probability => {
                 w.probability = w
                     .probability
-                    .max(assert_close(name, a, b, 1.0, 1e-3).max_abs)
+                    .max(assert_close(name, a, b, 1.0, bounds.probability).max_abs)
             }
             Kind::Output => {
                 let s = stats(&a.data, &b.data);
                 let agree = argmax_agreement(a, b);
+                let bound = if first_flip.is_some() {
+                    AFTER_FLIP
+                } else {
+                    bounds.output
+                };
                 eprintln!(
-                    "{name}: max_abs {:.3e} (tol 1e-2), argmax agreement {:.4}% (tol 99.5%)",
+                    "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.5%)",
                     s.max_abs,
                     100.0 * agree
                 );
                 assert_eq!(s.non_finite, 0, "{name}: non-finite outputs");
-                let bound = if first_flip.is_some() {
-                    AFTER_FLIP
-                } else {
-                    1e-2
-                };
                 assert!(
                     s.max_abs <= bound,
                     "{name}: max_abs {:.3e} > {bound:.0e}",
@@ -218,13 +259,32 @@ fn compare(c: &Config, weights: &Weights, got: &Dumps, want: &Dumps) -> Worst {
                 w.agreement = w.agreement.min(agree);
             }
             Kind::Logits => {
-                let bound = if after_flip(name) { AFTER_FLIP } else { 1e-2 };
-                let s = assert_close(name, a, b, f64::INFINITY, bound);
+                let (atol, rtol) = if after_flip(name) {
+                    (AFTER_FLIP, AFTER_FLIP)
+                } else {
+                    (bounds.logits, bounds.feature)
+                };
+                let s = stats(&a.data, &b.data);
+                let scale = b.data.iter().fold(0f64, |m, y| m.max(y.abs() as f64));
+                let bound = atol + rtol * scale;
+                eprintln!(
+                    "{name}: max_abs {:.3e} (tol {atol:.0e} + {rtol:.0e} x {scale:.2} = {bound:.2e})",
+                    s.max_abs
+                );
+                assert!(
+                    s.non_finite == 0 && s.max_abs <= bound,
+                    "{name}: max_abs {:.3e} > {bound:.2e}",
+                    s.max_abs
+                );
                 w.logits = w.logits.max(s.max_abs);
             }
             Kind::Feature => {
                 let after_flip = after_flip(name);
-                let bound = if after_flip { AFTER_FLIP } else { 5e-3 };
+                let bound = if after_flip {
+                    AFTER_FLIP
+                } else {
+                    bounds.feature
+                };
                 let rel = assert_close(name, a, b, bound, f64::INFINITY).rel_l2;
                 if !after_flip && rel > w.feature.0 {
                     w.feature = (rel, name.clone());
@@ -274,7 +334,7 @@ fn tiny_network_gpu_plan_matches_cpu_reference_for_every_dump() {
     }
     assert_eq!(want["seg.prob"].shape, [2, FRAME.0, FRAME.1]);
     assert_eq!(want["pixel.mask_features"].shape, [32, 32, 32]);
-    let _ = compare(&c, &weights, &got, &want);
+    let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
 }
 
 #[test]
@@ -286,7 +346,7 @@ fn tiny_camera_frame_gpu_matches_cpu_reference_for_every_dump() {
     let got = gpu_frame(gpu(), &c, &weights, &input);
     let want = cpu_frame(&c, &weights, &input);
     assert_eq!(want["input.normal"].shape, [3, 128, 128]);
-    let _ = compare(&c, &weights, &got, &want);
+    let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
 }
 
 #[test]
@@ -362,7 +422,7 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
         "CPU reference {t_cpu:.1?}, GPU frame (with build) {:.1?}",
         t1.elapsed()
     );
-    let _ = compare(&c, &weights, &got, &want);
+    let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
     if let Some(dir) = &golden_dir {
         golden::compare(&c, dir, &got, 1e-2, 1e-2, "GPU");
     }
