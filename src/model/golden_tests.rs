@@ -1,6 +1,6 @@
 //! The authors' own forward pass at real size (`../shared/golden`, or the folder named by
 //! `OTDRIVE_AUTHORS_GOLDEN`): its checkpoint regenerated with its numpy script, converted
-//! with `otdrive-convert`'s code, its two PNGs as the frame, and every recorded tensor
+//! with `otdrive-convert`, its two PNGs as the frame, and every recorded tensor
 //! mapped to the engine's dump names (the folder's README table).
 
 use std::collections::BTreeMap;
@@ -25,8 +25,21 @@ pub fn find() -> Option<PathBuf> {
     p.join("make_weights.py").exists().then_some(p)
 }
 
+/// `otdrive-convert` beside this test binary (`cargo test` builds it for the CLI tests in
+/// the same run), if it is there.
+fn convert_binary() -> Option<PathBuf> {
+    let exe = std::env::current_exe().ok()?;
+    let bin = exe
+        .parent()?
+        .parent()?
+        .join(format!("otdrive-convert{}", std::env::consts::EXE_SUFFIX));
+    bin.exists().then_some(bin)
+}
+
 /// Regenerates the checkpoint in a temporary folder (about 865 MB, removed after
-/// reading), converts it and returns the engine's weights.
+/// reading), converts it with `otdrive-convert` (or, where the binary was not built, as
+/// with `cargo test --lib`, with the library code it runs) and returns the engine's
+/// weights.
 pub fn weights(dir: &Path) -> Weights {
     let tmp = std::env::temp_dir().join(format!("otdrive-golden-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).unwrap();
@@ -37,15 +50,31 @@ pub fn weights(dir: &Path) -> Weights {
         .status()
         .expect("running python3 (with numpy) for make_weights.py");
     assert!(status.success(), "make_weights.py failed");
-    let src = Source::read(&ckpt);
+    let weights = match convert_binary() {
+        Some(bin) => {
+            let out = tmp.join("engine.safetensors");
+            let status = std::process::Command::new(&bin)
+                .arg(&ckpt)
+                .arg("-o")
+                .arg(&out)
+                .status()
+                .expect("running otdrive-convert");
+            assert!(status.success(), "{} failed", bin.display());
+            eprintln!("golden checkpoint converted by {}", bin.display());
+            Weights::load(&out)
+        }
+        None => {
+            let conv = convert(&Source::read(&ckpt).unwrap(), None).unwrap();
+            eprintln!(
+                "golden checkpoint converted by the library (no otdrive-convert binary built): {} tensors, {} ignored",
+                conv.rows.len(),
+                conv.ignored.len()
+            );
+            Ok(conv.weights)
+        }
+    };
     std::fs::remove_dir_all(&tmp).unwrap();
-    let conv = convert(&src.unwrap(), None).unwrap();
-    eprintln!(
-        "golden checkpoint: {} tensors converted, {} ignored",
-        conv.rows.len(),
-        conv.ignored.len()
-    );
-    conv.weights
+    weights.unwrap()
 }
 
 /// The recorded inputs as a frame: `rgb.png` and the 16-bit `normal.png`, 512x512.
