@@ -15,8 +15,8 @@
 //! FP16 and derived ones (folded BN, a resized table) as F32 (see `Weights::save`).
 //!
 //! RoPE tables (`rope.freqs_*`) are recomputed by the engine, after checking that the
-//! checkpoint's equal them; they and training-only keys are reported as ignored. Unknown, missing and wrongly shaped keys are listed together in one
-//! error.
+//! checkpoint's equal them; they and training-only keys are reported as ignored. Unknown,
+//! missing and wrongly shaped keys are listed together in one error.
 
 pub mod pos_embed;
 pub mod pth;

@@ -53,14 +53,19 @@ pub fn weights(dir: &Path) -> Weights {
     let weights = match convert_binary() {
         Some(bin) => {
             let out = tmp.join("engine.safetensors");
-            let status = std::process::Command::new(&bin)
+            let run = std::process::Command::new(&bin)
                 .arg(&ckpt)
                 .arg("-o")
                 .arg(&out)
-                .status()
+                .output()
                 .expect("running otdrive-convert");
-            assert!(status.success(), "{} failed", bin.display());
-            eprintln!("golden checkpoint converted by {}", bin.display());
+            let log = String::from_utf8_lossy(&run.stderr);
+            assert!(run.status.success(), "{} failed:\n{log}", bin.display());
+            let summary = log.lines().rev().nth(1).unwrap_or_default();
+            eprintln!(
+                "golden checkpoint converted by {}: {summary}",
+                bin.display()
+            );
             Weights::load(&out)
         }
         None => {

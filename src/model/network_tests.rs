@@ -188,7 +188,7 @@ pub(crate) struct Worst {
     pub flips: Vec<usize>,
 }
 
-/// Compares every dump of one frame with its kind's bound in `b`. Flipped mask entries
+/// Compares every dump of one frame with its kind's bound in `bounds`. Flipped mask entries
 /// are counted first; decoder predictions made after the first flip, and the output maps
 /// when any entry flipped, are held to [`AFTER_FLIP`] instead (and reported as such).
 pub(crate) fn compare(
@@ -219,8 +219,8 @@ pub(crate) fn compare(
         agreement: 1.0,
         ..Default::default()
     };
-    for (name, want) in want {
-        let (a, b) = (&got[name], want);
+    for (name, b) in want {
+        let a = &got[name];
         match kind(name) {
             Kind::Cosine => {
                 let s = assert_close(name, a, b, f64::INFINITY, bounds.cosine);
