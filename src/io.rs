@@ -93,8 +93,7 @@ mod tests {
 
     #[test]
     fn depth_png_round_trips_metres_and_rejects_8_bit() {
-        let dir = std::env::temp_dir().join(format!("otdrive-io-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = crate::testing::scratch_dir("io");
         let p16 = dir.join("d16.png");
         let raw: Vec<u16> = vec![0, 256, 512, 65535, 3840, 1];
         ImageBuffer::<image::Luma<u16>, _>::from_raw(3, 2, raw)

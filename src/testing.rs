@@ -120,6 +120,13 @@ pub fn run_plan_on(
     plan.read(ctx, out).expect("reading the output")
 }
 
+/// A temporary folder for one test, `otdrive-{what}-{pid}`, created; the test removes it.
+pub fn scratch_dir(what: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("otdrive-{what}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 /// The numbers of array `key` of a JSON fixture, as f32.
 pub fn json_f32s(fixture: &serde_json::Value, key: &str) -> Vec<f32> {
     fixture[key]

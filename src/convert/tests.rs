@@ -212,8 +212,7 @@ fn write_safetensors(path: &std::path::Path, sd: &BTreeMap<String, HostTensor>, 
 #[test]
 fn safetensors_in_f32_f16_and_bf16_with_prefixes_convert_alike() {
     let (_, sd) = tqt_state_dict();
-    let dir = std::env::temp_dir().join(format!("otdrive-convert-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = crate::testing::scratch_dir("convert");
     let mut outs = Vec::new();
     for dtype in [Dtype::F32, Dtype::F16] {
         let p = dir.join(format!("{dtype:?}.safetensors"));

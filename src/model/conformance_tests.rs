@@ -10,7 +10,7 @@ use crate::model::dump;
 use crate::model::golden_tests as golden;
 use crate::model::network::tests::{compare, cpu_frame, gpu_frame, Bounds, Input};
 use crate::model::weights::Weights;
-use crate::testing::gpu;
+use crate::testing::{gpu, scratch_dir};
 
 const CHECKPOINTS: [&str; 2] = ["tqt_tiny.pth", "tqt_tiny.safetensors"];
 
@@ -22,17 +22,10 @@ fn converted(name: &str) -> Converted {
     convert(&Source::read(&fixtures().join(name)).unwrap(), None).unwrap()
 }
 
-/// A temporary folder of this test's own, removed by the caller.
-fn scratch(what: &str) -> PathBuf {
-    let p = std::env::temp_dir().join(format!("otdrive-{what}-{}", std::process::id()));
-    std::fs::create_dir_all(&p).unwrap();
-    p
-}
-
 #[test]
 fn both_fixture_checkpoints_convert_to_byte_identical_weight_files() {
     // The .pth holds float32 values, the .safetensors the same values as float16.
-    let tmp = scratch("conformance-formats");
+    let tmp = scratch_dir("conformance-formats");
     let mut files = Vec::new();
     for name in CHECKPOINTS {
         let conv = converted(name);
@@ -64,7 +57,7 @@ fn both_fixture_checkpoints_convert_to_byte_identical_weight_files() {
 #[test]
 fn tiny_fixture_on_both_executors_matches_the_pytorch_reference() {
     // Through the weight file, as a user runs it: convert, save, load.
-    let tmp = scratch("conformance-run");
+    let tmp = scratch_dir("conformance-run");
     let file = tmp.join("tiny.safetensors");
     converted(CHECKPOINTS[0]).weights.save(&file).unwrap();
     let weights = Weights::load(&file).unwrap();

@@ -15,7 +15,7 @@ use crate::model::pixel_decoder::level_sizes;
 use crate::model::weights::Weights;
 use crate::ops::resize::{resize_ref, Mode};
 use crate::tensor::HostTensor;
-use crate::testing::stats;
+use crate::testing::{scratch_dir, stats};
 
 /// The golden folder, if present.
 pub fn find() -> Option<PathBuf> {
@@ -41,8 +41,7 @@ fn convert_binary() -> Option<PathBuf> {
 /// with `cargo test --lib`, with the library code it runs) and returns the engine's
 /// weights.
 pub fn weights(dir: &Path) -> Weights {
-    let tmp = std::env::temp_dir().join(format!("otdrive-golden-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).unwrap();
+    let tmp = scratch_dir("golden");
     let ckpt = tmp.join("tqt.safetensors");
     let status = std::process::Command::new("python3")
         .arg(dir.join("make_weights.py"))
