@@ -9,18 +9,22 @@ use crate::tensor::HostTensor;
 /// Environment variable that fixes the seed of every test's random inputs.
 pub const SEED_ENV: &str = "OTDRIVE_SEED";
 
-/// A fresh seed per run, or `OTDRIVE_SEED` when set. Printed so a failure can be rerun.
+/// The seed of the tests' random inputs: fixed (1) unless `OTDRIVE_SEED` names another,
+/// or is `random` for a fresh one. Printed so a failure can be rerun.
 pub fn seed() -> u64 {
-    let s = std::env::var(SEED_ENV)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| {
+    let s = match std::env::var(SEED_ENV).ok().as_deref() {
+        None | Some("") => 1,
+        Some("random") => {
             let t = std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
                 .map(|d| d.as_nanos() as u64)
                 .unwrap_or(0);
             t ^ (std::process::id() as u64).rotate_left(32)
-        });
+        }
+        Some(v) => v
+            .parse()
+            .unwrap_or_else(|_| panic!("{SEED_ENV}={v:?}: a number or `random`")),
+    };
     eprintln!("seed = {s} (rerun with {SEED_ENV}={s})");
     s
 }
