@@ -1,11 +1,12 @@
 //! Kernel micro-benchmark: GFLOPS (and GB/s where memory-bound) per kernel and shape on
-//! the current adapter, with the plain and tiled matmul side by side in one run.
+//! the current adapter, with every GEMM core it has (plain, tiled, cooperative) side by
+//! side in one run at the network's largest GEMM shapes.
 //!
 //!     cargo bench --bench kernels                 # every case
 //!     cargo bench --bench kernels -- matmul       # cases whose name contains "matmul"
 //!     cargo bench --bench kernels -- --iters 10   # more timed runs per case (default 3)
 //!
-//! The best matmul rate printed last is this adapter's roofline for the model's figures.
+//! The best GEMM rate printed last is this adapter's roofline for the model's figures.
 
 use otdrive::gpu::timing::{measure, Clock};
 use otdrive::gpu::{GpuContext, PlanBuilder, TensorId};
@@ -49,99 +50,110 @@ fn mm(v: Variant) -> Matmul {
     }
 }
 
-fn cases() -> Vec<Case> {
-    let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
+/// One GEMM-core benchmark, run on every core the adapter has.
+struct GemmCase {
+    name: &'static str,
+    shape: &'static str,
+    flops: f64,
+    build: fn(&mut PlanBuilder, &mut Rng, Variant) -> TensorId,
+}
+
+/// The network's largest GEMMs, and the other shapes its cores run.
+fn gemm_cases() -> Vec<GemmCase> {
     vec![
-        Case {
-            name: "matmul plain",
+        GemmCase {
+            name: "matmul",
             shape: "1025x768 @ 768x2048",
             flops: 2.0 * 1025.0 * 768.0 * 2048.0,
-            bytes: 0.0,
-            build: |pb, r| {
+            build: |pb, r, v| {
                 let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
-                matmul(pb, x, w, &mm(Variant::Plain)).unwrap()
+                matmul(pb, x, w, &mm(v)).unwrap()
             },
         },
-        Case {
-            name: "matmul tiled",
-            shape: "1025x768 @ 768x2048",
-            flops: 2.0 * 1025.0 * 768.0 * 2048.0,
-            bytes: 0.0,
-            build: |pb, r| {
-                let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[2048, 768]));
-                matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
+        GemmCase {
+            name: "matmul",
+            shape: "5376x256 @ 256x1536",
+            flops: 2.0 * 5376.0 * 256.0 * 1536.0,
+            build: |pb, r, v| {
+                let (x, w) = (input(pb, &[5376, 256]), weight(pb, r, &[1536, 256]));
+                matmul(pb, x, w, &mm(v)).unwrap()
             },
         },
-        Case {
-            name: "matmul tiled",
-            shape: "5376x256 @ 256x1024",
-            flops: 2.0 * 5376.0 * 256.0 * 1024.0,
-            bytes: 0.0,
-            build: |pb, r| {
-                let (x, w) = (input(pb, &[5376, 256]), weight(pb, r, &[1024, 256]));
-                matmul(pb, x, w, &mm(Variant::Tiled)).unwrap()
+        GemmCase {
+            name: "conv2d 3x3",
+            shape: "256x128x128 -> 256x128x128",
+            flops: 2.0 * 256.0 * 16384.0 * 2304.0,
+            build: |pb, r, v| {
+                let (x, w) = (
+                    input(pb, &[256, 128, 128]),
+                    weight(pb, r, &[256, 256, 3, 3]),
+                );
+                let opt = Conv2d {
+                    pad: 1,
+                    variant: v,
+                    ..Default::default()
+                };
+                conv2d(pb, x, w, &opt).unwrap()
             },
         },
-        Case {
+        GemmCase {
+            name: "conv_transpose 2x2",
+            shape: "768x64x64 -> 768x128x128",
+            flops: 2.0 * 3072.0 * 4096.0 * 768.0,
+            build: |pb, r, v| {
+                let (x, w) = (input(pb, &[768, 64, 64]), weight(pb, r, &[768, 768, 2, 2]));
+                let ep = Epilogue {
+                    act: Activation::Gelu,
+                    ..Default::default()
+                };
+                conv_transpose(pb, x, w, &ep, v).unwrap()
+            },
+        },
+        GemmCase {
             name: "conv2d patch16",
             shape: "3x512x512 -> 768x32x32",
             flops: 2.0 * 768.0 * 1024.0 * 768.0,
-            bytes: 0.0,
-            build: |pb, r| {
+            build: |pb, r, v| {
                 let (x, w) = (input(pb, &[3, 512, 512]), weight(pb, r, &[768, 3, 16, 16]));
-                conv2d(
-                    pb,
-                    x,
-                    w,
-                    &Conv2d {
-                        stride: 16,
-                        out_tokens: true,
-                        ..Default::default()
-                    },
-                )
-                .unwrap()
+                let opt = Conv2d {
+                    stride: 16,
+                    out_tokens: true,
+                    variant: v,
+                    ..Default::default()
+                };
+                conv2d(pb, x, w, &opt).unwrap()
             },
         },
-        Case {
+        GemmCase {
             name: "conv2d 3x3 s2",
             shape: "768x32x32 -> 768x16x16",
             flops: 2.0 * 768.0 * 256.0 * 6912.0,
-            bytes: 0.0,
-            build: |pb, r| {
+            build: |pb, r, v| {
                 let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 3, 3]));
-                conv2d(
-                    pb,
-                    x,
-                    w,
-                    &Conv2d {
-                        stride: 2,
-                        pad: 1,
-                        ..Default::default()
-                    },
-                )
-                .unwrap()
+                let opt = Conv2d {
+                    stride: 2,
+                    pad: 1,
+                    variant: v,
+                    ..Default::default()
+                };
+                conv2d(pb, x, w, &opt).unwrap()
             },
         },
-        Case {
-            name: "conv_transpose 2x2",
-            shape: "768x32x32 -> 768x64x64",
-            flops: 2.0 * 3072.0 * 1024.0 * 768.0,
-            bytes: 0.0,
-            build: |pb, r| {
-                let (x, w) = (input(pb, &[768, 32, 32]), weight(pb, r, &[768, 768, 2, 2]));
-                conv_transpose(
-                    pb,
-                    x,
-                    w,
-                    &Epilogue {
-                        act: Activation::Gelu,
-                        ..Default::default()
-                    },
-                    Variant::Tiled,
-                )
-                .unwrap()
-            },
-        },
+    ]
+}
+
+/// A short name of a GEMM core for the table.
+fn core_name(v: Variant) -> String {
+    match v {
+        Variant::Plain => "plain".into(),
+        Variant::Tiled => "tiled".into(),
+        Variant::Coop(c) => format!("coop{}", c.size),
+    }
+}
+
+fn cases() -> Vec<Case> {
+    let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
+    vec![
         Case {
             name: "attention rows",
             shape: "1025x1025, 12x64",
@@ -201,7 +213,7 @@ fn cases() -> Vec<Case> {
             bytes: 2.0 * 2.0 * 5376.0 * 256.0,
             build: |pb, r| {
                 let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
-                layer_norm(pb, x, g, g, 1e-5).unwrap()
+                layer_norm(pb, x, g, g, 1e-5, None).unwrap()
             },
         },
         Case {
@@ -278,6 +290,30 @@ fn main() {
     let mut rng = Rng::new(1);
     let mut best: Option<(f64, String)> = None;
     let mut clock = Clock::Wall;
+    let mut cores = vec![Variant::Plain, Variant::Tiled];
+    cores.extend(ctx.coop.map(Variant::Coop));
+    for c in gemm_cases()
+        .iter()
+        .filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
+    {
+        for &v in &cores {
+            let mut pb = PlanBuilder::new(&ctx);
+            let out = (c.build)(&mut pb, &mut rng, v);
+            pb.keep(out);
+            let plan = pb.finish().unwrap_or_else(|e| panic!("{}: {e}", c.name));
+            let m = measure(&ctx, &plan, 1, iters).unwrap_or_else(|e| panic!("{}: {e}", c.name));
+            clock = m.clock;
+            let g = c.flops / (m.median_ms / 1e3) / 1e9;
+            let name = format!("{} {}", c.name, core_name(v));
+            println!(
+                "{name:<20} {:<26} {:>11.3} {g:>9.2} {:>9}",
+                c.shape, m.median_ms, "-"
+            );
+            if best.as_ref().is_none_or(|(b, _)| g > *b) {
+                best = Some((g, format!("{name} {}", c.shape)));
+            }
+        }
+    }
     for c in cases()
         .iter()
         .filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
@@ -300,14 +336,9 @@ fn main() {
             show(gflops),
             show(gbs)
         );
-        if let (Some(g), true) = (gflops, c.name.starts_with("matmul")) {
-            if best.as_ref().is_none_or(|(b, _)| g > *b) {
-                best = Some((g, format!("{} {}", c.name, c.shape)));
-            }
-        }
     }
     println!("\nclock: {clock:?}");
     if let Some((g, what)) = best {
-        println!("best matmul: {g:.2} GFLOPS ({what})");
+        println!("best GEMM: {g:.2} GFLOPS ({what})");
     }
 }

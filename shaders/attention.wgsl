@@ -2,7 +2,7 @@
 // o[i, h] = sum_j softmax_j(q[i, h] . k[j, h] * scale, masked) v[j, h]
 // Mask (optional): mask[i, j] > 0.5 hides key j from query i; a row whose keys are all
 // hidden attends to every key (Mask2Former's rule).
-// Defines: HEAD_DIM: u32 (a multiple of 4), HAS_MASK: bool, T (q, k, v, o), TM (mask).
+// Defines: HEAD_DIM: u32 (a multiple of 4), HAS_MASK: bool, TQ (q, o), TKV (k, v), TM (mask).
 
 struct Params {
     nq: u32,
@@ -12,11 +12,11 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q: array<T>;         // [nq, heads * HEAD_DIM]
-@group(0) @binding(2) var<storage, read> k: array<T>;         // [nk, heads * HEAD_DIM]
-@group(0) @binding(3) var<storage, read> v: array<T>;         // [nk, heads * HEAD_DIM]
+@group(0) @binding(1) var<storage, read> q: array<TQ>;        // [nq, heads * HEAD_DIM]
+@group(0) @binding(2) var<storage, read> k: array<TKV>;       // [nk, heads * HEAD_DIM]
+@group(0) @binding(3) var<storage, read> v: array<TKV>;       // [nk, heads * HEAD_DIM]
 @group(0) @binding(4) var<storage, read> mask: array<TM>;     // [nq, nk]
-@group(0) @binding(5) var<storage, read_write> o: array<T>;   // [nq, heads * HEAD_DIM]
+@group(0) @binding(5) var<storage, read_write> o: array<TQ>;  // [nq, heads * HEAD_DIM]
 
 fn hidden(i: u32, j: u32) -> bool {
     return f32(mask[i * p.nk + j]) > 0.5;
@@ -113,10 +113,10 @@ fn attn_rows(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) w
         for (var c = 0u; c < HD4; c++) {
             let r = acc[c] / l;
             let b = i * width + h * HEAD_DIM + 4u * c;
-            o[b] = T(r.x);
-            o[b + 1u] = T(r.y);
-            o[b + 2u] = T(r.z);
-            o[b + 3u] = T(r.w);
+            o[b] = TQ(r.x);
+            o[b + 1u] = TQ(r.y);
+            o[b + 2u] = TQ(r.z);
+            o[b + 3u] = TQ(r.w);
         }
     }
 }
@@ -185,10 +185,10 @@ fn attn_split(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
         let z = wg_sum(part.z, lid);
         let ww = wg_sum(part.w, lid);
         if (lid == 0u) {
-            o[b] = T(x / l_all);
-            o[b + 1u] = T(y / l_all);
-            o[b + 2u] = T(z / l_all);
-            o[b + 3u] = T(ww / l_all);
+            o[b] = TQ(x / l_all);
+            o[b + 1u] = TQ(y / l_all);
+            o[b + 2u] = TQ(z / l_all);
+            o[b + 3u] = TQ(ww / l_all);
         }
     }
 }

@@ -1,6 +1,7 @@
 // Implicit-GEMM 2-D convolution on the GEMM core, batch 1.
 // C[co, p] = sum_k W[co, k] * im2col(x)[k, p], k = (ci, ky, kx), p = (oy, ox).
-// Defines: HAS_BIAS, HAS_RES, OUT_TOKENS: bool; ACT: u32; T: element type.
+// Defines: HAS_BIAS, HAS_RES, OUT_TOKENS: bool; ACT: u32; T: x, weight and bias type;
+// TY: output and residual type.
 
 struct Params {
     cin: u32,
@@ -19,8 +20,8 @@ struct Params {
 @group(0) @binding(1) var<storage, read> x: array<T>;         // [Cin, H, W]
 @group(0) @binding(2) var<storage, read> wt: array<T>;        // [Cout, Cin, kh, kw]
 @group(0) @binding(3) var<storage, read> bias: array<T>;      // [Cout]
-@group(0) @binding(4) var<storage, read> res: array<T>;       // the output's layout
-@group(0) @binding(5) var<storage, read_write> y: array<T>;   // [Cout, Ho, Wo], or [Ho*Wo, Cout] if OUT_TOKENS
+@group(0) @binding(4) var<storage, read> res: array<TY>;      // the output's layout
+@group(0) @binding(5) var<storage, read_write> y: array<TY>;  // [Cout, Ho, Wo], or [Ho*Wo, Cout] if OUT_TOKENS
 
 const B_ALONG_K: bool = false;
 
@@ -58,5 +59,5 @@ fn store_c(batch: u32, m: u32, n: u32, acc: f32) {
     if (HAS_RES) {
         v += f32(res[i]);
     }
-    y[i] = T(v);
+    y[i] = TY(v);
 }

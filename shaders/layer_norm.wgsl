@@ -1,5 +1,5 @@
 // LayerNorm over the last axis; one workgroup of 256 per row; statistics in f32.
-// Defines: T (x, y), TW (gamma, beta).
+// Defines: T (x), TW (gamma, beta), TY (y).
 
 struct Params {
     rows: u32,
@@ -11,7 +11,7 @@ struct Params {
 @group(0) @binding(1) var<storage, read> x: array<T>;         // [rows, dim]
 @group(0) @binding(2) var<storage, read> gamma: array<TW>;    // [dim]
 @group(0) @binding(3) var<storage, read> beta: array<TW>;     // [dim]
-@group(0) @binding(4) var<storage, read_write> y: array<T>;   // [rows, dim]
+@group(0) @binding(4) var<storage, read_write> y: array<TY>;  // [rows, dim]
 
 @compute @workgroup_size(256)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -34,6 +34,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let inv = inverseSqrt(wg_sum(q, lid) / f32(p.dim) + p.eps);
     for (var i = lid; i < p.dim; i += 256u) {
         let v = (f32(x[base + i]) - mean) * inv;
-        y[base + i] = T(v * f32(gamma[i]) + f32(beta[i]));
+        y[base + i] = TY(v * f32(gamma[i]) + f32(beta[i]));
     }
 }

@@ -46,6 +46,8 @@ pub struct Stats {
     pub rel_l2: f64,
     /// max |got - want|
     pub max_abs: f64,
+    /// mean |got - want| over the finite elements of `got`
+    pub mean_abs: f64,
     /// Elements of `got` that are NaN or infinite.
     pub non_finite: usize,
 }
@@ -53,7 +55,7 @@ pub struct Stats {
 /// Compares two equally long arrays.
 pub fn stats(got: &[f32], want: &[f32]) -> Stats {
     assert_eq!(got.len(), want.len(), "compared arrays differ in length");
-    let (mut num, mut den, mut max_abs, mut non_finite) = (0f64, 0f64, 0f64, 0);
+    let (mut num, mut den, mut max_abs, mut sum_abs, mut non_finite) = (0f64, 0f64, 0f64, 0f64, 0);
     for (&g, &w) in got.iter().zip(want) {
         if !g.is_finite() {
             non_finite += 1;
@@ -63,10 +65,12 @@ pub fn stats(got: &[f32], want: &[f32]) -> Stats {
         num += d * d;
         den += (w as f64) * (w as f64);
         max_abs = max_abs.max(d);
+        sum_abs += d;
     }
     Stats {
         rel_l2: num.sqrt() / den.sqrt().max(1e-30),
         max_abs,
+        mean_abs: sum_abs / (got.len() - non_finite).max(1) as f64,
         non_finite,
     }
 }
@@ -139,4 +143,22 @@ pub fn json_f32s(fixture: &serde_json::Value, key: &str) -> Vec<f32> {
         .iter()
         .map(|x| x.as_f64().expect("a number") as f32)
         .collect()
+}
+
+/// The GEMM cores to test on the shared context: plain and tiled, and the cooperative
+/// one where the adapter has it (Mesa 26's lavapipe, GPUs with tensor cores).
+pub fn gemm_variants() -> Vec<crate::ops::gemm::Variant> {
+    let mut v = vec![crate::ops::gemm::Variant::Plain];
+    v.extend(fast_gemm_variants());
+    v
+}
+
+/// The fast GEMM cores, for the real model's shapes: tiled, and cooperative where present.
+pub fn fast_gemm_variants() -> Vec<crate::ops::gemm::Variant> {
+    use crate::ops::gemm::Variant;
+    let mut v = vec![Variant::Tiled];
+    if let Some(c) = gpu().coop {
+        v.push(Variant::Coop(c));
+    }
+    v
 }

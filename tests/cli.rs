@@ -25,10 +25,58 @@ fn info_names_the_adapter_backend_features_and_limits() {
         "SHADER_F16 yes",
         "SUBGROUP",
         "TIMESTAMP_QUERY",
+        "path:",
         "max_storage_buffer_binding_size",
     ] {
         assert!(text.contains(needle), "`{needle}` missing from:\n{text}");
     }
+    // Each cooperative configuration on its own line, and the path it leads to.
+    let coop_lines = text
+        .lines()
+        .filter(|l| l.trim().starts_with("coop "))
+        .count();
+    let path = text.lines().find(|l| l.starts_with("path:")).unwrap();
+    if coop_lines == 0 {
+        assert!(path.contains("plain kernels"), "{path}");
+    }
+}
+
+#[test]
+fn otdrive_coop_on_without_cooperative_matrices_is_an_error_naming_the_adapter() {
+    let info = |v: &str| {
+        Command::new(env!("CARGO_BIN_EXE_otdrive"))
+            .arg("info")
+            .env("OTDRIVE_COOP", v)
+            .output()
+            .unwrap()
+    };
+    let off = info("off");
+    assert_ok(&off);
+    let text = String::from_utf8_lossy(&off.stdout);
+    assert!(
+        text.contains("path:      plain kernels (OTDRIVE_COOP=off)"),
+        "{text}"
+    );
+    let on = info("on");
+    let on_text = String::from_utf8_lossy(&on.stdout);
+    if on_text.contains("path:      cooperative GEMM") {
+        assert_ok(&on);
+    } else {
+        // This adapter has no usable configuration: `on` must refuse, naming it.
+        let err = String::from_utf8_lossy(&on.stderr);
+        assert!(!on.status.success());
+        assert!(
+            err.contains("OTDRIVE_COOP=on") && err.contains("adapter `"),
+            "{err}"
+        );
+    }
+    let bad = info("maybe");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("OTDRIVE_COOP=\"maybe\"") && err.contains("`off`"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -231,7 +279,10 @@ fn bench_prints_a_complete_report() {
         "fps: median",
         "p90",
         "host encode per frame",
+        "GEMM path:",
         "GPU ms per stage",
+        "dispatches  ",
+        "coop",
         "backbone.rgb",
         "d2nt",
         "mask_decoder",
@@ -248,6 +299,13 @@ fn bench_prints_a_complete_report() {
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(json["median_fps"].as_f64().unwrap() > 0.0);
     assert_eq!(json["timed_frames"], 1);
+    let stages = json["stages"].as_array().unwrap();
+    let dispatches: u64 = stages
+        .iter()
+        .map(|s| s["dispatches"].as_u64().unwrap())
+        .sum();
+    assert_eq!(json["dispatches_per_frame"].as_u64(), Some(dispatches));
+    assert!(json["coop_dispatches_per_frame"].as_u64().unwrap() <= dispatches);
 }
 
 #[test]

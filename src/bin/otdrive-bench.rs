@@ -39,6 +39,15 @@ fn main() -> ExitCode {
 }
 
 /// Three significant digits, however small (a CPU adapter's FPS is far below 1).
+/// One stage of the frame: GPU time (when profiled), dispatches, cooperative ones.
+#[derive(Default)]
+struct Stage {
+    name: String,
+    ms: f64,
+    dispatches: usize,
+    coop: usize,
+}
+
 fn sig3(v: f64) -> String {
     let digits = (2 - v.abs().log10().floor() as i32).max(0) as usize;
     format!("{v:.digits$}")
@@ -101,15 +110,29 @@ fn run(args: &[String]) -> Result<()> {
     if !ctx.has_timestamps() {
         notes.push("the adapter has no timestamp queries: no per-stage GPU times".into());
     }
-    // Stages in the order the frame runs them.
-    let mut stages: Vec<(String, f64)> = Vec::new();
+    // Stages in the order the frame runs them, with their dispatches and how many of
+    // those ran on cooperative matrices.
+    let mut stages: Vec<Stage> = Vec::new();
+    for (label, coop) in engine.model.plan.paths() {
+        let name = stage_of(label);
+        let i = match stages.iter().position(|s| s.name == name) {
+            Some(i) => i,
+            None => {
+                stages.push(Stage {
+                    name: name.to_string(),
+                    ..Default::default()
+                });
+                stages.len() - 1
+            }
+        };
+        stages[i].dispatches += 1;
+        stages[i].coop += coop as usize;
+    }
     let mut profiled = |engine: &Engine| -> Result<()> {
         engine.model.write_inputs(&ctx)?;
         for (label, ms) in engine.model.plan.run_profiled(&ctx)? {
-            let stage = stage_of(&label);
-            match stages.iter_mut().find(|(s, _)| s == stage) {
-                Some((_, t)) => *t += ms,
-                None => stages.push((stage.to_string(), ms)),
+            if let Some(s) = stages.iter_mut().find(|s| s.name == stage_of(&label)) {
+                s.ms += ms;
             }
         }
         engine.read()?;
@@ -135,7 +158,8 @@ fn run(args: &[String]) -> Result<()> {
     frame_s.sort_by(f64::total_cmp);
     let median = percentile(&frame_s, 0.5);
     let p90 = percentile(&frame_s, 0.9);
-    let gpu_total: f64 = stages.iter().map(|(_, ms)| ms).sum();
+    let gpu_total: f64 = stages.iter().map(|s| s.ms).sum();
+    let coop_total: usize = stages.iter().map(|s| s.coop).sum();
 
     let report = serde_json::json!({
         "config": c.name,
@@ -146,6 +170,8 @@ fn run(args: &[String]) -> Result<()> {
         "frame": { "height": h, "width": w, "normals": "depth + D2NT v3" },
         "build_s": build_s,
         "dispatches_per_frame": engine.model.plan.dispatches(),
+        "coop_dispatches_per_frame": coop_total,
+        "gemm_path": ctx.coop_reason,
         "gpu_memory_bytes": memory,
         "warmup_frames": warmup,
         "timed_frames": frames,
@@ -154,9 +180,14 @@ fn run(args: &[String]) -> Result<()> {
         "median_frame_ms": median * 1e3,
         "p90_frame_ms": p90 * 1e3,
         "host_encode_ms": percentile(&encode_ms, 0.5),
-        "stage_gpu_ms": stages
+        "stages": stages
             .iter()
-            .map(|(s, ms)| serde_json::json!({ "stage": s, "ms": ms }))
+            .map(|s| serde_json::json!({
+                "stage": s.name,
+                "gpu_ms": profile.then_some(s.ms),
+                "dispatches": s.dispatches,
+                "coop_dispatches": s.coop,
+            }))
             .collect::<Vec<_>>(),
         "notes": notes,
     });
@@ -179,10 +210,11 @@ fn run(args: &[String]) -> Result<()> {
         println!("note: {n}");
     }
     println!(
-        "plan: built in {build_s:.1} s, {} dispatches per frame, {:.1} MiB of GPU memory",
+        "plan: built in {build_s:.1} s, {} dispatches per frame ({coop_total} on cooperative matrices), {:.1} MiB of GPU memory",
         engine.model.plan.dispatches(),
         memory as f64 / (1 << 20) as f64
     );
+    println!("GEMM path: {}", ctx.coop_reason);
     println!("frames: {warmup} warm-up, {frames} timed (upload + GPU + reading the map back)");
     println!(
         "fps: median {} ({:.1} ms), p90 {} ({:.1} ms)",
@@ -197,10 +229,32 @@ fn run(args: &[String]) -> Result<()> {
     );
     if profile {
         println!("GPU ms per stage (timestamp queries, one frame; each dispatch in its own pass):");
-        for (stage, ms) in &stages {
-            let name = if stage.is_empty() { "(other)" } else { stage };
-            println!("  {name:<14} {ms:>10.2}  {:>5.1}%", 100.0 * ms / gpu_total);
-        }
+    } else {
+        println!("dispatches per stage:");
+    }
+    println!(
+        "  {:<14} {:>10}  {:>6}  {:>10}  {:>5}",
+        "stage", "ms", "share", "dispatches", "coop"
+    );
+    for s in &stages {
+        let name = if s.name.is_empty() {
+            "(other)"
+        } else {
+            &s.name
+        };
+        let (ms, share) = match profile {
+            true => (
+                format!("{:.2}", s.ms),
+                format!("{:.1}%", 100.0 * s.ms / gpu_total),
+            ),
+            false => ("-".into(), "-".into()),
+        };
+        println!(
+            "  {name:<14} {ms:>10}  {share:>6}  {:>10}  {:>5}",
+            s.dispatches, s.coop
+        );
+    }
+    if profile {
         println!("  {:<14} {gpu_total:>10.2}", "total");
     }
     Ok(())

@@ -2,6 +2,7 @@
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 
+use super::coop::{self, CoopMode, CoopShape, COOP_ENV};
 use super::pipeline::PipelineCache;
 use crate::error::{Error, Result};
 
@@ -17,6 +18,12 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     /// Features enabled on the device.
     pub features: wgpu::Features,
+    /// The adapter's cooperative-matrix configurations (empty where it offers none).
+    pub coop_configs: Vec<wgpu::CooperativeMatrixProperties>,
+    /// The tile the GEMMs run on cooperative matrices with; `None`: the plain kernels.
+    pub coop: Option<CoopShape>,
+    /// Why `coop` is what it is, for `otdrive info`.
+    pub coop_reason: String,
     /// Compiled pipelines, shared by every plan on this context.
     pub pipelines: PipelineCache,
     buffers_created: AtomicUsize,
@@ -92,13 +99,54 @@ impl GpuContext {
             });
         }
         let optional = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
-        let features = wgpu::Features::SHADER_F16 | (offered & optional);
+        let mut features = wgpu::Features::SHADER_F16 | (offered & optional);
+        let mode = CoopMode::from_env()?;
+        let coop_feature = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+        let coop_configs = if offered.contains(coop_feature) {
+            adapter.cooperative_matrix_properties()
+        } else {
+            Vec::new()
+        };
+        let chosen = coop::choose(
+            &coop_configs,
+            features.contains(wgpu::Features::SUBGROUP),
+            (info.subgroup_min_size, info.subgroup_max_size),
+        );
+        let (coop, coop_reason) = match (mode, chosen) {
+            (CoopMode::Off, _) => (None, format!("plain kernels ({COOP_ENV}=off)")),
+            (_, Ok(shape)) => (
+                Some(shape),
+                format!(
+                    "cooperative GEMM, {0}x{0} f16->f32 tiles, subgroup {1}",
+                    shape.size, shape.subgroup
+                ),
+            ),
+            (CoopMode::Auto, Err(why)) => (None, format!("plain kernels: {why}")),
+            (CoopMode::On, Err(why)) => {
+                return Err(Error::Gpu(format!(
+                    "{COOP_ENV}=on, but adapter `{}` has no usable cooperative matrices: {why}",
+                    info.name
+                )))
+            }
+        };
+        // Requested whenever offered, unless switched off: it also turns on the Vulkan
+        // memory model, which is why every workgroup hand-off has an explicit barrier.
+        let experimental = if mode != CoopMode::Off && offered.contains(coop_feature) {
+            features |= coop_feature;
+            // SAFETY: the feature is experimental in wgpu 30; the kernels that use it are
+            // tested against the CPU reference on an adapter that has it (Mesa 26's
+            // lavapipe) and are only selected where `coop::choose` accepted the adapter.
+            unsafe { wgpu::ExperimentalFeatures::enabled() }
+        } else {
+            wgpu::ExperimentalFeatures::disabled()
+        };
         let limits = adapter.limits();
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("otdrive"),
                 required_features: features,
                 required_limits: limits.clone(),
+                experimental_features: experimental,
                 ..Default::default()
             })
             .await
@@ -109,6 +157,9 @@ impl GpuContext {
             info,
             limits,
             features,
+            coop_configs,
+            coop,
+            coop_reason,
             pipelines: PipelineCache::default(),
             buffers_created: AtomicUsize::new(0),
             bytes_created: AtomicU64::new(0),
@@ -195,6 +246,10 @@ impl GpuContext {
             "           TIMESTAMP_QUERY {}\n",
             yes_no(self.has_timestamps())
         );
+        for p in &self.coop_configs {
+            s += &format!("           {}\n", coop::describe(p));
+        }
+        s += &format!("path:      {}\n", self.coop_reason);
         s += "limits:\n";
         let limits = [
             (

@@ -3,6 +3,7 @@
 
 pub mod arena;
 pub mod context;
+pub mod coop;
 pub mod pipeline;
 pub mod plan;
 pub mod shader;

@@ -386,6 +386,7 @@ impl<'c> PlanBuilder<'c> {
         })?;
         Ok(Step {
             label: p.label.clone(),
+            coop: p.src.is_coop(),
             pipeline,
             bind_group,
             groups: p.groups,
@@ -396,6 +397,8 @@ impl<'c> PlanBuilder<'c> {
 /// One recorded dispatch.
 pub(crate) struct Step {
     pub label: String,
+    /// Whether the kernel runs on cooperative matrices.
+    pub coop: bool,
     pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
@@ -499,6 +502,12 @@ impl Plan {
         })?;
         let ms = timer.run(ctx, &self.steps)?;
         Ok(self.steps.iter().map(|s| s.label.clone()).zip(ms).collect())
+    }
+
+    /// Each dispatch's label and whether it took the cooperative-matrix path, in run
+    /// order (the order of [`Plan::run_profiled`]'s times).
+    pub fn paths(&self) -> impl Iterator<Item = (&str, bool)> {
+        self.steps.iter().map(|s| (s.label.as_str(), s.coop))
     }
 
     /// Number of dispatches per run.

@@ -14,7 +14,7 @@ fn chain(pb: &mut PlanBuilder) -> (TensorId, TensorId) {
     let g = pb.constant("g", &rng.tensor(&[24], 1.0, DType::F16), DType::F16);
     let h = matmul(pb, x, w, &Matmul::default()).unwrap();
     let h = unary(pb, h, Unary::Gelu, DType::F16).unwrap();
-    let h = layer_norm(pb, h, g, g, 1e-5).unwrap();
+    let h = layer_norm(pb, h, g, g, 1e-5, None).unwrap();
     let y = unary(pb, h, Unary::Scale(0.5), DType::F32).unwrap();
     pb.keep(y);
     (x, y)

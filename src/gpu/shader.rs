@@ -9,6 +9,9 @@ use crate::error::{Error, Result};
 /// Activation helpers, `erf`, dispatch-grid helpers; prepended to every kernel.
 pub const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
+/// The WGSL extension of cooperative-matrix kernels.
+pub const COOP_EXTENSION: &str = "wgpu_cooperative_matrix";
+
 /// One shader variant: its parts, its defines and its entry point.
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub struct ShaderSource {
@@ -18,6 +21,8 @@ pub struct ShaderSource {
     pub entry: &'static str,
     parts: Vec<&'static str>,
     defines: Vec<String>,
+    /// WGSL extensions beyond f16 (`wgpu_cooperative_matrix`).
+    enables: Vec<&'static str>,
 }
 
 impl ShaderSource {
@@ -28,7 +33,19 @@ impl ShaderSource {
             entry,
             parts: parts.to_vec(),
             defines: Vec::new(),
+            enables: Vec::new(),
         }
+    }
+
+    /// Adds `enable NAME;` ahead of everything else.
+    pub fn enable(mut self, name: &'static str) -> Self {
+        self.enables.push(name);
+        self
+    }
+
+    /// Whether the kernel runs on cooperative matrices (the path the plan reports).
+    pub fn is_coop(&self) -> bool {
+        self.enables.contains(&COOP_EXTENSION)
     }
 
     /// Declares `const NAME: u32 = value;`.
@@ -52,6 +69,9 @@ impl ShaderSource {
     /// The full WGSL text handed to the compiler.
     pub fn render(&self) -> String {
         let mut s = String::from("enable f16;\n");
+        for e in &self.enables {
+            s += &format!("enable {e};\n");
+        }
         for d in &self.defines {
             s += d;
             s.push('\n');
@@ -71,7 +91,9 @@ impl ShaderSource {
             name: self.name.into(),
             message: e.emit_to_string(&text),
         })?;
-        let caps = naga::valid::Capabilities::SHADER_FLOAT16 | naga::valid::Capabilities::SUBGROUP;
+        let caps = naga::valid::Capabilities::SHADER_FLOAT16
+            | naga::valid::Capabilities::SUBGROUP
+            | naga::valid::Capabilities::COOPERATIVE_MATRIX;
         naga::valid::Validator::new(naga::valid::ValidationFlags::all(), caps)
             .validate(&module)
             .map_err(|e| Error::Shader {

@@ -7,13 +7,15 @@
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{linear, norm, Bias};
+use super::layers::{linear, norm, norm_to, Bias};
+use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::ops::elementwise::Binary;
 use crate::ops::rope::eva02_tables;
+use crate::tensor::DType;
 
 /// What a backbone hands on.
 pub struct BackboneOut<T> {
@@ -79,7 +81,8 @@ fn block<B: Backend>(
     rope: &(B::T, B::T),
 ) -> Result<B::T> {
     let (b, eps) = (&c.backbone, c.backbone.ln_eps);
-    let h = norm(be, x, &format!("{blk}.norm1"), eps)?;
+    // The stream x may be f32 (Precision::residual); the GEMMs read f16.
+    let h = norm_to(be, x, &format!("{blk}.norm1"), eps, Some(DType::F16))?;
     let q = linear(
         be,
         &h,
@@ -116,7 +119,7 @@ fn block<B: Backend>(
         Activation::None,
         Some(x),
     )?;
-    let h = norm(be, &x, &format!("{blk}.norm2"), eps)?;
+    let h = norm_to(be, &x, &format!("{blk}.norm2"), eps, Some(DType::F16))?;
     let g1 = linear(
         be,
         &h,
@@ -163,12 +166,14 @@ pub fn forward<B: Backend>(
         pad: 0,
         act: Activation::None,
         out_tokens: true,
+        out: None,
     };
     let patches = be.conv2d(image, &w, Some(&bias), spec)?;
     let cls = be.weight(&format!("{prefix}.cls_token"))?;
     let x = be.concat_rows(&[&cls, &patches])?;
     let pos = be.weight(&format!("{prefix}.pos_embed"))?;
-    let mut x = be.binary(&x, &pos, Binary::Add)?;
+    let x = be.binary(&x, &pos, Binary::Add)?;
+    let mut x = precision::at(be, &x, be.precision().residual)?;
     let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
     let rope = (
         be.constant("rope.cos", &cos)?,
@@ -179,11 +184,18 @@ pub fn forward<B: Backend>(
         x = block(be, c, &x, &format!("{prefix}.blocks.{i}"), &rope)?;
         if i == b.feature_block {
             let f = be.slice_rows(&x, 1, n)?;
+            let f = be.cast(&f, DType::F16)?; // the pyramid's f16 input
             be.dump(&format!("{branch}.block{i}"), &f)?;
             feature = Some(f);
         }
     }
-    let x = norm(be, &x, &format!("{prefix}.norm"), b.ln_eps)?;
+    let x = norm_to(
+        be,
+        &x,
+        &format!("{prefix}.norm"),
+        b.ln_eps,
+        Some(DType::F16),
+    )?;
     let x = linear(
         be,
         &x,

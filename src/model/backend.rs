@@ -2,6 +2,7 @@
 //! CPU reference ([`super::cpu::CpuBackend`], eager f32) and the GPU plan
 //! ([`super::gpu::GpuBackend`], recorded dispatches). Model code holds no wgpu types.
 
+use super::precision::Precision;
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::ops::d2nt::{Intrinsics, Version};
@@ -20,6 +21,8 @@ pub struct ConvSpec {
     pub act: Activation,
     /// Write token-major [Ho*Wo, Cout] instead of [Cout, Ho, Wo].
     pub out_tokens: bool,
+    /// Output dtype on the GPU; `None` keeps the input's.
+    pub out: Option<DType>,
 }
 
 /// One op per method; shapes and layouts are those of the op files in `crate::ops`.
@@ -31,6 +34,10 @@ pub trait Backend {
 
     /// Names the model stage of the ops recorded from now on (for GPU profiles).
     fn stage(&mut self, _name: &str) {}
+    /// Where the decoder computes in f32 (only the GPU plan has f16 to leave out).
+    fn precision(&self) -> Precision {
+        Precision::F32
+    }
     /// The weight named `name` (the engine's name), an error if absent.
     fn weight(&mut self, name: &str) -> Result<Self::T>;
     /// A scalar weight (a temperature), read on the host at build time.
@@ -48,7 +55,8 @@ pub trait Backend {
         self.dump_as(name, t, &shape)
     }
 
-    /// `act(x @ w^T + bias) + residual`, `w` in Linear layout [N, K].
+    /// `act(x @ w^T + bias) + residual`, `w` in Linear layout [N, K]; the output has the
+    /// residual's dtype where there is one (an f32 residual stream stays f32), else `x`'s.
     fn linear(
         &mut self,
         x: &Self::T,
@@ -59,12 +67,14 @@ pub trait Backend {
     ) -> Result<Self::T>;
     /// `a @ b`, `b` [K, N].
     fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;
+    /// LayerNorm over the last axis; the output is `out` (on the GPU), or `x`'s dtype.
     fn layer_norm(
         &mut self,
         x: &Self::T,
         gamma: &Self::T,
         beta: &Self::T,
         eps: f32,
+        out: Option<DType>,
     ) -> Result<Self::T>;
     /// Fused multi-head attention; `scale` multiplies q . k. `mask` [Nq, Nk]: 1 hides a
     /// key (a query with every key hidden attends to all), shared by the heads.

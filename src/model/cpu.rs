@@ -93,6 +93,7 @@ impl Backend for CpuBackend<'_> {
         gamma: &HostTensor,
         beta: &HostTensor,
         eps: f32,
+        _out: Option<DType>,
     ) -> Result<HostTensor> {
         Ok(layer_norm::layer_norm_ref(x, gamma, beta, eps))
     }

@@ -43,12 +43,17 @@ fn convert_binary() -> Option<PathBuf> {
 pub fn weights(dir: &Path) -> Weights {
     let tmp = scratch_dir("golden");
     let ckpt = tmp.join("tqt.safetensors");
-    let status = std::process::Command::new("python3")
+    // OTDRIVE_PYTHON names an interpreter with numpy where `python3` on PATH has none.
+    let python = std::env::var_os("OTDRIVE_PYTHON").unwrap_or_else(|| "python3".into());
+    let status = std::process::Command::new(&python)
         .arg(dir.join("make_weights.py"))
         .arg(&ckpt)
         .status()
-        .expect("running python3 (with numpy) for make_weights.py");
-    assert!(status.success(), "make_weights.py failed");
+        .unwrap_or_else(|e| panic!("running {python:?} (with numpy) for make_weights.py: {e}"));
+    assert!(
+        status.success(),
+        "make_weights.py failed under {python:?} (set OTDRIVE_PYTHON to a python3 with numpy)"
+    );
     let weights = match convert_binary() {
         Some(bin) => {
             let out = tmp.join("engine.safetensors");
@@ -247,8 +252,11 @@ pub struct GoldenWorst {
     pub flips: Vec<usize>,
 }
 
+/// Share of pixels whose traversable decision must agree with the authors' final maps.
+pub const MIN_AGREEMENT: f64 = 0.999;
+
 /// Compares `dumps` with the golden tensors; asserts rel-L2 <= `rel` per tensor and the
-/// final maps within `abs` (decoder tensors after a flipped mask entry are reported, not
+/// final maps within `abs` and their argmax agreeing on [`MIN_AGREEMENT`] (decoder tensors after a flipped mask entry are reported, not
 /// bounded; the final map's bound holds regardless).
 pub fn compare(
     c: &Config,
@@ -305,6 +313,14 @@ pub fn compare(
                 s.max_abs <= abs,
                 "{who} {dname}: max_abs {:.3e} > {abs:.0e}",
                 s.max_abs
+            );
+            // Issue 10: the traversable decision itself; the golden's smallest final
+            // margin is 1e-3 (margins.json), so a pixel flips only where an error reaches it.
+            assert!(
+                agree >= MIN_AGREEMENT,
+                "{who} {dname}: argmax agreement {:.3}% < {:.1}%",
+                100.0 * agree,
+                100.0 * MIN_AGREEMENT
             );
             w.final_abs = w.final_abs.max(s.max_abs);
             w.agreement = w.agreement.min(agree);

@@ -4,6 +4,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use super::backend::{Backend, ConvSpec};
+use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
@@ -28,6 +29,7 @@ pub struct GpuBackend<'c, 'w> {
     uploaded: HashMap<String, TensorId>,
     inputs: Vec<(String, TensorId, HostTensor)>,
     dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
+    precision: Precision,
 }
 
 impl<'c, 'w> GpuBackend<'c, 'w> {
@@ -38,7 +40,19 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             uploaded: HashMap::new(),
             inputs: Vec::new(),
             dumps: BTreeMap::new(),
+            precision: Precision::DEFAULT,
         }
+    }
+
+    /// The GEMM core for operands `a` and `b` on this context.
+    fn gemm_variant(&self, a: TensorId, b: TensorId) -> Variant {
+        Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
+    }
+
+    /// Records the decoder with `p` instead of [`Precision::DEFAULT`].
+    pub fn with_precision(mut self, p: Precision) -> Self {
+        self.precision = p;
+        self
     }
 
     /// Builds the plan; the inputs recorded so far become its first frame's inputs.
@@ -120,6 +134,10 @@ impl Backend for GpuBackend<'_, '_> {
         self.pb.set_stage(name);
     }
 
+    fn precision(&self) -> Precision {
+        self.precision
+    }
+
     fn weight(&mut self, name: &str) -> Result<TensorId> {
         if let Some(&id) = self.uploaded.get(name) {
             return Ok(id);
@@ -178,6 +196,8 @@ impl Backend for GpuBackend<'_, '_> {
             act,
             residual: residual.copied(),
         };
+        let variant = self.gemm_variant(*x, *w);
+        let out = residual.map(|r| self.pb.dtype(*r));
         matmul::matmul(
             &mut self.pb,
             *x,
@@ -185,13 +205,19 @@ impl Backend for GpuBackend<'_, '_> {
             &matmul::Matmul {
                 trans_b: true,
                 epilogue,
-                ..Default::default()
+                out,
+                variant,
             },
         )
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {
-        matmul::matmul(&mut self.pb, *a, *b, &matmul::Matmul::default())
+        let variant = self.gemm_variant(*a, *b);
+        let opt = matmul::Matmul {
+            variant,
+            ..Default::default()
+        };
+        matmul::matmul(&mut self.pb, *a, *b, &opt)
     }
 
     fn layer_norm(
@@ -200,8 +226,9 @@ impl Backend for GpuBackend<'_, '_> {
         gamma: &TensorId,
         beta: &TensorId,
         eps: f32,
+        out: Option<DType>,
     ) -> Result<TensorId> {
-        layer_norm::layer_norm(&mut self.pb, *x, *gamma, *beta, eps)
+        layer_norm::layer_norm(&mut self.pb, *x, *gamma, *beta, eps, out)
     }
 
     fn attention(
@@ -316,7 +343,8 @@ impl Backend for GpuBackend<'_, '_> {
             pad: spec.pad,
             epilogue,
             out_tokens: spec.out_tokens,
-            ..Default::default()
+            out: spec.out,
+            variant: self.gemm_variant(*x, *w),
         };
         conv2d::conv2d(&mut self.pb, *x, *w, &opt)
     }
@@ -333,7 +361,8 @@ impl Backend for GpuBackend<'_, '_> {
             act,
             residual: None,
         };
-        conv_transpose::conv_transpose(&mut self.pb, *x, *w, &epilogue, Variant::Tiled)
+        let variant = self.gemm_variant(*x, *w);
+        conv_transpose::conv_transpose(&mut self.pb, *x, *w, &epilogue, variant)
     }
 
     fn cosine(&mut self, x: &TensorId, v: &TensorId) -> Result<TensorId> {

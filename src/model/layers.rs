@@ -3,12 +3,24 @@
 use super::backend::Backend;
 use crate::error::Result;
 use crate::ops::activation::Activation;
+use crate::tensor::DType;
 
 /// LayerNorm with the weights `{name}.weight` and `{name}.bias`.
 pub fn norm<B: Backend>(be: &mut B, x: &B::T, name: &str, eps: f32) -> Result<B::T> {
+    norm_to(be, x, name, eps, None)
+}
+
+/// [`norm`] writing `out` (on the GPU): an f32 stream normalised into f16 GEMM input.
+pub fn norm_to<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    name: &str,
+    eps: f32,
+    out: Option<DType>,
+) -> Result<B::T> {
     let g = be.weight(&format!("{name}.weight"))?;
     let b = be.weight(&format!("{name}.bias"))?;
-    be.layer_norm(x, &g, &b, eps)
+    be.layer_norm(x, &g, &b, eps, out)
 }
 
 /// Where a Linear layer's bias is.

@@ -20,6 +20,7 @@
 use super::backend::Backend;
 use super::layers::{ffn, linear, mha, norm, Bias};
 use super::pixel_decoder::{embedding_row, ffn_specs, mha_specs, position, PixelOut};
+use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -103,7 +104,8 @@ fn predict<B: Backend>(
         Activation::None,
         None,
     )?;
-    let mut m = h;
+    let p = be.precision();
+    let mut m = precision::at(be, &h, p.mask_embed)?;
     for (i, act) in [
         (0, Activation::Relu),
         (2, Activation::Relu),
@@ -121,10 +123,14 @@ fn predict<B: Backend>(
     let fs = be.shape(mask_features);
     let flat = be.reshape(mask_features, &[fs[0], fs[1] * fs[2]])?;
     let q = be.shape(query)[0];
+    // The product is computed in f32 and written as the logits' dtype.
+    let m = precision::at(be, &m, p.mask_embed || p.mask_logits)?;
     let mask = be.matmul(&m, &flat)?;
+    let mask = precision::at(be, &mask, p.mask_logits)?;
     let mask = be.reshape(&mask, &[q, fs[1], fs[2]])?;
     let hide = match hide_at {
         Some((hl, wl)) => {
+            let mask = precision::at(be, &mask, p.mask_resize)?;
             let small = be.resize(&mask, (hl, wl), Mode::Bilinear)?;
             let small = be.reshape(&small, &[q, hl * wl])?;
             Some(be.unary(&small, Unary::SigmoidBelowHalf)?)
@@ -169,7 +175,7 @@ pub fn forward<B: Backend>(
         Activation::None,
         None,
     )?;
-    let mut query = be.cast(&q, DType::F16)?;
+    let mut query = precision::at(be, &q, be.precision().query)?;
     let qpos = be.weight(&format!("{PREFIX}.query_embed.weight"))?;
     let levels = px.sizes.len();
     let dump = |be: &mut B, i: usize, p: &Prediction<B::T>| -> Result<()> {
@@ -212,7 +218,10 @@ pub fn forward<B: Backend>(
         pred = predict(be, c, &query, &px.mask_features, hide_at(i + 1))?;
         dump(be, i + 1, &pred)?;
     }
-    let seg = be.seg_map(&pred.class, &pred.mask)?;
+    // The semantic map reads both in f32 (exact casts where they are f16).
+    let class = be.cast(&pred.class, DType::F32)?;
+    let mask = be.cast(&pred.mask, DType::F32)?;
+    let seg = be.seg_map(&class, &mask)?;
     be.dump("seg.logits128", &seg)?;
     Ok(seg)
 }

@@ -19,6 +19,7 @@ pub mod network;
 pub mod ot_fusion;
 pub mod pixel_decoder;
 pub mod position;
+pub mod precision;
 pub mod pyramid;
 pub mod scene_anchor;
 pub mod weights;

@@ -9,6 +9,7 @@ use crate::model::cpu::CpuBackend;
 use crate::model::frame::{self, Frame, NormalSource};
 use crate::model::golden_tests as golden;
 use crate::model::gpu::GpuBackend;
+use crate::model::precision::Precision;
 use crate::model::weights::Weights;
 use crate::ops::d2nt::Version;
 use crate::tensor::{DType, HostTensor};
@@ -63,9 +64,28 @@ fn record<B: Backend>(be: &mut B, c: &Config, input: &Input) {
 
 /// Builds the GPU plan on `ctx`, poisons its memory, runs one frame and reads the dumps.
 pub(crate) fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input: &Input) -> Dumps {
-    let mut g = GpuBackend::new(ctx, w);
+    gpu_frame_with(ctx, c, w, input, Precision::DEFAULT)
+}
+
+/// [`gpu_frame`] with the decoder's f32 steps `p`.
+pub(crate) fn gpu_frame_with(
+    ctx: &crate::GpuContext,
+    c: &Config,
+    w: &Weights,
+    input: &Input,
+    p: Precision,
+) -> Dumps {
+    let mut g = GpuBackend::new(ctx, w).with_precision(p);
     record(&mut g, c, input);
     let model = g.finish().unwrap();
+    let coop = model.plan.paths().filter(|(_, coop)| *coop).count();
+    eprintln!(
+        "{} dispatches, {coop} on cooperative matrices ({})",
+        model.plan.dispatches(),
+        ctx.coop_reason
+    );
+    // Every GEMM with f16 operands takes the cooperative core where the adapter has one.
+    assert_eq!(coop > 0, ctx.coop.is_some(), "{}", ctx.coop_reason);
     model.plan.poison(ctx);
     model.run(ctx).unwrap();
     model.read_dumps(ctx).unwrap()
@@ -82,7 +102,8 @@ pub(crate) fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {
 enum Kind {
     /// Issue 3: probabilities within 1e-3 absolute.
     Probability,
-    /// Issue 4: the output maps within 1e-2 absolute, argmax agreeing on >= 99.5%.
+    /// Issue 10: the output maps within 5e-3 absolute, argmax agreeing on >= 99.9%
+    /// (issue 4's 1e-2 and 99.5%, halved by the f32 residual streams and decoder steps).
     Output,
     /// Class logits [Q, C + 1] within 1e-2 + 5e-3 max|logit| (a normwise mixed bound with
     /// the features' relative one): near zero 1e-2 absolute, which moves a softmax
@@ -123,7 +144,7 @@ fn kind(name: &str) -> Kind {
 }
 
 /// Share of pixels where channel 1 > channel 0 agrees between two [2, H, W] maps.
-fn argmax_agreement(a: &HostTensor, b: &HostTensor) -> f64 {
+pub(crate) fn argmax_agreement(a: &HostTensor, b: &HostTensor) -> f64 {
     let n = a.numel() / 2;
     let same = (0..n)
         .filter(|&i| (a.data[n + i] > a.data[i]) == (b.data[n + i] > b.data[i]))
@@ -154,14 +175,14 @@ pub(crate) struct Bounds {
 }
 
 impl Bounds {
-    /// The GPU plan (FP16 activations) against an f32 run: issues 3-5.
+    /// The GPU plan (FP16 activations) against an f32 run: issues 3-5 and 10.
     pub const F16: Bounds = Bounds {
         feature: 5e-3,
         probability: 1e-3,
         cosine: 5e-3,
         mass: 1e-3,
         logits: 1e-2,
-        output: 1e-2,
+        output: 5e-3,
     };
     /// Two f32 runs (the CPU reference against PyTorch): issue 5's 1e-4 for every kind.
     pub const F32: Bounds = Bounds {
@@ -244,7 +265,7 @@ pub(crate) fn compare(
                     bounds.output
                 };
                 eprintln!(
-                    "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.5%)",
+                    "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.9%)",
                     s.max_abs,
                     100.0 * agree
                 );
@@ -254,7 +275,10 @@ pub(crate) fn compare(
                     "{name}: max_abs {:.3e} > {bound:.0e}",
                     s.max_abs
                 );
-                assert!(agree >= 0.995, "{name}: argmax agreement {agree}");
+                assert!(
+                    agree >= golden::MIN_AGREEMENT,
+                    "{name}: argmax agreement {agree}"
+                );
                 w.output = w.output.max(s.max_abs);
                 w.agreement = w.agreement.min(agree);
             }
@@ -384,7 +408,7 @@ fn running_the_network_again_allocates_nothing() {
 /// The real-size frame both executors run once, shared by the real-size checks: the
 /// authors' golden checkpoint and inputs (512x512 PNGs) where the folder is present,
 /// else synthetic weights and an ORFD-sized 1280x720 frame with depth.
-fn real_size_case() -> (Config, Weights, Input, Option<std::path::PathBuf>) {
+pub(crate) fn real_size_case() -> (Config, Weights, Input, Option<std::path::PathBuf>) {
     let c = Config::eva02_b16_512();
     match golden::find() {
         Some(dir) => {
@@ -408,7 +432,9 @@ fn real_size_case() -> (Config, Weights, Input, Option<std::path::PathBuf>) {
 fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     // Issues 3 and 4: GPU plan vs CPU reference at real size, every dump; issue 5: both
     // against the authors' recorded forward pass (CPU rel-L2 1e-4 and final map 1e-4;
-    // GPU 1e-2 and 1e-2).
+    // GPU features 1e-2); issue 10: the GPU's final map within 5e-3 of the authors',
+    // argmax agreeing on 99.9% (measured 3.3e-3 to 4.2e-3 on both lavapipes, both GEMM
+    // paths: precision_tests).
     let (c, weights, input, golden_dir) = real_size_case();
     let t0 = std::time::Instant::now();
     let want = cpu_frame(&c, &weights, &input);
@@ -424,7 +450,7 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     );
     let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
     if let Some(dir) = &golden_dir {
-        golden::compare(&c, dir, &got, 1e-2, 1e-2, "GPU");
+        golden::compare(&c, dir, &got, 1e-2, 5e-3, "GPU");
     }
 }
 

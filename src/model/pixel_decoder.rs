@@ -18,6 +18,7 @@
 use super::backend::{Backend, ConvSpec};
 use super::layers::{ffn, linear, mha, norm, Bias};
 use super::position::sine_position;
+use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -178,6 +179,7 @@ fn conv_gn<B: Backend>(
         pad,
         act: Activation::None,
         out_tokens: false,
+        out: None,
     };
     let y = be.conv2d(x, &w, b.as_ref(), spec)?;
     let (g, bt) = (
@@ -289,6 +291,8 @@ pub fn forward<B: Backend>(
         query = ffn(be, &format!("{ln}.ffns.0"), &query)?;
         query = norm(be, &query, &format!("{ln}.norms.2"), eps)?;
     }
+    let f32_out = be.precision().pixel_out;
+    let query = precision::at(be, &query, f32_out)?;
     let query = norm(be, &query, &format!("{PREFIX}.encoder.post_norm"), eps)?;
     let mut memory = Vec::new();
     let mut start = 0;
@@ -332,6 +336,7 @@ pub fn forward<B: Backend>(
         pad: 0,
         act: Activation::None,
         out_tokens: false,
+        out: f32_out.then_some(DType::F32),
     };
     let mask_features = be.conv2d(&y, &mw, Some(&mb), spec)?;
     be.dump("pixel.mask_features", &mask_features)?;

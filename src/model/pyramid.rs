@@ -69,6 +69,7 @@ pub fn forward<B: Backend>(
         pad: 1,
         act: Activation::Gelu,
         out_tokens: false,
+        out: None,
     };
     let p4 = be.conv2d(&p3, &wt, Some(&b), spec)?;
     if let Some(p1) = &p1 {

@@ -1,22 +1,27 @@
 //! Fused multi-head attention with online softmax; the [Nq, Nk] scores never exist in
 //! memory.
 //!
-//! - `q`: [Nq, heads * head_dim]; `k`, `v`: [Nk, heads * head_dim]; output like `q`.
+//! - `q`: [Nq, heads * head_dim]; `k`, `v`: [Nk, heads * head_dim]; output like `q` (shape
+//!   and dtype). q and k/v may differ in dtype (f16 or f32); the mask is f16 or f32.
 //!   Head h is columns `h * head_dim ..`, as the projections write them.
 //! - `mask` (optional): [Nq, Nk], a value > 0.5 hides the key, as PyTorch's boolean
 //!   `attn_mask` (True = not allowed). A query whose keys are all hidden attends to every
 //!   key: Mask2Former's rule for empty predicted masks.
-//! - Two kernels: `Rows` (one query per invocation; many queries) and `Split` (one query
+//! - Three kernels: `Rows` (one query per invocation; many queries), `Split` (one query
 //!   per workgroup, keys shared out; few queries against many keys, as the mask decoder's
-//!   2 queries against 16384 keys).
+//!   2 queries against 16384 keys) and `Coop` (flash attention on cooperative matrices,
+//!   many queries, where the adapter has them).
 
 use super::reduce_shader;
 use super::rows::{dot, for_each_row};
 use crate::error::{shape_err, Result};
+use crate::gpu::coop::CoopShape;
+use crate::gpu::shader::COOP_EXTENSION;
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/attention.wgsl");
+const COOP_SHADER: &str = include_str!("../../shaders/attention_coop.wgsl");
 
 /// Largest head dimension the kernels hold in registers.
 pub const MAX_HEAD_DIM: usize = 128;
@@ -24,11 +29,25 @@ pub const MAX_HEAD_DIM: usize = 128;
 /// Which attention kernel runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Kernel {
-    /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries, else `Rows`.
+    /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries; else `Coop` where the adapter
+    /// has cooperative matrices and q, k, v are f16 with a head dim it covers; else `Rows`.
     #[default]
     Auto,
     Rows,
     Split,
+    /// Flash attention on cooperative matrices (`shaders/attention_coop.wgsl`): CS
+    /// queries per workgroup, keys and values streamed through workgroup memory.
+    Coop(CoopShape),
+}
+
+/// Largest head dimension the cooperative kernel stages in workgroup memory.
+pub const COOP_MAX_HEAD_DIM: usize = 64;
+
+/// Whether the cooperative kernel covers this head dim with tile `c`.
+fn coop_fits(c: CoopShape, head_dim: usize) -> bool {
+    head_dim <= COOP_MAX_HEAD_DIM
+        && head_dim.is_multiple_of(c.size as usize)
+        && c.size <= 2 * c.subgroup
 }
 
 /// Up to this many queries, `Auto` picks the split kernel.
@@ -44,26 +63,80 @@ pub struct Attention {
     pub kernel: Kernel,
 }
 
-fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: DType, tm: DType) -> ShaderSource {
-    let entry = if kernel == Kernel::Split {
-        "attn_split"
-    } else {
-        "attn_rows"
-    };
-    ShaderSource::new("attention", entry, &[reduce_shader(), SHADER])
-        .u32("HEAD_DIM", head_dim as u32)
-        .bool("HAS_MASK", has_mask)
-        .alias("T", t.wgsl())
-        .alias("TM", tm.wgsl())
+/// Element types of one attention: q and the output, k and v, the mask.
+#[derive(Clone, Copy)]
+struct Types {
+    q: DType,
+    kv: DType,
+    mask: DType,
 }
 
-/// Every variant the model uses (head dims 16, 32, 64), for shader validation.
+fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types) -> ShaderSource {
+    let src = match kernel {
+        Kernel::Split => ShaderSource::new("attention", "attn_split", &[reduce_shader(), SHADER]),
+        Kernel::Coop(c) => {
+            let m = |role: &str, ty: &str| format!("coop_mat{0}x{0}<{ty}, {role}>", c.size);
+            ShaderSource::new(
+                "attention",
+                "attn_coop",
+                &[reduce_shader(), SHADER, COOP_SHADER],
+            )
+            .enable(COOP_EXTENSION)
+            .u32("CS", c.size)
+            .u32("SG", c.subgroup)
+            .alias("CA", &m("A", "f16"))
+            .alias("CB", &m("B", "f16"))
+            .alias("CC", &m("C", "f32"))
+        }
+        _ => ShaderSource::new("attention", "attn_rows", &[reduce_shader(), SHADER]),
+    };
+    src.u32("HEAD_DIM", head_dim as u32)
+        .bool("HAS_MASK", has_mask)
+        .alias("TQ", t.q.wgsl())
+        .alias("TKV", t.kv.wgsl())
+        .alias("TM", t.mask.wgsl())
+}
+
+/// Every variant the model uses (head dims 16, 32, 64), for shader validation: f16
+/// everywhere, and the f32 queries, keys and masks of the decoder's f32 steps.
 pub fn shader_variants() -> Vec<ShaderSource> {
+    let ts = [DType::F16, DType::F32];
     let mut v = Vec::new();
     for kernel in [Kernel::Rows, Kernel::Split] {
         for hd in [16, 32, 48, 64, MAX_HEAD_DIM] {
             for mask in [false, true] {
-                v.push(source(kernel, hd, mask, DType::F16, DType::F16));
+                for q in ts {
+                    for kv in ts {
+                        for m in if mask { &ts[..] } else { &ts[..1] } {
+                            let t = Types { q, kv, mask: *m };
+                            v.push(source(kernel, hd, mask, t));
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Cooperative: f16 q, k, v, at lavapipe's and NVIDIA's shapes.
+    for c in [
+        CoopShape {
+            size: 8,
+            subgroup: 8,
+        },
+        CoopShape {
+            size: 16,
+            subgroup: 32,
+        },
+    ] {
+        for hd in [16, 32, 64] {
+            for mask in [false, true] {
+                if coop_fits(c, hd) {
+                    let t = Types {
+                        q: DType::F16,
+                        kv: DType::F16,
+                        mask: DType::F16,
+                    };
+                    v.push(source(Kernel::Coop(c), hd, mask, t));
+                }
             }
         }
     }
@@ -101,9 +174,9 @@ pub fn attention(
             "head_dim {head_dim} must be a multiple of 4 up to {MAX_HEAD_DIM}, and Nq, Nk nonzero"
         )));
     }
-    let t = pb.dtype(q);
-    if pb.dtype(k) != t || pb.dtype(v) != t {
-        return Err(bad("q, k and v must share a dtype".into()));
+    let (tq, tkv) = (pb.dtype(q), pb.dtype(k));
+    if pb.dtype(v) != tkv {
+        return Err(bad("k and v must share a dtype".into()));
     }
     if let Some(m) = opt.mask {
         if pb.shape(m) != [sq[0], sk[0]] {
@@ -115,9 +188,19 @@ pub fn attention(
             )));
         }
     }
+    let f16 = tq == DType::F16 && tkv == DType::F16;
     let kernel = match opt.kernel {
         Kernel::Auto if sq[0] <= SPLIT_MAX_QUERIES => Kernel::Split,
-        Kernel::Auto => Kernel::Rows,
+        Kernel::Auto => match pb.ctx().coop {
+            Some(c) if f16 && coop_fits(c, head_dim) => Kernel::Coop(c),
+            _ => Kernel::Rows,
+        },
+        Kernel::Coop(c) if !f16 || !coop_fits(c, head_dim) => {
+            return Err(bad(format!(
+                "the cooperative kernel needs f16 q, k, v and head_dim a multiple of {} up to {COOP_MAX_HEAD_DIM}",
+                c.size
+            )))
+        }
         k => k,
     };
     let label = format!(
@@ -126,9 +209,13 @@ pub fn attention(
         pb.short(k),
         pb.short(v)
     );
-    let o = pb.temp(&label, &sq, t);
-    let tm = opt.mask.map_or(DType::F16, |m| pb.dtype(m));
-    let src = source(kernel, head_dim, opt.mask.is_some(), t, tm);
+    let o = pb.temp(&label, &sq, tq);
+    let types = Types {
+        q: tq,
+        kv: tkv,
+        mask: opt.mask.map_or(DType::F16, |m| pb.dtype(m)),
+    };
+    let src = source(kernel, head_dim, opt.mask.is_some(), types);
     let params = vec![sq[0] as u32, sk[0] as u32, h as u32, opt.scale.to_bits()];
     let binds = vec![
         Bind::Params(params),
@@ -140,6 +227,7 @@ pub fn attention(
     ];
     let groups = match kernel {
         Kernel::Split => [sq[0] as u32, h as u32, 1],
+        Kernel::Coop(c) => [sq[0].div_ceil(c.size as usize) as u32, h as u32, 1],
         _ => [sq[0].div_ceil(64) as u32, h as u32, 1],
     };
     pb.dispatch(&label, src, binds, groups)?;
@@ -215,19 +303,31 @@ mod tests {
         HostTensor::new(&[nq, nk], m)
     }
 
+    const F16: Types = Types {
+        q: DType::F16,
+        kv: DType::F16,
+        mask: DType::F16,
+    };
+
     fn check(ctx: &GpuContext, c: &Case, mask: bool, rng: &mut Rng) -> HostTensor {
+        check_types(ctx, c, mask, F16, rng)
+    }
+
+    /// One attention with inputs of `t` (values f16-exact where stored as f16) against
+    /// the reference.
+    fn check_types(ctx: &GpuContext, c: &Case, mask: bool, t: Types, rng: &mut Rng) -> HostTensor {
         let width = c.heads * c.head_dim;
-        let q = rng.tensor(&[c.nq, width], 1.0, DType::F16);
-        let k = rng.tensor(&[c.nk, width], 1.0, DType::F16);
-        let v = rng.tensor(&[c.nk, width], 1.0, DType::F16);
+        let q = rng.tensor(&[c.nq, width], 1.0, t.q);
+        let k = rng.tensor(&[c.nk, width], 1.0, t.kv);
+        let v = rng.tensor(&[c.nk, width], 1.0, t.kv);
         let m = mask.then(|| random_mask(c.nq, c.nk, rng));
         let mut pb = PlanBuilder::new(ctx);
         let (qi, ki, vi) = (
-            pb.input("q", &q.shape, DType::F16),
-            pb.input("k", &k.shape, DType::F16),
-            pb.input("v", &v.shape, DType::F16),
+            pb.input("q", &q.shape, t.q),
+            pb.input("k", &k.shape, t.kv),
+            pb.input("v", &v.shape, t.kv),
         );
-        let mi = m.as_ref().map(|m| pb.input("mask", &m.shape, DType::F16));
+        let mi = m.as_ref().map(|m| pb.input("mask", &m.shape, t.mask));
         let scale = (c.head_dim as f32).powf(-0.5);
         let o = attention(
             &mut pb,
@@ -251,18 +351,62 @@ mod tests {
         let got = run_plan_on(ctx, &plan, &inputs, o);
         let want = attention_ref(&q, &k, &v, c.heads, scale, m.as_ref());
         let what = format!(
-            "{:?} attention {}q x {}k, {}x{} mask={mask}",
-            c.kernel, c.nq, c.nk, c.heads, c.head_dim
+            "{:?} attention {}q x {}k, {}x{} mask={mask}, q {:?}, kv {:?}",
+            c.kernel, c.nq, c.nk, c.heads, c.head_dim, t.q, t.kv
         );
-        // Outputs are convex combinations of f16 values: f16 rounding of O(1) results.
-        assert_close(&what, &got, &want, 2e-3, 1e-2);
+        if t.q == DType::F16 {
+            // Outputs are convex combinations of f16 values: f16 rounding of O(1) results
+            // (the coop kernel also rounds q * scale and the weights P to f16: 2^-12
+            // relative each, well inside).
+            assert_close(&what, &got, &want, 2e-3, 1e-2);
+        } else {
+            // f32 output: the kernel's f32 exp and summation order against the
+            // reference's, over up to a few thousand keys.
+            assert_close(&what, &got, &want, 1e-5, 1e-5);
+        }
         got
     }
 
     #[test]
-    fn both_kernels_match_reference_on_odd_shapes_with_masks() {
+    fn f32_queries_and_masks_match_reference() {
+        // The decoder's f32 query path: f32 q against f16 or f32 keys, masks of either
+        // type, at odd shapes and the decoder's 2 queries x 4096 keys, 8 heads x 32.
         let mut rng = Rng::new(seed());
         for kernel in [Kernel::Rows, Kernel::Split] {
+            for (nq, nk, heads, head_dim) in [(5, 100, 2, 32), (2, 4096, 8, 32)] {
+                for kv in [DType::F16, DType::F32] {
+                    for mask in [DType::F16, DType::F32] {
+                        let c = Case {
+                            nq,
+                            nk,
+                            heads,
+                            head_dim,
+                            kernel,
+                        };
+                        let t = Types {
+                            q: DType::F32,
+                            kv,
+                            mask,
+                        };
+                        check_types(gpu(), &c, true, t, &mut rng);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Every kernel the shared context can run: rows, split, and coop where it has one.
+    fn kernels() -> Vec<Kernel> {
+        let mut k = vec![Kernel::Rows, Kernel::Split];
+        k.extend(gpu().coop.map(Kernel::Coop));
+        k
+    }
+
+    #[test]
+    fn every_kernel_matches_reference_on_odd_shapes_with_masks() {
+        // Token counts off every tile (8, 16, 32 keys a block), fully masked rows included.
+        let mut rng = Rng::new(seed());
+        for kernel in kernels() {
             for (nq, nk, heads, head_dim) in [
                 (70, 45, 3, 16),
                 (5, 100, 2, 32),
@@ -338,7 +482,7 @@ mod tests {
     fn fully_masked_rows_attend_everywhere() {
         // A mask hiding every key must give exactly the unmasked result.
         let mut rng = Rng::new(seed());
-        for kernel in [Kernel::Rows, Kernel::Split] {
+        for kernel in kernels() {
             let (nq, nk, width) = (3, 40, 32);
             let q = rng.tensor(&[nq, width], 1.0, DType::F16);
             let k = rng.tensor(&[nk, width], 1.0, DType::F16);

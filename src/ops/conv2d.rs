@@ -3,6 +3,7 @@
 //! - `x`: [Cin, H, W]. `w`: [Cout, Cin, kh, kw] (PyTorch's layout). `bias`: [Cout].
 //! - Output: [Cout, Ho, Wo], or token-major [Ho*Wo, Cout] with `out_tokens` (the patch
 //!   embedding feeds a transformer). `Ho = (H + 2 pad - kh) / stride + 1`.
+//! - Dtypes: `x`, `w` and `bias` share one; the output (and residual) is `x`'s or f32.
 //! - Covers the 16x16 stride-16 patch embedding, 3x3 stride 1 and 2, and 1x1.
 
 use super::activation::Activation;
@@ -23,6 +24,8 @@ pub struct Conv2d {
     pub epilogue: Epilogue,
     /// Write [Ho*Wo, Cout] instead of [Cout, Ho, Wo].
     pub out_tokens: bool,
+    /// Output dtype; `None` keeps `x`'s.
+    pub out: Option<DType>,
     pub variant: Variant,
 }
 
@@ -33,24 +36,33 @@ impl Default for Conv2d {
             pad: 0,
             epilogue: Epilogue::default(),
             out_tokens: false,
+            out: None,
             variant: Variant::Tiled,
         }
     }
 }
 
-fn source(v: Variant, out_tokens: bool, t: DType) -> ShaderSource {
+fn source(v: Variant, out_tokens: bool, t: DType, ty: DType) -> ShaderSource {
     v.source("conv2d", SHADER)
         .bool("OUT_TOKENS", out_tokens)
         .alias("T", t.wgsl())
+        .alias("TY", ty.wgsl())
 }
 
 /// Every variant [`conv2d`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
-    for v in [Variant::Plain, Variant::Tiled] {
+    for v in Variant::all() {
         for tokens in [false, true] {
-            for t in [DType::F16, DType::F32] {
-                out.extend(gemm::with_every_epilogue(source(v, tokens, t)));
+            for (t, ty) in [
+                (DType::F16, DType::F16),
+                (DType::F32, DType::F32),
+                (DType::F16, DType::F32),
+            ] {
+                if matches!(v, Variant::Coop(_)) && t != DType::F16 {
+                    continue; // f32 operands take the tiled core
+                }
+                out.extend(gemm::with_every_epilogue(source(v, tokens, t, ty)));
             }
         }
     }
@@ -98,14 +110,15 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
         ));
     }
     let ep = &opt.epilogue;
-    ep.check(pb, "conv2d", cout, t, &out_shape, t)?;
+    let ty = opt.out.unwrap_or(t);
+    ep.check(pb, "conv2d", cout, t, &out_shape, ty)?;
     let label = format!("conv2d({}, {})", pb.short(x), pb.short(w));
-    let y = pb.temp(&label, &out_shape, t);
+    let y = pb.temp(&label, &out_shape, ty);
     let params = [
         cin, sx[1], sx[2], cout, ho, wo, sw[2], sw[3], opt.stride, opt.pad,
     ];
     let binds = ep.binds(&params, x, w, y);
-    let src = ep.define(source(opt.variant, opt.out_tokens, t));
+    let src = ep.define(source(opt.variant, opt.out_tokens, t, ty));
     pb.dispatch(&label, src, binds, opt.variant.groups(cout, ho * wo, 1))?;
     Ok(y)
 }
@@ -163,7 +176,9 @@ pub fn conv2d_ref(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+    use crate::testing::{
+        assert_close, fast_gemm_variants, gemm_variants, gpu, run_plan, seed, Rng,
+    };
 
     // f16 output rounding dominates (2^-11 relative); f32 accumulation.
     const REL: f64 = 2e-3;
@@ -177,6 +192,7 @@ mod tests {
         pad: usize,
         act: Activation,
         out_tokens: bool,
+        out: DType,
         rng: &mut Rng,
     ) {
         let x = rng.tensor(&sx, 1.0, DType::F16);
@@ -196,6 +212,7 @@ mod tests {
                 residual: None,
             },
             out_tokens,
+            out: Some(out),
             variant: v,
         };
         let y = conv2d(&mut pb, xi, wi, &opt).unwrap();
@@ -203,15 +220,22 @@ mod tests {
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
         let want = conv2d_ref(&x, &w, Some(&b), stride, pad, act, out_tokens);
-        let what =
-            format!("{v:?} conv {sx:?} * {sw:?} s{stride} p{pad} {act:?} tokens={out_tokens}");
-        assert_close(&what, &got, &want, REL, 2e-2);
+        let what = format!(
+            "{v:?} conv {sx:?} * {sw:?} s{stride} p{pad} {act:?} tokens={out_tokens} -> {out:?}"
+        );
+        if out == DType::F16 {
+            assert_close(&what, &got, &want, REL, 2e-2);
+        } else {
+            // f32 output: only the summation order differs (K = Cin kh kw <= 2304 terms,
+            // about sqrt(K) 2^-24 = 3e-6 relative).
+            assert_close(&what, &got, &want, 1e-5, 1e-4);
+        }
     }
 
     #[test]
-    fn both_variants_match_reference_on_odd_shapes() {
+    fn every_core_matches_reference_on_odd_shapes() {
         let mut rng = Rng::new(seed());
-        for v in [Variant::Plain, Variant::Tiled] {
+        for v in gemm_variants() {
             check(
                 v,
                 [5, 19, 23],
@@ -220,6 +244,7 @@ mod tests {
                 1,
                 Activation::Relu,
                 false,
+                DType::F16,
                 &mut rng,
             );
             check(
@@ -230,6 +255,7 @@ mod tests {
                 1,
                 Activation::Gelu,
                 false,
+                DType::F16,
                 &mut rng,
             );
             check(
@@ -240,6 +266,7 @@ mod tests {
                 0,
                 Activation::None,
                 true,
+                DType::F16,
                 &mut rng,
             );
             check(
@@ -250,57 +277,97 @@ mod tests {
                 0,
                 Activation::None,
                 true,
+                DType::F16,
                 &mut rng,
             );
         }
     }
 
     #[test]
+    fn f32_output_matches_reference_at_odd_shapes_and_the_mask_feature_conv() {
+        // The decoder's f32 mask features: 1x1 256 -> 256 at 128x128, and an odd 3x3.
+        let mut rng = Rng::new(seed());
+        for v in [Variant::Plain, Variant::Tiled] {
+            check(
+                v,
+                [5, 19, 23],
+                [7, 5, 3, 3],
+                1,
+                1,
+                Activation::Relu,
+                false,
+                DType::F32,
+                &mut rng,
+            );
+        }
+        check(
+            Variant::Tiled,
+            [256, 128, 128],
+            [256, 256, 1, 1],
+            1,
+            0,
+            Activation::None,
+            false,
+            DType::F32,
+            &mut rng,
+        );
+    }
+
+    #[test]
     fn patch_embedding_16x16_stride_16_at_512x512() {
         // EVA02-B/16: 3 -> 768 channels, 512x512 -> 32x32 tokens, written token-major.
         let mut rng = Rng::new(seed());
-        check(
-            Variant::Tiled,
-            [3, 512, 512],
-            [768, 3, 16, 16],
-            16,
-            0,
-            Activation::None,
-            true,
-            &mut rng,
-        );
+        for v in fast_gemm_variants() {
+            check(
+                v,
+                [3, 512, 512],
+                [768, 3, 16, 16],
+                16,
+                0,
+                Activation::None,
+                true,
+                DType::F16,
+                &mut rng,
+            );
+        }
     }
 
     #[test]
     fn patch_merge_3x3_stride_2_at_32x32x768() {
         // patch_merge1: 768 x 32x32 -> 768 x 16x16, BN folded, GELU.
         let mut rng = Rng::new(seed());
-        check(
-            Variant::Tiled,
-            [768, 32, 32],
-            [768, 768, 3, 3],
-            2,
-            1,
-            Activation::Gelu,
-            false,
-            &mut rng,
-        );
+        for v in fast_gemm_variants() {
+            check(
+                v,
+                [768, 32, 32],
+                [768, 768, 3, 3],
+                2,
+                1,
+                Activation::Gelu,
+                false,
+                DType::F16,
+                &mut rng,
+            );
+        }
     }
 
     #[test]
     fn input_proj_1x1_at_64x64x768() {
         // Pixel decoder input_convs: 768 -> 256 at 64x64.
         let mut rng = Rng::new(seed());
-        check(
-            Variant::Tiled,
-            [768, 64, 64],
-            [256, 768, 1, 1],
-            1,
-            0,
-            Activation::None,
-            false,
-            &mut rng,
-        );
+        for v in fast_gemm_variants() {
+            check(
+                v,
+                [768, 64, 64],
+                [256, 768, 1, 1],
+                1,
+                0,
+                Activation::None,
+                false,
+                DType::F16,
+                &mut rng,
+            );
+        }
     }
 
     #[test]

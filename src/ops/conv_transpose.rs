@@ -20,8 +20,11 @@ fn source(v: Variant, t: DType) -> ShaderSource {
 /// Every variant [`conv_transpose`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
-    for v in [Variant::Plain, Variant::Tiled] {
+    for v in Variant::all() {
         for t in [DType::F16, DType::F32] {
+            if matches!(v, Variant::Coop(_)) && t != DType::F16 {
+                continue; // f32 operands take the tiled core
+            }
             out.extend(gemm::with_every_epilogue(source(v, t)));
         }
     }
@@ -98,7 +101,9 @@ pub fn conv_transpose_ref(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+    use crate::testing::{
+        assert_close, fast_gemm_variants, gemm_variants, gpu, run_plan, seed, Rng,
+    };
 
     fn check(v: Variant, sx: [usize; 3], sw: [usize; 4], act: Activation, rng: &mut Rng) {
         let x = rng.tensor(&sx, 1.0, DType::F16);
@@ -129,9 +134,9 @@ mod tests {
     }
 
     #[test]
-    fn both_variants_match_reference_on_odd_shapes() {
+    fn every_core_matches_reference_on_odd_shapes() {
         let mut rng = Rng::new(seed());
-        for v in [Variant::Plain, Variant::Tiled] {
+        for v in gemm_variants() {
             check(v, [7, 9, 13], [7, 11, 2, 2], Activation::Gelu, &mut rng);
             check(v, [5, 3, 4], [5, 3, 3, 3], Activation::None, &mut rng);
         }
@@ -141,13 +146,15 @@ mod tests {
     fn patch_expand_2x2_stride_2_at_32x32x768() {
         // patch_expand1: 768 x 32x32 -> 768 x 64x64, BN folded, GELU.
         let mut rng = Rng::new(seed());
-        check(
-            Variant::Tiled,
-            [768, 32, 32],
-            [768, 768, 2, 2],
-            Activation::Gelu,
-            &mut rng,
-        );
+        for v in fast_gemm_variants() {
+            check(
+                v,
+                [768, 32, 32],
+                [768, 768, 2, 2],
+                Activation::Gelu,
+                &mut rng,
+            );
+        }
     }
 
     #[test]

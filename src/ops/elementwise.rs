@@ -105,6 +105,11 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             v.push(source(code, ta, ta, ty));
         }
     }
+    // Mixed operands of the decoder's f32 steps: f32 memory + an f16 embedding, and an
+    // f16 lateral + an f32 upsampled memory.
+    let add = Binary::Add.code();
+    v.push(source(add, DType::F32, DType::F16, DType::F32));
+    v.push(source(add, DType::F16, DType::F32, DType::F16));
     v
 }
 

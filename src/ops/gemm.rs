@@ -3,10 +3,14 @@
 
 use super::activation::Activation;
 use crate::error::{shape_err, Result};
-use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::coop::CoopShape;
+use crate::gpu::shader::COOP_EXTENSION;
+use crate::gpu::{Bind, GpuContext, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::DType;
 
 pub(crate) const CORE: &str = include_str!("../../shaders/gemm.wgsl");
+/// The cooperative-matrix core, on top of [`CORE`]'s helpers.
+pub(crate) const COOP_CORE: &str = include_str!("../../shaders/gemm_coop.wgsl");
 
 /// Which GEMM core runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
@@ -17,13 +21,32 @@ pub enum Variant {
     /// workgroup memory.
     #[default]
     Tiled,
+    /// 64x64 workgroup tiles on cooperative matrices of the adapter's shape: f16 operands
+    /// through workgroup memory, f32 accumulators (`shaders/gemm_coop.wgsl`).
+    Coop(CoopShape),
 }
 
 impl Variant {
+    /// The fastest core the context has for f16 operands: cooperative where the adapter
+    /// has a usable configuration (and `OTDRIVE_COOP` is not `off`), else tiled.
+    pub fn best(ctx: &GpuContext) -> Variant {
+        ctx.coop.map_or(Variant::Tiled, Variant::Coop)
+    }
+
+    /// [`Variant::best`] for operands of `a` and `b`: f32 operands never go through the
+    /// f16 tiles of the cooperative core.
+    pub fn for_operands(ctx: &GpuContext, a: DType, b: DType) -> Variant {
+        match Variant::best(ctx) {
+            Variant::Coop(_) if a != DType::F16 || b != DType::F16 => Variant::Tiled,
+            v => v,
+        }
+    }
+
     pub fn entry(self) -> &'static str {
         match self {
             Variant::Plain => "gemm_plain",
             Variant::Tiled => "gemm_tiled",
+            Variant::Coop(_) => "gemm_coop",
         }
     }
 
@@ -31,7 +54,7 @@ impl Variant {
     pub fn groups(self, m: usize, n: usize, batch: usize) -> [u32; 3] {
         let tile = match self {
             Variant::Plain => 16,
-            Variant::Tiled => 64,
+            Variant::Tiled | Variant::Coop(_) => 64,
         };
         [
             n.div_ceil(tile) as u32,
@@ -42,7 +65,29 @@ impl Variant {
 
     /// A kernel file on top of this variant's core.
     pub fn source(self, name: &'static str, kernel: &'static str) -> ShaderSource {
-        ShaderSource::new(name, self.entry(), &[kernel, CORE])
+        match self {
+            Variant::Coop(c) => {
+                let t = |role: &str, ty: &str| format!("coop_mat{0}x{0}<{ty}, {role}>", c.size);
+                ShaderSource::new(name, self.entry(), &[kernel, CORE, COOP_CORE])
+                    .enable(COOP_EXTENSION)
+                    .u32("CS", c.size)
+                    .u32("SG", c.subgroup)
+                    .alias("CA", &t("A", "f16"))
+                    .alias("CB", &t("B", "f16"))
+                    .alias("CC", &t("C", "f32"))
+            }
+            _ => ShaderSource::new(name, self.entry(), &[kernel, CORE]),
+        }
+    }
+
+    /// Every variant worth validating: plain, tiled, and cooperative at 8 and 16 with the
+    /// subgroup sizes of lavapipe (8) and NVIDIA (32).
+    pub fn all() -> Vec<Variant> {
+        let mut v = vec![Variant::Plain, Variant::Tiled];
+        for (size, subgroup) in [(8, 8), (16, 32)] {
+            v.push(Variant::Coop(CoopShape { size, subgroup }));
+        }
+        v
     }
 }
 

@@ -1,5 +1,6 @@
 //! Layer normalisation over the last axis.
-//! - `x`: [..., dim], f16 or f32. `gamma`, `beta`: [dim].
+//! - `x`: [..., dim], f16 or f32. `gamma`, `beta`: [dim]. Output: `x`'s shape, f16 or
+//!   f32 (`out`, default `x`'s dtype).
 //! - Statistics in f32; eps from the config (EVA02 uses 1e-6, PyTorch's default 1e-5).
 
 use crate::error::{shape_err, Result};
@@ -8,18 +9,25 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
 
-fn source(t: DType, tw: DType) -> ShaderSource {
+fn source(t: DType, tw: DType, ty: DType) -> ShaderSource {
     ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER])
         .alias("T", t.wgsl())
         .alias("TW", tw.wgsl())
+        .alias("TY", ty.wgsl())
 }
 
 /// Every variant [`layer_norm`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
-    ts.iter()
-        .flat_map(|&t| ts.iter().map(move |&w| source(t, w)))
-        .collect()
+    let mut v = Vec::new();
+    for t in ts {
+        for w in ts {
+            for y in ts {
+                v.push(source(t, w, y));
+            }
+        }
+    }
+    v
 }
 
 /// Records `y = (x - mean) / sqrt(var + eps) * gamma + beta` per row.
@@ -29,6 +37,7 @@ pub fn layer_norm(
     gamma: TensorId,
     beta: TensorId,
     eps: f32,
+    out: Option<DType>,
 ) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let dim = *sx
@@ -37,7 +46,8 @@ pub fn layer_norm(
     super::check_affine(pb, "layer_norm", gamma, beta, dim, &sx)?;
     let rows = sx.iter().product::<usize>() / dim.max(1);
     let label = format!("layer_norm({})", pb.short(x));
-    let y = pb.temp(&label, &sx, pb.dtype(x));
+    let ty = out.unwrap_or(pb.dtype(x));
+    let y = pb.temp(&label, &sx, ty);
     let params = Bind::Params(vec![rows as u32, dim as u32, eps.to_bits()]);
     let binds = vec![
         params,
@@ -47,7 +57,12 @@ pub fn layer_norm(
         Bind::Write(y),
     ];
     let groups = grid_1d(pb.ctx(), rows as u32);
-    pb.dispatch(&label, source(pb.dtype(x), pb.dtype(gamma)), binds, groups)?;
+    pb.dispatch(
+        &label,
+        source(pb.dtype(x), pb.dtype(gamma), ty),
+        binds,
+        groups,
+    )?;
     Ok(y)
 }
 
@@ -79,34 +94,53 @@ mod tests {
     use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
 
     fn check(shape: &[usize], eps: f32, rng: &mut Rng) {
+        check_types(shape, eps, DType::F16, DType::F16, rng)
+    }
+
+    /// x of dtype `tx` (values f16-exact where f16), output `ty`, against the reference.
+    fn check_types(shape: &[usize], eps: f32, tx: DType, ty: DType, rng: &mut Rng) {
         let dim = *shape.last().unwrap();
         // An offset mean checks that the variance is taken about the mean.
-        let mut x = rng.tensor(shape, 2.0, DType::F16);
-        x.data
-            .iter_mut()
-            .for_each(|v| *v = half::f16::from_f32(*v + 3.0).to_f32());
+        let mut x = rng.tensor(shape, 2.0, tx);
+        let offset = x.data.iter().map(|v| v + 3.0).collect::<Vec<_>>();
+        x.data = tx.round(&offset);
         let (g, b) = (
             rng.tensor(&[dim], 1.0, DType::F16),
             rng.tensor(&[dim], 1.0, DType::F16),
         );
         let mut pb = PlanBuilder::new(gpu());
-        let xi = pb.input("x", shape, DType::F16);
+        let xi = pb.input("x", shape, tx);
         let (gi, bi) = (
             pb.constant("g", &g, DType::F16),
             pb.constant("b", &b, DType::F16),
         );
-        let y = layer_norm(&mut pb, xi, gi, bi, eps).unwrap();
+        let y = layer_norm(&mut pb, xi, gi, bi, eps, Some(ty)).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
-        // f16 output rounding of O(3) values; f32 statistics.
-        assert_close(
-            &format!("layer_norm {shape:?}"),
-            &got,
-            &layer_norm_ref(&x, &g, &b, eps),
-            2e-3,
-            2e-2,
-        );
+        let what = format!("layer_norm {shape:?} {tx:?} -> {ty:?}");
+        let want = layer_norm_ref(&x, &g, &b, eps);
+        if ty == DType::F16 {
+            // f16 output rounding of O(3) values; f32 statistics.
+            assert_close(&what, &got, &want, 2e-3, 2e-2);
+        } else {
+            // f32 output: statistics in another summation order over dim <= 768 values.
+            assert_close(&what, &got, &want, 1e-5, 1e-4);
+        }
+    }
+
+    #[test]
+    fn f32_streams_normalise_into_f16_and_f32() {
+        // The backbones' f32 residual stream into f16 GEMM input, and f32 throughout.
+        let mut rng = Rng::new(seed());
+        for (tx, ty) in [
+            (DType::F32, DType::F16),
+            (DType::F32, DType::F32),
+            (DType::F16, DType::F32),
+        ] {
+            check_types(&[3, 7, 37], 1e-5, tx, ty, &mut rng);
+            check_types(&[1025, 768], 1e-6, tx, ty, &mut rng);
+        }
     }
 
     #[test]
@@ -123,7 +157,9 @@ mod tests {
         let mut pb = PlanBuilder::new(gpu());
         let x = pb.input("x", &[4, 8], DType::F16);
         let g = pb.input("g", &[7], DType::F16);
-        let e = layer_norm(&mut pb, x, g, g, 1e-5).unwrap_err().to_string();
+        let e = layer_norm(&mut pb, x, g, g, 1e-5, None)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.starts_with("layer_norm:") && e.contains("[7]") && e.contains("[4, 8]"),
             "{e}"

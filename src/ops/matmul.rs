@@ -36,14 +36,22 @@ fn source(v: Variant, trans_b: bool, ta: DType, tb: DType, ty: DType) -> ShaderS
 /// Every variant [`matmul`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut out = Vec::new();
-    for v in [Variant::Plain, Variant::Tiled] {
+    for v in Variant::all() {
         for t in [false, true] {
-            for (ta, ty) in [
-                (DType::F16, DType::F16),
-                (DType::F32, DType::F32),
-                (DType::F16, DType::F32),
+            // (a, b, output): f16 weights under f16 or f32 activations, and the f32
+            // mask features of the decoder's einsum as b.
+            for (ta, tb, ty) in [
+                (DType::F16, DType::F16, DType::F16),
+                (DType::F32, DType::F16, DType::F32),
+                (DType::F16, DType::F16, DType::F32),
+                (DType::F16, DType::F32, DType::F16),
+                (DType::F16, DType::F32, DType::F32),
+                (DType::F32, DType::F32, DType::F32),
             ] {
-                out.extend(gemm::with_every_epilogue(source(v, t, ta, DType::F16, ty)));
+                if matches!(v, Variant::Coop(_)) && (ta, tb) != (DType::F16, DType::F16) {
+                    continue; // f32 operands take the tiled core
+                }
+                out.extend(gemm::with_every_epilogue(source(v, t, ta, tb, ty)));
             }
         }
     }
@@ -147,7 +155,7 @@ pub fn matmul_ref(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+    use crate::testing::{assert_close, fast_gemm_variants, gpu, run_plan, seed, Rng};
 
     /// Records, runs and compares one matmul; returns (rel_l2, max_abs).
     #[allow(clippy::too_many_arguments)]
@@ -241,49 +249,95 @@ mod tests {
     }
 
     #[test]
-    fn tiled_matches_reference_on_odd_shapes_with_every_epilogue() {
-        check_epilogues(
-            Variant::Tiled,
-            &[
-                (&[67, 45], &[45, 130], false),
-                (&[2, 65, 17], &[63, 17], true),
-                (&[3, 5, 129], &[3, 129, 7], false),
-            ],
-        );
+    fn tiled_and_coop_match_reference_on_odd_shapes_with_every_epilogue() {
+        // M, N, K off every tile multiple (8, 16, 32, 64); the coop core where the adapter
+        // has one.
+        for v in fast_gemm_variants() {
+            check_epilogues(
+                v,
+                &[
+                    (&[67, 45], &[45, 130], false),
+                    (&[2, 65, 17], &[63, 17], true),
+                    (&[3, 5, 129], &[3, 129, 7], false),
+                ],
+            );
+        }
     }
 
     #[test]
-    fn tiled_at_eva02_mlp_size_1025x768_by_768x2048() {
+    fn fast_cores_at_eva02_mlp_size_1025x768_by_768x2048() {
         // Acceptance: rel-L2 <= 2e-3 against the f32 reference.
         let mut rng = Rng::new(seed());
-        check(
-            Variant::Tiled,
-            &[1025, 768],
-            &[2048, 768],
-            true,
-            true,
-            Activation::None,
-            false,
-            2e-3,
-            &mut rng,
-        );
+        for v in fast_gemm_variants() {
+            check(
+                v,
+                &[1025, 768],
+                &[2048, 768],
+                true,
+                true,
+                Activation::None,
+                false,
+                2e-3,
+                &mut rng,
+            );
+        }
     }
 
     #[test]
-    fn tiled_at_pixel_decoder_ffn_size_5376_tokens() {
+    fn fast_cores_at_pixel_decoder_ffn_size_5376_tokens() {
         // 64x64 + 32x32 + 16x16 = 5376 tokens, width 256, FFN 1024 (ReLU).
         let mut rng = Rng::new(seed());
-        check(
-            Variant::Tiled,
-            &[5376, 256],
-            &[1024, 256],
-            true,
-            true,
-            Activation::Relu,
-            false,
-            REL,
-            &mut rng,
-        );
+        for v in fast_gemm_variants() {
+            check(
+                v,
+                &[5376, 256],
+                &[1024, 256],
+                true,
+                true,
+                Activation::Relu,
+                false,
+                REL,
+                &mut rng,
+            );
+        }
+    }
+
+    #[test]
+    fn f32_outputs_and_f32_b_match_reference_at_the_decoder_einsum() {
+        // The mask einsum [Q, C] @ [C, H*W] with f32 steps: a and b f16 or f32, f32 out,
+        // at the real size (2 x 256 @ 256 x 16384) and an odd one, both variants.
+        let mut rng = Rng::new(seed());
+        let cases = [
+            (DType::F16, DType::F16),
+            (DType::F32, DType::F16),
+            (DType::F16, DType::F32),
+            (DType::F32, DType::F32),
+        ];
+        for (m, k, n) in [(2, 256, 16384), (3, 37, 101)] {
+            for (ta, tb) in cases {
+                for v in [Variant::Plain, Variant::Tiled] {
+                    let a = rng.tensor(&[m, k], 1.0, ta);
+                    let b = rng.tensor(&[k, n], 1.0 / (k as f32).sqrt(), tb);
+                    let mut pb = PlanBuilder::new(gpu());
+                    let ai = pb.input("a", &[m, k], ta);
+                    let bi = pb.input("b", &[k, n], tb);
+                    let opt = Matmul {
+                        out: Some(DType::F32),
+                        variant: v,
+                        ..Default::default()
+                    };
+                    let c = matmul(&mut pb, ai, bi, &opt).unwrap();
+                    pb.keep(c);
+                    let plan = pb.finish().unwrap();
+                    let got = run_plan(&plan, &[(ai, &a), (bi, &b)], c);
+                    let want = matmul_ref(&a, &b, false, None, Activation::None, None);
+                    // f32 output: only the summation order differs; K <= 256 terms give
+                    // about sqrt(K) 2^-24 = 1e-6 relative, with room for cancellation.
+                    let what = format!("{v:?} [{m}, {k}] {ta:?} @ [{k}, {n}] {tb:?} -> f32");
+                    assert_close(&what, &got, &want, 1e-5, 1e-5);
+                }
+            }
+        }
     }
 
     #[test]

@@ -1,0 +1,103 @@
+//! Which of the decoder's steps the GPU plan computes in f32 rather than f16.
+//!
+//! The decoder turns two query vectors into mask logits of large magnitude (a dot
+//! product of 256 mask-embedding values with 256 mask features per pixel), and those
+//! logits decide both the final map (through their sigmoid) and which keys the next
+//! layer hides. Rounding them, or what they are made from, to f16 is where the GPU plan's
+//! error against the f32 reference entered (issue 10; the measured table is in
+//! `precision_tests::precision_table`). Each step here is cheap in f32: the query
+//! stream is two rows, the logits 2 x 128 x 128.
+//!
+//! The CPU reference is f32 throughout, so its casts are no-ops; the flags matter only
+//! on the GPU.
+
+use super::backend::Backend;
+use crate::error::Result;
+use crate::tensor::DType;
+
+/// f32 (true) or f16 (false) for each candidate step.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Precision {
+    /// The backbones' residual streams [1025, 768]: every block adds its attention and
+    /// MLP branches to an f32 stream; the norms still hand f16 to the GEMMs.
+    pub residual: bool,
+    /// The pixel decoder's outputs: the memory levels (its final LayerNorm, and from them
+    /// the masked attention's keys and values) and the mask features [256, 128, 128].
+    pub pixel_out: bool,
+    /// The transformer decoder's query stream: every layer's projections, attention
+    /// outputs, norms and FFN on the two queries, `post_norm` and the class logits.
+    pub query: bool,
+    /// The `mask_embed` MLP.
+    pub mask_embed: bool,
+    /// The mask einsum's output, the mask logits [Q, 128, 128].
+    pub mask_logits: bool,
+    /// The masks resized to the next layer's level and thresholded at sigmoid 0.5 there.
+    pub mask_resize: bool,
+}
+
+impl Precision {
+    /// Every step in f16 (as the engine was before issue 10).
+    pub const F16: Self = Precision {
+        residual: false,
+        pixel_out: false,
+        query: false,
+        mask_embed: false,
+        mask_logits: false,
+        mask_resize: false,
+    };
+
+    /// Every step in f32.
+    pub const F32: Self = Precision {
+        residual: true,
+        pixel_out: true,
+        query: true,
+        mask_embed: true,
+        mask_logits: true,
+        mask_resize: true,
+    };
+
+    /// What the engine runs: see the module doc and issue 10's table.
+    pub const DEFAULT: Self = Self::F32;
+
+    /// All in f16 but the step named `step` (one of [`Self::STEPS`]).
+    pub fn only(step: &str) -> Option<Self> {
+        let mut p = Self::F16;
+        let flag = match step {
+            "residual" => &mut p.residual,
+            "pixel_out" => &mut p.pixel_out,
+            "query" => &mut p.query,
+            "mask_embed" => &mut p.mask_embed,
+            "mask_logits" => &mut p.mask_logits,
+            "mask_resize" => &mut p.mask_resize,
+            _ => return None,
+        };
+        *flag = true;
+        Some(p)
+    }
+
+    /// The names [`Self::only`] takes.
+    pub const STEPS: [&'static str; 6] = [
+        "residual",
+        "pixel_out",
+        "query",
+        "mask_embed",
+        "mask_logits",
+        "mask_resize",
+    ];
+}
+
+impl Default for Precision {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// `x` as f32 where `f32` holds, else as f16; a cast is recorded only where the dtype
+/// changes.
+pub fn at<B: Backend>(be: &mut B, x: &B::T, f32: bool) -> Result<B::T> {
+    be.cast(x, if f32 { DType::F32 } else { DType::F16 })
+}
+
+#[cfg(test)]
+#[path = "precision_tests.rs"]
+mod tests;
