@@ -180,6 +180,33 @@ fn cases() -> Vec<Case> {
                 .unwrap()
             },
         },
+        // Auto: the cooperative kernel where the adapter has one, else rows.
+        Case {
+            name: "attention auto",
+            shape: "1025x1025, 12x64",
+            flops: attn(1025, 1025, 12, 64),
+            bytes: 0.0,
+            build: |pb, _| {
+                let (q, k, v) = (
+                    input(pb, &[1025, 768]),
+                    input(pb, &[1025, 768]),
+                    input(pb, &[1025, 768]),
+                );
+                attention(
+                    pb,
+                    q,
+                    k,
+                    v,
+                    &Attention {
+                        heads: 12,
+                        scale: 0.125,
+                        mask: None,
+                        kernel: Kernel::Auto,
+                    },
+                )
+                .unwrap()
+            },
+        },
         Case {
             name: "attention split",
             shape: "2x16384, 8x32",

@@ -80,9 +80,10 @@ pub(crate) fn gpu_frame_with(
     let model = g.finish().unwrap();
     let coop = model.plan.paths().filter(|(_, coop)| *coop).count();
     eprintln!(
-        "{} dispatches, {coop} on cooperative matrices ({})",
+        "{} dispatches, {coop} on cooperative matrices ({}); {:.1} MiB of plan memory",
         model.plan.dispatches(),
-        ctx.coop_reason
+        ctx.coop_reason,
+        model.plan.total_bytes() as f64 / (1 << 20) as f64
     );
     // Every GEMM with f16 operands takes the cooperative core where the adapter has one.
     assert_eq!(coop > 0, ctx.coop.is_some(), "{}", ctx.coop_reason);
