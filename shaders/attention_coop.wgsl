@@ -1,6 +1,6 @@
 // attn_coop: flash attention on cooperative matrices, after attention.wgsl (its bindings,
-// Params, hidden() and row_uses_mask()). Needs `enable wgpu_cooperative_matrix;`, f16
-// q, k, v, and HEAD_DIM a multiple of CS.
+// Params, hidden() and row_uses_mask()). Needs `enable wgpu_cooperative_matrix;` and
+// HEAD_DIM a multiple of CS; q, k, v of any type are staged as f16.
 // Defines: CS (coop tile edge), SG (fixed subgroup size), CA, CB, CC (as gemm_coop.wgsl).
 //
 // One workgroup = one subgroup, for CS queries of one head. Keys and values stream

@@ -6,6 +6,7 @@
 //! (`shaders/gemm_coop.wgsl`) needs f16 x f16 -> f32 at one of those sizes, subgroup
 //! builtins, and a fixed subgroup size (the workgroup is exactly four subgroups).
 
+use super::shader::{ShaderSource, COOP_EXTENSION};
 use crate::error::{Error, Result};
 
 /// Environment variable: `off` forces the plain kernels, `on` requires the cooperative
@@ -42,6 +43,21 @@ pub struct CoopShape {
     pub size: u32,
     /// The adapter's (fixed) subgroup size; a workgroup is four subgroups.
     pub subgroup: u32,
+}
+
+impl CoopShape {
+    /// Enables the extension and declares what the cooperative kernels take: `CS` (the
+    /// tile edge), `SG` (the subgroup size) and the tile types `CA`, `CB` (f16 operands)
+    /// and `CC` (f32 accumulator).
+    pub fn define(self, src: ShaderSource) -> ShaderSource {
+        let t = |role: &str, ty: &str| format!("coop_mat{0}x{0}<{ty}, {role}>", self.size);
+        src.enable(COOP_EXTENSION)
+            .u32("CS", self.size)
+            .u32("SG", self.subgroup)
+            .alias("CA", &t("A", "f16"))
+            .alias("CB", &t("B", "f16"))
+            .alias("CC", &t("C", "f32"))
+    }
 }
 
 /// `coop MxNxK ab->cr` for one configuration, as `otdrive info` prints it.

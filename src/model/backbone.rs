@@ -7,7 +7,7 @@
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{linear, norm, norm_to, Bias};
+use super::layers::{linear, linear_to, norm_to, Bias};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -81,36 +81,34 @@ fn block<B: Backend>(
     rope: &(B::T, B::T),
 ) -> Result<B::T> {
     let (b, eps) = (&c.backbone, c.backbone.ln_eps);
-    // The stream x may be f32 (Precision::residual); the GEMMs read f16.
+    // The stream x may be f32 (Precision::residual) and the branch intermediates too
+    // (Precision::branches); the GEMMs read f16 from the norms either way.
+    let inner = be.precision().branches.then_some(DType::F32);
     let h = norm_to(be, x, &format!("{blk}.norm1"), eps, Some(DType::F16))?;
-    let q = linear(
-        be,
-        &h,
-        &format!("{blk}.attn.q_proj"),
-        Bias::Named(&format!("{blk}.attn.q_bias")),
-        Activation::None,
-        None,
-    )?;
-    let k = linear(
-        be,
-        &h,
-        &format!("{blk}.attn.k_proj"),
-        Bias::None,
-        Activation::None,
-        None,
-    )?;
-    let v = linear(
-        be,
-        &h,
-        &format!("{blk}.attn.v_proj"),
-        Bias::Named(&format!("{blk}.attn.v_bias")),
-        Activation::None,
-        None,
-    )?;
+    let proj = |be: &mut B, p: &str, bias: Bias| {
+        linear_to(
+            be,
+            &h,
+            &format!("{blk}.attn.{p}"),
+            bias,
+            Activation::None,
+            None,
+            inner,
+        )
+    };
+    let q = proj(be, "q_proj", Bias::Named(&format!("{blk}.attn.q_bias")))?;
+    let k = proj(be, "k_proj", Bias::None)?;
+    let v = proj(be, "v_proj", Bias::Named(&format!("{blk}.attn.v_bias")))?;
     let q = be.rope(&q, &rope.0, &rope.1, b.heads, 1)?;
     let k = be.rope(&k, &rope.0, &rope.1, b.heads, 1)?;
     let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5), None)?;
-    let a = norm(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps)?;
+    let a = norm_to(
+        be,
+        &a,
+        &format!("{blk}.attn.inner_attn_ln"),
+        eps,
+        Some(DType::F16),
+    )?;
     let x = linear(
         be,
         &a,
@@ -120,24 +118,21 @@ fn block<B: Backend>(
         Some(x),
     )?;
     let h = norm_to(be, &x, &format!("{blk}.norm2"), eps, Some(DType::F16))?;
-    let g1 = linear(
-        be,
-        &h,
-        &format!("{blk}.mlp.w1"),
-        Bias::Own,
-        Activation::None,
-        None,
-    )?;
-    let g2 = linear(
-        be,
-        &h,
-        &format!("{blk}.mlp.w2"),
-        Bias::Own,
-        Activation::None,
-        None,
-    )?;
+    let mlp = |be: &mut B, p: &str| {
+        linear_to(
+            be,
+            &h,
+            &format!("{blk}.mlp.{p}"),
+            Bias::Own,
+            Activation::None,
+            None,
+            inner,
+        )
+    };
+    let g1 = mlp(be, "w1")?;
+    let g2 = mlp(be, "w2")?;
     let g = be.binary(&g1, &g2, Binary::SwiGlu)?;
-    let g = norm(be, &g, &format!("{blk}.mlp.ffn_ln"), eps)?;
+    let g = norm_to(be, &g, &format!("{blk}.mlp.ffn_ln"), eps, Some(DType::F16))?;
     linear(
         be,
         &g,

@@ -55,8 +55,9 @@ pub trait Backend {
         self.dump_as(name, t, &shape)
     }
 
-    /// `act(x @ w^T + bias) + residual`, `w` in Linear layout [N, K]; the output has the
-    /// residual's dtype where there is one (an f32 residual stream stays f32), else `x`'s.
+    /// `act(x @ w^T + bias) + residual`, `w` in Linear layout [N, K]; on the GPU the output
+    /// is `out`, else the residual's dtype where there is one (an f32 residual stream stays
+    /// f32), else `x`'s.
     fn linear(
         &mut self,
         x: &Self::T,
@@ -64,6 +65,7 @@ pub trait Backend {
         bias: Option<&Self::T>,
         act: Activation,
         residual: Option<&Self::T>,
+        out: Option<DType>,
     ) -> Result<Self::T>;
     /// `a @ b`, `b` [K, N].
     fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;

@@ -72,6 +72,7 @@ impl Backend for CpuBackend<'_> {
         bias: Option<&HostTensor>,
         act: Activation,
         residual: Option<&HostTensor>,
+        _out: Option<DType>,
     ) -> Result<HostTensor> {
         Ok(matmul::matmul_ref(x, w, true, bias, act, residual))
     }

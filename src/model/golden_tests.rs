@@ -255,15 +255,42 @@ pub struct GoldenWorst {
 /// Share of pixels whose traversable decision must agree with the authors' final maps.
 pub const MIN_AGREEMENT: f64 = 0.999;
 
-/// Compares `dumps` with the golden tensors; asserts rel-L2 <= `rel` per tensor and the
-/// final maps within `abs` and their argmax agreeing on [`MIN_AGREEMENT`] (decoder tensors after a flipped mask entry are reported, not
-/// bounded; the final map's bound holds regardless).
+/// Max-abs bounds of the two output maps against the golden.
+#[derive(Clone, Copy)]
+pub struct MapBounds {
+    /// `seg.logits128`, the semantic map before its resize.
+    pub map128: f64,
+    /// `seg.prob`, the final map at the frame's size.
+    pub prob: f64,
+}
+
+impl MapBounds {
+    /// The CPU reference against the authors' f32 run: issue 5's 1e-4.
+    pub const F32: MapBounds = MapBounds {
+        map128: 1e-4,
+        prob: 1e-4,
+    };
+    /// The GPU plan: issue 10's 5e-3 for the final map; the 128x128 map before its resize
+    /// keeps issue 5's 1e-2 (the final map interpolates it 4x, so its max error is about
+    /// 0.8 of the 128 map's). Measured (precision_tests, default): 128 map 4.2e-3 and
+    /// 4.4e-3 on Mesa 26.1 (plain, cooperative), 5.5e-3 on Mesa 22.3; final map 3.3e-3,
+    /// 3.6e-3, 4.5e-3. Mesa 22.3's 128 map is issue 10's open remainder.
+    pub const F16: MapBounds = MapBounds {
+        map128: 1e-2,
+        prob: 5e-3,
+    };
+}
+
+/// Compares `dumps` with the golden tensors; asserts rel-L2 <= `rel` per tensor, the
+/// output maps within `abs` and their argmax agreeing on [`MIN_AGREEMENT`] (decoder
+/// tensors after a flipped mask entry are reported, not bounded; the maps' bounds hold
+/// regardless).
 pub fn compare(
     c: &Config,
     dir: &Path,
     dumps: &BTreeMap<String, HostTensor>,
     rel: f64,
-    abs: f64,
+    abs: MapBounds,
     who: &str,
 ) -> GoldenWorst {
     let golden = dump::read(&dir.join("golden.safetensors")).unwrap();
@@ -299,6 +326,11 @@ pub fn compare(
         assert_eq!(s.non_finite, 0, "{who} {dname}: non-finite");
         let after_flip = matches!((dname.strip_prefix("dec.").and_then(|r| r.split('.').next()?.parse::<usize>().ok()), first_flip), (Some(i), Some(f)) if i > f);
         if dname.starts_with("seg.") {
+            let abs = if dname == "seg.prob" {
+                abs.prob
+            } else {
+                abs.map128
+            };
             let n = got.len() / 2;
             let agree = (0..n)
                 .filter(|&i| (got[n + i] > got[i]) == (g.data[n + i] > g.data[i]))

@@ -190,6 +190,7 @@ impl Backend for GpuBackend<'_, '_> {
         bias: Option<&TensorId>,
         act: Activation,
         residual: Option<&TensorId>,
+        out: Option<DType>,
     ) -> Result<TensorId> {
         let epilogue = Epilogue {
             bias: bias.copied(),
@@ -197,7 +198,7 @@ impl Backend for GpuBackend<'_, '_> {
             residual: residual.copied(),
         };
         let variant = self.gemm_variant(*x, *w);
-        let out = residual.map(|r| self.pb.dtype(*r));
+        let out = out.or(residual.map(|r| self.pb.dtype(*r)));
         matmul::matmul(
             &mut self.pb,
             *x,

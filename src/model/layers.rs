@@ -42,13 +42,26 @@ pub fn linear<B: Backend>(
     act: Activation,
     residual: Option<&B::T>,
 ) -> Result<B::T> {
+    linear_to(be, x, name, bias, act, residual, None)
+}
+
+/// [`linear`] writing `out` (on the GPU): f32 output of f16 operands.
+pub fn linear_to<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    name: &str,
+    bias: Bias,
+    act: Activation,
+    residual: Option<&B::T>,
+    out: Option<DType>,
+) -> Result<B::T> {
     let w = be.weight(&format!("{name}.weight"))?;
     let b = match bias {
         Bias::None => None,
         Bias::Own => Some(be.weight(&format!("{name}.bias"))?),
         Bias::Named(n) => Some(be.weight(n)?),
     };
-    be.linear(x, &w, b.as_ref(), act, residual)
+    be.linear(x, &w, b.as_ref(), act, residual, out)
 }
 
 /// `residual + out_proj(attention(q_proj(q), k_proj(k), v_proj(v)))`, PyTorch's

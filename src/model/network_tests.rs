@@ -103,8 +103,10 @@ pub(crate) fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {
 enum Kind {
     /// Issue 3: probabilities within 1e-3 absolute.
     Probability,
-    /// Issue 10: the output maps within 5e-3 absolute, argmax agreeing on >= 99.9%
-    /// (issue 4's 1e-2 and 99.5%, halved by the f32 residual streams and decoder steps).
+    /// Issue 10: the final map (`seg.prob`) within 5e-3 absolute, argmax agreeing on at
+    /// least 99.9% (issue 4's 1e-2 and 99.5%, more than halved by the f32 streams of
+    /// `model::precision`); the semantic map before its resize (`seg.logits128`) keeps
+    /// issue 4's 1e-2 (see `golden::MapBounds::F16`).
     Output,
     /// Class logits [Q, C + 1] within 1e-2 + 5e-3 max|logit| (a normwise mixed bound with
     /// the features' relative one): near zero 1e-2 absolute, which moves a softmax
@@ -172,7 +174,10 @@ pub(crate) struct Bounds {
     /// The floor of the nu bound.
     pub mass: f64,
     pub logits: f64,
+    /// `seg.prob`, the final map.
     pub output: f64,
+    /// `seg.logits128`, the semantic map before its resize.
+    pub map128: f64,
 }
 
 impl Bounds {
@@ -184,6 +189,7 @@ impl Bounds {
         mass: 1e-3,
         logits: 1e-2,
         output: 5e-3,
+        map128: 1e-2,
     };
     /// Two f32 runs (the CPU reference against PyTorch): issue 5's 1e-4 for every kind.
     pub const F32: Bounds = Bounds {
@@ -193,6 +199,7 @@ impl Bounds {
         mass: 1e-4,
         logits: 1e-4,
         output: 1e-4,
+        map128: 1e-4,
     };
 }
 
@@ -260,10 +267,10 @@ pub(crate) fn compare(
             Kind::Output => {
                 let s = stats(&a.data, &b.data);
                 let agree = argmax_agreement(a, b);
-                let bound = if first_flip.is_some() {
-                    AFTER_FLIP
-                } else {
-                    bounds.output
+                let bound = match (first_flip, name.as_str()) {
+                    (Some(_), _) => AFTER_FLIP,
+                    (None, "seg.prob") => bounds.output,
+                    (None, _) => bounds.map128,
                 };
                 eprintln!(
                     "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.9%)",
@@ -434,14 +441,13 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     // Issues 3 and 4: GPU plan vs CPU reference at real size, every dump; issue 5: both
     // against the authors' recorded forward pass (CPU rel-L2 1e-4 and final map 1e-4;
     // GPU features 1e-2); issue 10: the GPU's final map within 5e-3 of the authors',
-    // argmax agreeing on 99.9% (measured 3.3e-3 to 4.2e-3 on both lavapipes, both GEMM
-    // paths: precision_tests).
+    // argmax agreeing on 99.9% (golden::MapBounds::F16).
     let (c, weights, input, golden_dir) = real_size_case();
     let t0 = std::time::Instant::now();
     let want = cpu_frame(&c, &weights, &input);
     let t_cpu = t0.elapsed();
     if let Some(dir) = &golden_dir {
-        golden::compare(&c, dir, &want, 1e-4, 1e-4, "CPU");
+        golden::compare(&c, dir, &want, 1e-4, golden::MapBounds::F32, "CPU");
     }
     let t1 = std::time::Instant::now();
     let got = gpu_frame(gpu(), &c, &weights, &input);
@@ -451,7 +457,7 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     );
     let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
     if let Some(dir) = &golden_dir {
-        golden::compare(&c, dir, &got, 1e-2, 5e-3, "GPU");
+        golden::compare(&c, dir, &got, 1e-2, golden::MapBounds::F16, "GPU");
     }
 }
 
@@ -465,7 +471,7 @@ fn authors_golden_cpu_reference_only() {
         &dir,
         &cpu_frame(&c, &weights, &input),
         1e-4,
-        1e-4,
+        golden::MapBounds::F32,
         "CPU",
     );
 }

@@ -1,12 +1,15 @@
-//! Which of the decoder's steps the GPU plan computes in f32 rather than f16.
+//! Which steps of the network the GPU plan computes in f32 rather than f16.
 //!
-//! The decoder turns two query vectors into mask logits of large magnitude (a dot
-//! product of 256 mask-embedding values with 256 mask features per pixel), and those
+//! The decoder turns two query vectors into mask logits of large magnitude (rms ~8: a
+//! dot product of 256 mask-embedding values with 256 mask features per pixel), and those
 //! logits decide both the final map (through their sigmoid) and which keys the next
-//! layer hides. Rounding them, or what they are made from, to f16 is where the GPU plan's
-//! error against the f32 reference entered (issue 10; the measured table is in
-//! `precision_tests::precision_table`). Each step here is cheap in f32: the query
-//! stream is two rows, the logits 2 x 128 x 128.
+//! layer hides, so their absolute error is what the final map sees. Issue 10 measured
+//! where it comes from (`precision_tests::precision_table`): mostly from the backbones,
+//! whose residual streams were rounded to f16 at each of 24 adds, and whose CLS error
+//! SAG's softmax at tau 0.07 carries into the text, the queries and the OT costs; the
+//! decoder's own steps remove most of the rest. Every step here is cheap in f32: the
+//! streams are 1025 x 768 per backbone, the queries two rows, the logits 2 x 128 x 128,
+//! and the GEMMs still read f16 operands (the norms write f16).
 //!
 //! The CPU reference is f32 throughout, so its casts are no-ops; the flags matter only
 //! on the GPU.
@@ -21,6 +24,10 @@ pub struct Precision {
     /// The backbones' residual streams [1025, 768]: every block adds its attention and
     /// MLP branches to an f32 stream; the norms still hand f16 to the GEMMs.
     pub residual: bool,
+    /// The backbones' branch intermediates: q, k, v (through RoPE and attention), the
+    /// attention output, and SwiGLU's two inputs and product, in f32 up to the norms that
+    /// feed the next GEMM (f16 operands everywhere still).
+    pub branches: bool,
     /// The pixel decoder's outputs: the memory levels (its final LayerNorm, and from them
     /// the masked attention's keys and values) and the mask features [256, 128, 128].
     pub pixel_out: bool,
@@ -39,6 +46,7 @@ impl Precision {
     /// Every step in f16 (as the engine was before issue 10).
     pub const F16: Self = Precision {
         residual: false,
+        branches: false,
         pixel_out: false,
         query: false,
         mask_embed: false,
@@ -49,6 +57,7 @@ impl Precision {
     /// Every step in f32.
     pub const F32: Self = Precision {
         residual: true,
+        branches: true,
         pixel_out: true,
         query: true,
         mask_embed: true,
@@ -64,6 +73,7 @@ impl Precision {
         let mut p = Self::F16;
         let flag = match step {
             "residual" => &mut p.residual,
+            "branches" => &mut p.branches,
             "pixel_out" => &mut p.pixel_out,
             "query" => &mut p.query,
             "mask_embed" => &mut p.mask_embed,
@@ -76,8 +86,9 @@ impl Precision {
     }
 
     /// The names [`Self::only`] takes.
-    pub const STEPS: [&'static str; 6] = [
+    pub const STEPS: [&'static str; 7] = [
         "residual",
+        "branches",
         "pixel_out",
         "query",
         "mask_embed",

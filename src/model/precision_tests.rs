@@ -8,6 +8,11 @@
 //! tools/mesa26.sh run target/release/deps/otdrive-HASH precision_table --ignored --nocapture
 //! ```
 //!
+//! A row: the step in f32, the class logits' and mask logits' max-abs error against the
+//! CPU reference per prediction, flipped attention-mask entries per layer, the final map's
+//! max-abs against the CPU; then against the authors' golden the final map's max-abs,
+//! mean-abs and argmax agreement, and the 128x128 map's max-abs; the frame's wall time.
+//!
 //! `OTDRIVE_CPU_DUMPS=FILE` keeps the CPU reference's dumps in FILE between runs (the
 //! CPU frame takes minutes; its result does not depend on the adapter), and
 //! `OTDRIVE_PRECISION_RUNS=all f16,default` runs only the rows named.
@@ -40,9 +45,14 @@ fn precision_table() {
             d
         }
     };
-    let golden_final = golden_dir.as_ref().map(|dir| {
+    // The golden's output maps: (seg.logits128, seg.prob).
+    let golden_maps = golden_dir.as_ref().map(|dir| {
         let g = dump::read(&dir.join("golden.safetensors")).unwrap();
-        HostTensor::new(&want["seg.prob"].shape, g["seg.logits_out"].data.clone())
+        let as_dump = |d: &str, n: &str| HostTensor::new(&want[d].shape, g[n].data.clone());
+        (
+            as_dump("seg.logits128", "seg.logits_128"),
+            as_dump("seg.prob", "seg.logits_out"),
+        )
     });
     let mut runs = vec![("all f16", Precision::F16)];
     for step in Precision::STEPS {
@@ -81,13 +91,15 @@ fn precision_table() {
             per_layer("class").join(" "),
             per_layer("mask").join(" "),
         );
-        if let Some(g) = &golden_final {
+        if let Some((g128, g)) = &golden_maps {
             let s = stats(&got["seg.prob"].data, &g.data);
+            let s128 = stats(&got["seg.logits128"].data, &g128.data);
             line += &format!(
-                " {:.2e} / {:.2e} / {:.3}% |",
+                " {:.2e} / {:.2e} / {:.3}% | {:.2e} |",
                 s.max_abs,
                 s.mean_abs,
-                100.0 * argmax_agreement(&got["seg.prob"], g)
+                100.0 * argmax_agreement(&got["seg.prob"], g),
+                s128.max_abs
             );
         }
         eprintln!("{line}  ({:.0?})", t.elapsed());

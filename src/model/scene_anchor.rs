@@ -39,7 +39,7 @@ pub fn specs(c: &Config) -> Vec<Spec> {
 fn outer<B: Backend>(be: &mut B, a: &B::T, b: &B::T, na: usize, nb: usize) -> Result<B::T> {
     let col = be.transpose(a, &[na, 1])?;
     let bcol = be.transpose(b, &[nb, 1])?;
-    let m = be.linear(&col, &bcol, None, Activation::None, None)?; // [na, nb]
+    let m = be.linear(&col, &bcol, None, Activation::None, None, None)?; // [na, nb]
     be.reshape(&m, &[1, na * nb])
 }
 

@@ -16,7 +16,6 @@ use super::reduce_shader;
 use super::rows::{dot, for_each_row};
 use crate::error::{shape_err, Result};
 use crate::gpu::coop::CoopShape;
-use crate::gpu::shader::COOP_EXTENSION;
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
@@ -30,13 +29,14 @@ pub const MAX_HEAD_DIM: usize = 128;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Kernel {
     /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries; else `Coop` where the adapter
-    /// has cooperative matrices and q, k, v are f16 with a head dim it covers; else `Rows`.
+    /// has cooperative matrices and a tile that divides the head dim; else `Rows`.
     #[default]
     Auto,
     Rows,
     Split,
     /// Flash attention on cooperative matrices (`shaders/attention_coop.wgsl`): CS
-    /// queries per workgroup, keys and values streamed through workgroup memory.
+    /// queries per workgroup, keys and values streamed through workgroup memory as f16
+    /// (f32 inputs are rounded there once).
     Coop(CoopShape),
 }
 
@@ -74,20 +74,11 @@ struct Types {
 fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types) -> ShaderSource {
     let src = match kernel {
         Kernel::Split => ShaderSource::new("attention", "attn_split", &[reduce_shader(), SHADER]),
-        Kernel::Coop(c) => {
-            let m = |role: &str, ty: &str| format!("coop_mat{0}x{0}<{ty}, {role}>", c.size);
-            ShaderSource::new(
-                "attention",
-                "attn_coop",
-                &[reduce_shader(), SHADER, COOP_SHADER],
-            )
-            .enable(COOP_EXTENSION)
-            .u32("CS", c.size)
-            .u32("SG", c.subgroup)
-            .alias("CA", &m("A", "f16"))
-            .alias("CB", &m("B", "f16"))
-            .alias("CC", &m("C", "f32"))
-        }
+        Kernel::Coop(c) => c.define(ShaderSource::new(
+            "attention",
+            "attn_coop",
+            &[reduce_shader(), SHADER, COOP_SHADER],
+        )),
         _ => ShaderSource::new("attention", "attn_rows", &[reduce_shader(), SHADER]),
     };
     src.u32("HEAD_DIM", head_dim as u32)
@@ -116,7 +107,8 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             }
         }
     }
-    // Cooperative: f16 q, k, v, at lavapipe's and NVIDIA's shapes.
+    // Cooperative (q, k, v of either dtype, staged as f16), at lavapipe's and NVIDIA's
+    // shapes.
     for c in [
         CoopShape {
             size: 8,
@@ -129,13 +121,15 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     ] {
         for hd in [16, 32, 64] {
             for mask in [false, true] {
-                if coop_fits(c, hd) {
-                    let t = Types {
-                        q: DType::F16,
-                        kv: DType::F16,
-                        mask: DType::F16,
-                    };
-                    v.push(source(Kernel::Coop(c), hd, mask, t));
+                for t in [DType::F16, DType::F32] {
+                    if coop_fits(c, hd) {
+                        let t = Types {
+                            q: t,
+                            kv: t,
+                            mask: DType::F16,
+                        };
+                        v.push(source(Kernel::Coop(c), hd, mask, t));
+                    }
                 }
             }
         }
@@ -188,16 +182,15 @@ pub fn attention(
             )));
         }
     }
-    let f16 = tq == DType::F16 && tkv == DType::F16;
     let kernel = match opt.kernel {
         Kernel::Auto if sq[0] <= SPLIT_MAX_QUERIES => Kernel::Split,
         Kernel::Auto => match pb.ctx().coop {
-            Some(c) if f16 && coop_fits(c, head_dim) => Kernel::Coop(c),
+            Some(c) if coop_fits(c, head_dim) => Kernel::Coop(c),
             _ => Kernel::Rows,
         },
-        Kernel::Coop(c) if !f16 || !coop_fits(c, head_dim) => {
+        Kernel::Coop(c) if !coop_fits(c, head_dim) => {
             return Err(bad(format!(
-                "the cooperative kernel needs f16 q, k, v and head_dim a multiple of {} up to {COOP_MAX_HEAD_DIM}",
+                "the cooperative kernel needs head_dim a multiple of {} up to {COOP_MAX_HEAD_DIM}",
                 c.size
             )))
         }
@@ -354,10 +347,10 @@ mod tests {
             "{:?} attention {}q x {}k, {}x{} mask={mask}, q {:?}, kv {:?}",
             c.kernel, c.nq, c.nk, c.heads, c.head_dim, t.q, t.kv
         );
-        if t.q == DType::F16 {
+        if t.q == DType::F16 || matches!(c.kernel, Kernel::Coop(_)) {
             // Outputs are convex combinations of f16 values: f16 rounding of O(1) results
-            // (the coop kernel also rounds q * scale and the weights P to f16: 2^-12
-            // relative each, well inside).
+            // (the coop kernel also rounds q * scale, f32 inputs and the weights P to
+            // f16: 2^-12 relative each, well inside).
             assert_close(&what, &got, &want, 2e-3, 1e-2);
         } else {
             // f32 output: the kernel's f32 exp and summation order against the
@@ -372,7 +365,7 @@ mod tests {
         // The decoder's f32 query path: f32 q against f16 or f32 keys, masks of either
         // type, at odd shapes and the decoder's 2 queries x 4096 keys, 8 heads x 32.
         let mut rng = Rng::new(seed());
-        for kernel in [Kernel::Rows, Kernel::Split] {
+        for kernel in kernels() {
             for (nq, nk, heads, head_dim) in [(5, 100, 2, 32), (2, 4096, 8, 32)] {
                 for kv in [DType::F16, DType::F32] {
                     for mask in [DType::F16, DType::F32] {

@@ -4,7 +4,6 @@
 use super::activation::Activation;
 use crate::error::{shape_err, Result};
 use crate::gpu::coop::CoopShape;
-use crate::gpu::shader::COOP_EXTENSION;
 use crate::gpu::{Bind, GpuContext, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::DType;
 
@@ -66,16 +65,11 @@ impl Variant {
     /// A kernel file on top of this variant's core.
     pub fn source(self, name: &'static str, kernel: &'static str) -> ShaderSource {
         match self {
-            Variant::Coop(c) => {
-                let t = |role: &str, ty: &str| format!("coop_mat{0}x{0}<{ty}, {role}>", c.size);
-                ShaderSource::new(name, self.entry(), &[kernel, CORE, COOP_CORE])
-                    .enable(COOP_EXTENSION)
-                    .u32("CS", c.size)
-                    .u32("SG", c.subgroup)
-                    .alias("CA", &t("A", "f16"))
-                    .alias("CB", &t("B", "f16"))
-                    .alias("CC", &t("C", "f32"))
-            }
+            Variant::Coop(c) => c.define(ShaderSource::new(
+                name,
+                self.entry(),
+                &[kernel, CORE, COOP_CORE],
+            )),
             _ => ShaderSource::new(name, self.entry(), &[kernel, CORE]),
         }
     }
