@@ -34,7 +34,7 @@ pub trait Backend {
 
     /// Names the model stage of the ops recorded from now on (for GPU profiles).
     fn stage(&mut self, _name: &str) {}
-    /// Where the decoder computes in f32 (only the GPU plan has f16 to leave out).
+    /// Which steps compute in f32 ([`Precision`]; only the GPU plan has f16 to leave out).
     fn precision(&self) -> Precision {
         Precision::F32
     }

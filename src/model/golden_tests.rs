@@ -265,6 +265,15 @@ pub struct MapBounds {
 }
 
 impl MapBounds {
+    /// The bound of the output map dumped as `name` (`seg.prob` or `seg.logits128`).
+    pub fn of(&self, name: &str) -> f64 {
+        if name == "seg.prob" {
+            self.prob
+        } else {
+            self.map128
+        }
+    }
+
     /// The CPU reference against the authors' f32 run: issue 5's 1e-4.
     pub const F32: MapBounds = MapBounds {
         map128: 1e-4,
@@ -326,11 +335,7 @@ pub fn compare(
         assert_eq!(s.non_finite, 0, "{who} {dname}: non-finite");
         let after_flip = matches!((dname.strip_prefix("dec.").and_then(|r| r.split('.').next()?.parse::<usize>().ok()), first_flip), (Some(i), Some(f)) if i > f);
         if dname.starts_with("seg.") {
-            let abs = if dname == "seg.prob" {
-                abs.prob
-            } else {
-                abs.map128
-            };
+            let abs = abs.of(&dname);
             let n = got.len() / 2;
             let agree = (0..n)
                 .filter(|&i| (got[n + i] > got[i]) == (g.data[n + i] > g.data[i]))

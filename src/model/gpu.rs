@@ -49,7 +49,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
     }
 
-    /// Records the decoder with `p` instead of [`Precision::DEFAULT`].
+    /// Records the network with the f32 steps `p` instead of [`Precision::DEFAULT`].
     pub fn with_precision(mut self, p: Precision) -> Self {
         self.precision = p;
         self

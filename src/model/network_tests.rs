@@ -67,7 +67,7 @@ pub(crate) fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input:
     gpu_frame_with(ctx, c, w, input, Precision::DEFAULT)
 }
 
-/// [`gpu_frame`] with the decoder's f32 steps `p`.
+/// [`gpu_frame`] with the f32 steps `p` instead of the default.
 pub(crate) fn gpu_frame_with(
     ctx: &crate::GpuContext,
     c: &Config,
@@ -174,10 +174,8 @@ pub(crate) struct Bounds {
     /// The floor of the nu bound.
     pub mass: f64,
     pub logits: f64,
-    /// `seg.prob`, the final map.
-    pub output: f64,
-    /// `seg.logits128`, the semantic map before its resize.
-    pub map128: f64,
+    /// The output maps, the same bounds as against the authors' golden.
+    pub output: golden::MapBounds,
 }
 
 impl Bounds {
@@ -188,8 +186,7 @@ impl Bounds {
         cosine: 5e-3,
         mass: 1e-3,
         logits: 1e-2,
-        output: 5e-3,
-        map128: 1e-2,
+        output: golden::MapBounds::F16,
     };
     /// Two f32 runs (the CPU reference against PyTorch): issue 5's 1e-4 for every kind.
     pub const F32: Bounds = Bounds {
@@ -198,8 +195,7 @@ impl Bounds {
         cosine: 1e-4,
         mass: 1e-4,
         logits: 1e-4,
-        output: 1e-4,
-        map128: 1e-4,
+        output: golden::MapBounds::F32,
     };
 }
 
@@ -267,10 +263,10 @@ pub(crate) fn compare(
             Kind::Output => {
                 let s = stats(&a.data, &b.data);
                 let agree = argmax_agreement(a, b);
-                let bound = match (first_flip, name.as_str()) {
-                    (Some(_), _) => AFTER_FLIP,
-                    (None, "seg.prob") => bounds.output,
-                    (None, _) => bounds.map128,
+                let bound = if first_flip.is_some() {
+                    AFTER_FLIP
+                } else {
+                    bounds.output.of(name)
                 };
                 eprintln!(
                     "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.9%)",

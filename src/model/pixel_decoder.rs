@@ -16,9 +16,8 @@
 //! Maps are [C, H, W]; reference points are the tokens' own pixel centres on every level.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{ffn, linear, mha, norm, Bias};
+use super::layers::{ffn, linear, mha, norm, norm_to, Bias};
 use super::position::sine_position;
-use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -292,8 +291,13 @@ pub fn forward<B: Backend>(
         query = norm(be, &query, &format!("{ln}.norms.2"), eps)?;
     }
     let f32_out = be.precision().pixel_out;
-    let query = precision::at(be, &query, f32_out)?;
-    let query = norm(be, &query, &format!("{PREFIX}.encoder.post_norm"), eps)?;
+    let query = norm_to(
+        be,
+        &query,
+        &format!("{PREFIX}.encoder.post_norm"),
+        eps,
+        f32_out.then_some(DType::F32),
+    )?;
     let mut memory = Vec::new();
     let mut start = 0;
     let mut finest = None;

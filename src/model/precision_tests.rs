@@ -1,7 +1,7 @@
-//! Issue 10's measurement: where the GPU plan's decoder error against the f32 CPU
-//! reference enters. One real-size frame (the authors' golden where present) on the CPU,
-//! then one GPU frame per decoder precision: every step in f16, each candidate step alone
-//! in f32, and the engine's default. Run by hand on each adapter:
+//! Issue 10's measurement: where the GPU plan's error against the f32 CPU reference
+//! enters. One real-size frame (the authors' golden where present) on the CPU, then one
+//! GPU frame per [`Precision`]: every step in f16, each candidate step alone in f32, and
+//! the engine's default. Run by hand on each adapter:
 //!
 //! ```text
 //! cargo test --release --lib precision_table -- --ignored --nocapture
@@ -31,7 +31,7 @@ fn max_abs(a: &HostTensor, b: &HostTensor) -> f64 {
 }
 
 #[test]
-#[ignore = "a measurement (issue 10): one CPU and seven GPU real-size frames, 10-20 minutes"]
+#[ignore = "a measurement (issue 10): one CPU and nine GPU real-size frames, 10-25 minutes"]
 fn precision_table() {
     let (c, weights, input, golden_dir) = real_size_case();
     let cache = std::env::var_os("OTDRIVE_CPU_DUMPS").map(PathBuf::from);
