@@ -31,6 +31,11 @@ setup() {
 mount_once() {
     local src="$1" dst="$root$1"
     mkdir -p "$dst"
+    # A bind mount left from before its source folder was replaced shows the old one:
+    # remount it when it no longer shows the same folder.
+    if mountpoint -q "$dst" && [[ "$(stat -c %d:%i "$src")" != "$(stat -c %d:%i "$dst")" ]]; then
+        umount -l "$dst"
+    fi
     mountpoint -q "$dst" || mount --bind "$src" "$dst"
 }
 

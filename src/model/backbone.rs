@@ -84,7 +84,12 @@ fn block<B: Backend>(
     // The stream x may be f32 (Precision::residual) and the branch intermediates too
     // (Precision::branches); the GEMMs read f16 from the norms either way.
     let inner = be.precision().branches.then_some(DType::F32);
-    let h = norm_to(be, x, &format!("{blk}.norm1"), eps, Some(DType::F16))?;
+    let gin = Some(if be.precision().gemm_in {
+        DType::F32
+    } else {
+        DType::F16
+    });
+    let h = norm_to(be, x, &format!("{blk}.norm1"), eps, gin)?;
     let proj = |be: &mut B, p: &str, bias: Bias| {
         linear_to(
             be,
@@ -102,13 +107,7 @@ fn block<B: Backend>(
     let q = be.rope(&q, &rope.0, &rope.1, b.heads, 1)?;
     let k = be.rope(&k, &rope.0, &rope.1, b.heads, 1)?;
     let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5), None)?;
-    let a = norm_to(
-        be,
-        &a,
-        &format!("{blk}.attn.inner_attn_ln"),
-        eps,
-        Some(DType::F16),
-    )?;
+    let a = norm_to(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps, gin)?;
     let x = linear(
         be,
         &a,
@@ -117,7 +116,7 @@ fn block<B: Backend>(
         Activation::None,
         Some(x),
     )?;
-    let h = norm_to(be, &x, &format!("{blk}.norm2"), eps, Some(DType::F16))?;
+    let h = norm_to(be, &x, &format!("{blk}.norm2"), eps, gin)?;
     let mlp = |be: &mut B, p: &str| {
         linear_to(
             be,
@@ -132,7 +131,7 @@ fn block<B: Backend>(
     let g1 = mlp(be, "w1")?;
     let g2 = mlp(be, "w2")?;
     let g = be.binary(&g1, &g2, Binary::SwiGlu)?;
-    let g = norm_to(be, &g, &format!("{blk}.mlp.ffn_ln"), eps, Some(DType::F16))?;
+    let g = norm_to(be, &g, &format!("{blk}.mlp.ffn_ln"), eps, gin)?;
     linear(
         be,
         &g,

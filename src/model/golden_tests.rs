@@ -255,40 +255,15 @@ pub struct GoldenWorst {
 /// Share of pixels whose traversable decision must agree with the authors' final maps.
 pub const MIN_AGREEMENT: f64 = 0.999;
 
-/// Max-abs bounds of the two output maps against the golden.
-#[derive(Clone, Copy)]
-pub struct MapBounds {
-    /// `seg.logits128`, the semantic map before its resize.
-    pub map128: f64,
-    /// `seg.prob`, the final map at the frame's size.
-    pub prob: f64,
-}
+/// Max-abs bound of the output maps (`seg.logits128`, `seg.prob`) of the CPU reference
+/// against the authors' f32 run: issue 5's 1e-4.
+pub const MAP_F32: f64 = 1e-4;
 
-impl MapBounds {
-    /// The bound of the output map dumped as `name` (`seg.prob` or `seg.logits128`).
-    pub fn of(&self, name: &str) -> f64 {
-        if name == "seg.prob" {
-            self.prob
-        } else {
-            self.map128
-        }
-    }
-
-    /// The CPU reference against the authors' f32 run: issue 5's 1e-4.
-    pub const F32: MapBounds = MapBounds {
-        map128: 1e-4,
-        prob: 1e-4,
-    };
-    /// The GPU plan: issue 10's 5e-3 for the final map; the 128x128 map before its resize
-    /// keeps issue 5's 1e-2 (the final map interpolates it 4x, so its max error is about
-    /// 0.8 of the 128 map's). Measured (precision_tests, default): 128 map 4.2e-3 and
-    /// 4.4e-3 on Mesa 26.1 (plain, cooperative), 5.5e-3 on Mesa 22.3; final map 3.3e-3,
-    /// 3.6e-3, 4.5e-3. Mesa 22.3's 128 map is issue 10's open remainder.
-    pub const F16: MapBounds = MapBounds {
-        map128: 1e-2,
-        prob: 5e-3,
-    };
-}
+/// Max-abs bound of the GPU plan's output maps, the 128x128 semantic map and the final
+/// map at the frame's size alike: issue 10's 5e-3. Measured (precision_tests, default):
+/// 128 map 3.4e-3 on Mesa 22.3, 4.6e-3 and 4.4e-3 on Mesa 26.1 (plain, cooperative);
+/// final map 2.7e-3, 3.6e-3, 3.6e-3.
+pub const MAP_F16: f64 = 5e-3;
 
 /// Compares `dumps` with the golden tensors; asserts rel-L2 <= `rel` per tensor, the
 /// output maps within `abs` and their argmax agreeing on [`MIN_AGREEMENT`] (decoder
@@ -299,7 +274,7 @@ pub fn compare(
     dir: &Path,
     dumps: &BTreeMap<String, HostTensor>,
     rel: f64,
-    abs: MapBounds,
+    abs: f64,
     who: &str,
 ) -> GoldenWorst {
     let golden = dump::read(&dir.join("golden.safetensors")).unwrap();
@@ -335,7 +310,6 @@ pub fn compare(
         assert_eq!(s.non_finite, 0, "{who} {dname}: non-finite");
         let after_flip = matches!((dname.strip_prefix("dec.").and_then(|r| r.split('.').next()?.parse::<usize>().ok()), first_flip), (Some(i), Some(f)) if i > f);
         if dname.starts_with("seg.") {
-            let abs = abs.of(&dname);
             let n = got.len() / 2;
             let agree = (0..n)
                 .filter(|&i| (got[n + i] > got[i]) == (g.data[n + i] > g.data[i]))

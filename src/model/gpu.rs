@@ -40,7 +40,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             uploaded: HashMap::new(),
             inputs: Vec::new(),
             dumps: BTreeMap::new(),
-            precision: Precision::DEFAULT,
+            precision: Precision::for_context(ctx),
         }
     }
 
@@ -49,7 +49,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
     }
 
-    /// Records the network with the f32 steps `p` instead of [`Precision::DEFAULT`].
+    /// Records the network with the f32 steps `p` instead of [`Precision::for_context`].
     pub fn with_precision(mut self, p: Precision) -> Self {
         self.precision = p;
         self

@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 
 use super::*;
+use crate::gpu::stage_of;
 use crate::model::backend::Backend;
 use crate::model::cpu::CpuBackend;
 use crate::model::frame::{self, Frame, NormalSource};
@@ -64,7 +65,7 @@ fn record<B: Backend>(be: &mut B, c: &Config, input: &Input) {
 
 /// Builds the GPU plan on `ctx`, poisons its memory, runs one frame and reads the dumps.
 pub(crate) fn gpu_frame(ctx: &crate::GpuContext, c: &Config, w: &Weights, input: &Input) -> Dumps {
-    gpu_frame_with(ctx, c, w, input, Precision::DEFAULT)
+    gpu_frame_with(ctx, c, w, input, Precision::for_context(ctx))
 }
 
 /// [`gpu_frame`] with the f32 steps `p` instead of the default.
@@ -88,7 +89,22 @@ pub(crate) fn gpu_frame_with(
     // Every GEMM with f16 operands takes the cooperative core where the adapter has one.
     assert_eq!(coop > 0, ctx.coop.is_some(), "{}", ctx.coop_reason);
     model.plan.poison(ctx);
-    model.run(ctx).unwrap();
+    if ctx.has_timestamps() {
+        // The frame itself, timed per dispatch: GPU milliseconds per stage, for the record.
+        model.write_inputs(ctx).unwrap();
+        let mut ms: Vec<(String, f64)> = Vec::new();
+        for (label, t) in model.plan.run_profiled(ctx).unwrap() {
+            let stage = stage_of(&label);
+            match ms.iter_mut().find(|(s, _)| s == stage) {
+                Some((_, sum)) => *sum += t,
+                None => ms.push((stage.to_string(), t)),
+            }
+        }
+        let line: Vec<String> = ms.iter().map(|(s, t)| format!("{s} {t:.0}")).collect();
+        eprintln!("GPU ms per stage: {}", line.join(", "));
+    } else {
+        model.run(ctx).unwrap();
+    }
     model.read_dumps(ctx).unwrap()
 }
 
@@ -103,10 +119,10 @@ pub(crate) fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {
 enum Kind {
     /// Issue 3: probabilities within 1e-3 absolute.
     Probability,
-    /// Issue 10: the final map (`seg.prob`) within 5e-3 absolute, argmax agreeing on at
-    /// least 99.9% (issue 4's 1e-2 and 99.5%, more than halved by the f32 streams of
-    /// `model::precision`); the semantic map before its resize (`seg.logits128`) keeps
-    /// issue 4's 1e-2 (see `golden::MapBounds::F16`).
+    /// Issue 10: the final map (`seg.prob`) and the semantic map before its resize
+    /// (`seg.logits128`) within 5e-3 absolute, argmax agreeing on at least 99.9% (issue
+    /// 4's 1e-2 and 99.5%, halved by the f32 steps of `model::precision`; see
+    /// `golden::MAP_F16`).
     Output,
     /// Class logits [Q, C + 1] within 1e-2 + 5e-3 max|logit| (a normwise mixed bound with
     /// the features' relative one): near zero 1e-2 absolute, which moves a softmax
@@ -174,8 +190,8 @@ pub(crate) struct Bounds {
     /// The floor of the nu bound.
     pub mass: f64,
     pub logits: f64,
-    /// The output maps, the same bounds as against the authors' golden.
-    pub output: golden::MapBounds,
+    /// The output maps, the same bound as against the authors' golden.
+    pub output: f64,
 }
 
 impl Bounds {
@@ -186,7 +202,7 @@ impl Bounds {
         cosine: 5e-3,
         mass: 1e-3,
         logits: 1e-2,
-        output: golden::MapBounds::F16,
+        output: golden::MAP_F16,
     };
     /// Two f32 runs (the CPU reference against PyTorch): issue 5's 1e-4 for every kind.
     pub const F32: Bounds = Bounds {
@@ -195,7 +211,7 @@ impl Bounds {
         cosine: 1e-4,
         mass: 1e-4,
         logits: 1e-4,
-        output: golden::MapBounds::F32,
+        output: golden::MAP_F32,
     };
 }
 
@@ -266,7 +282,7 @@ pub(crate) fn compare(
                 let bound = if first_flip.is_some() {
                     AFTER_FLIP
                 } else {
-                    bounds.output.of(name)
+                    bounds.output
                 };
                 eprintln!(
                     "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.9%)",
@@ -436,14 +452,14 @@ pub(crate) fn real_size_case() -> (Config, Weights, Input, Option<std::path::Pat
 fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     // Issues 3 and 4: GPU plan vs CPU reference at real size, every dump; issue 5: both
     // against the authors' recorded forward pass (CPU rel-L2 1e-4 and final map 1e-4;
-    // GPU features 1e-2); issue 10: the GPU's final map within 5e-3 of the authors',
-    // argmax agreeing on 99.9% (golden::MapBounds::F16).
+    // GPU features 1e-2); issue 10: the GPU's output maps within 5e-3 of the authors',
+    // argmax agreeing on 99.9% (golden::MAP_F16).
     let (c, weights, input, golden_dir) = real_size_case();
     let t0 = std::time::Instant::now();
     let want = cpu_frame(&c, &weights, &input);
     let t_cpu = t0.elapsed();
     if let Some(dir) = &golden_dir {
-        golden::compare(&c, dir, &want, 1e-4, golden::MapBounds::F32, "CPU");
+        golden::compare(&c, dir, &want, 1e-4, golden::MAP_F32, "CPU");
     }
     let t1 = std::time::Instant::now();
     let got = gpu_frame(gpu(), &c, &weights, &input);
@@ -453,7 +469,7 @@ fn real_size_one_frame_per_executor_matches_each_other_and_the_authors() {
     );
     let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
     if let Some(dir) = &golden_dir {
-        golden::compare(&c, dir, &got, 1e-2, golden::MapBounds::F16, "GPU");
+        golden::compare(&c, dir, &got, 1e-2, golden::MAP_F16, "GPU");
     }
 }
 
@@ -467,7 +483,7 @@ fn authors_golden_cpu_reference_only() {
         &dir,
         &cpu_frame(&c, &weights, &input),
         1e-4,
-        golden::MapBounds::F32,
+        golden::MAP_F32,
         "CPU",
     );
 }

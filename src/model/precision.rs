@@ -8,14 +8,18 @@
 //! whose residual streams were rounded to f16 at each of 24 adds, and whose CLS error
 //! SAG's softmax at tau 0.07 carries into the text, the queries and the OT costs; the
 //! decoder's own steps remove most of the rest. Every step here is cheap in f32: the
-//! streams are 1025 x 768 per backbone, the queries two rows, the logits 2 x 128 x 128,
-//! and the GEMMs still read f16 operands (the norms write f16).
+//! streams are 1025 x 768 per backbone, the queries two rows, the logits 2 x 128 x 128.
+//! The last one, the backbones' GEMM inputs, halves the CLS error once the streams are
+//! f32 (the f16 rounding of the norms' outputs is then what is left); the tiled core
+//! converts every operand to f32 anyway, so it costs memory traffic only, and only where
+//! the GEMMs do not run on cooperative matrices ([`Precision::for_context`]).
 //!
 //! The CPU reference is f32 throughout, so its casts are no-ops; the flags matter only
 //! on the GPU.
 
 use super::backend::Backend;
 use crate::error::Result;
+use crate::gpu::GpuContext;
 use crate::tensor::DType;
 
 /// f32 (true) or f16 (false) for each candidate step.
@@ -28,6 +32,11 @@ pub struct Precision {
     /// attention output, and SwiGLU's two inputs and product, in f32 up to the norms that
     /// feed the next GEMM (f16 operands everywhere still).
     pub branches: bool,
+    /// The backbones' GEMM inputs: the four norms of every block (in front of q/k/v,
+    /// the attention projection, the MLP and w3) write f32, so those GEMMs read f32
+    /// activations against f16 weights. The cooperative core takes f16 operands only,
+    /// so these GEMMs would run on the tiled core ([`Precision::for_context`]).
+    pub gemm_in: bool,
     /// The pixel decoder's outputs: the memory levels (its final LayerNorm, and from them
     /// the masked attention's keys and values) and the mask features [256, 128, 128].
     pub pixel_out: bool,
@@ -47,6 +56,7 @@ impl Precision {
     pub const F16: Self = Precision {
         residual: false,
         branches: false,
+        gemm_in: false,
         pixel_out: false,
         query: false,
         mask_embed: false,
@@ -58,6 +68,7 @@ impl Precision {
     pub const F32: Self = Precision {
         residual: true,
         branches: true,
+        gemm_in: true,
         pixel_out: true,
         query: true,
         mask_embed: true,
@@ -65,8 +76,21 @@ impl Precision {
         mask_resize: true,
     };
 
-    /// What the engine runs: see the module doc and issue 10's table.
+    /// What the engine runs on an adapter without cooperative matrices: every step in
+    /// f32 (see the module doc and issue 10's table). [`Self::for_context`] picks.
     pub const DEFAULT: Self = Self::F32;
+
+    /// What the engine runs on `ctx`: [`Self::DEFAULT`], except that where the GEMMs run
+    /// on cooperative matrices their inputs stay f16 ([`Self::gemm_in`] off), since that
+    /// core takes f16 operands only and f32 inputs would send the backbones' GEMMs back
+    /// to the tiled core. Issue 10's table has the cooperative path within its bounds
+    /// without them.
+    pub fn for_context(ctx: &GpuContext) -> Self {
+        Precision {
+            gemm_in: ctx.coop.is_none(),
+            ..Self::DEFAULT
+        }
+    }
 
     /// All in f16 but the step named `step` (one of [`Self::STEPS`]).
     pub fn only(step: &str) -> Option<Self> {
@@ -74,6 +98,7 @@ impl Precision {
         let flag = match step {
             "residual" => &mut p.residual,
             "branches" => &mut p.branches,
+            "gemm_in" => &mut p.gemm_in,
             "pixel_out" => &mut p.pixel_out,
             "query" => &mut p.query,
             "mask_embed" => &mut p.mask_embed,
@@ -86,9 +111,10 @@ impl Precision {
     }
 
     /// The names [`Self::only`] takes.
-    pub const STEPS: [&'static str; 7] = [
+    pub const STEPS: [&'static str; 8] = [
         "residual",
         "branches",
+        "gemm_in",
         "pixel_out",
         "query",
         "mask_embed",

@@ -1,7 +1,7 @@
 //! Issue 10's measurement: where the GPU plan's error against the f32 CPU reference
 //! enters. One real-size frame (the authors' golden where present) on the CPU, then one
-//! GPU frame per [`Precision`]: every step in f16, each candidate step alone in f32, and
-//! the engine's default. Run by hand on each adapter:
+//! GPU frame per [`Precision`]: every step in f16, each candidate step alone in f32, all
+//! in f32 but the GEMM inputs, and the engine's default. Run by hand on each adapter:
 //!
 //! ```text
 //! cargo test --release --lib precision_table -- --ignored --nocapture
@@ -15,7 +15,9 @@
 //!
 //! `OTDRIVE_CPU_DUMPS=FILE` keeps the CPU reference's dumps in FILE between runs (the
 //! CPU frame takes minutes; its result does not depend on the adapter), and
-//! `OTDRIVE_PRECISION_RUNS=all f16,default` runs only the rows named.
+//! `OTDRIVE_PRECISION_RUNS=all f16,default` runs only the rows named, and
+//! `OTDRIVE_PRECISION_FEATURES=1` prints the feature dumps' errors for every row (not only
+//! the first).
 
 use std::path::PathBuf;
 
@@ -31,7 +33,7 @@ fn max_abs(a: &HostTensor, b: &HostTensor) -> f64 {
 }
 
 #[test]
-#[ignore = "a measurement (issue 10): one CPU and nine GPU real-size frames, 10-25 minutes"]
+#[ignore = "a measurement (issue 10): one CPU and eleven GPU real-size frames, 15-30 minutes"]
 fn precision_table() {
     let (c, weights, input, golden_dir) = real_size_case();
     let cache = std::env::var_os("OTDRIVE_CPU_DUMPS").map(PathBuf::from);
@@ -58,7 +60,13 @@ fn precision_table() {
     for step in Precision::STEPS {
         runs.push((step, Precision::only(step).unwrap()));
     }
-    runs.push(("default", Precision::DEFAULT));
+    // All in f32 but the GEMM inputs: the default where GEMMs run on cooperative matrices.
+    let f16_gemm_in = Precision {
+        gemm_in: false,
+        ..Precision::F32
+    };
+    runs.push(("f16 GEMM inputs", f16_gemm_in));
+    runs.push(("default", Precision::for_context(gpu())));
     if let Ok(only) = std::env::var("OTDRIVE_PRECISION_RUNS") {
         runs.retain(|(name, _)| only.split(',').any(|o| o == *name));
     }
@@ -75,7 +83,7 @@ fn precision_table() {
                 })
                 .collect()
         };
-        if p == Precision::F16 {
+        if p == Precision::F16 || std::env::var_os("OTDRIVE_PRECISION_FEATURES").is_some() {
             // Where the error stands before the decoder: every feature dump, in order.
             for (n, w) in &want {
                 if !n.starts_with("dec.") && !n.starts_with("seg.") {
