@@ -1,83 +1,58 @@
-//! Argument handling shared by the binaries: `--name value` options and `--flag`
-//! switches, every unknown or repeated one an error that names it.
+//! Argument types the binaries share (clap derive), and their progress bar.
 
-use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use crate::config::Config;
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::model::network;
 use crate::model::weights::Weights;
 
-/// Parsed `--name [value]` arguments.
-pub struct Args {
-    values: BTreeMap<String, Option<String>>,
+/// Where the weights come from.
+#[derive(clap::Args, Debug)]
+pub struct WeightArgs {
+    /// The engine's weight file (see otdrive-convert)
+    #[arg(long, value_name = "W.safetensors")]
+    pub weights: Option<PathBuf>,
+    /// Config of synthetic weights: eva02_b16_512 or tiny
+    #[arg(
+        long,
+        value_name = "NAME",
+        default_value = "eva02_b16_512",
+        conflicts_with = "weights"
+    )]
+    pub config: String,
+    /// Seed of synthetic weights
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 0,
+        conflicts_with = "weights"
+    )]
+    pub seed: u64,
 }
 
-impl Args {
-    /// Parses `args`: each of `options` takes a value, each of `switches` none.
-    pub fn parse(args: &[String], options: &[&str], switches: &[&str]) -> Result<Self> {
-        let mut values = BTreeMap::new();
-        let mut it = args.iter();
-        while let Some(a) = it.next() {
-            let name = a
-                .strip_prefix("--")
-                .ok_or_else(|| Error::Config(format!("unexpected argument `{a}`")))?;
-            let v = if options.contains(&name) {
-                Some(
-                    it.next()
-                        .ok_or_else(|| Error::Config(format!("`--{name}` needs a value")))?
-                        .clone(),
-                )
-            } else if switches.contains(&name) {
-                None
-            } else {
-                return Err(Error::Config(format!("unknown option `--{name}`")));
-            };
-            if values.insert(name.to_string(), v).is_some() {
-                return Err(Error::Config(format!("`--{name}` given twice")));
-            }
+impl WeightArgs {
+    /// The weight file, or deterministic synthetic weights for `--config` and `--seed`;
+    /// with a description for reports.
+    pub fn load(&self) -> Result<(Weights, String)> {
+        if let Some(path) = &self.weights {
+            return Ok((Weights::load(path)?, path.display().to_string()));
         }
-        Ok(Args { values })
-    }
-
-    pub fn has(&self, name: &str) -> bool {
-        self.values.contains_key(name)
-    }
-
-    pub fn value(&self, name: &str) -> Option<&str> {
-        self.values.get(name).and_then(|v| v.as_deref())
-    }
-
-    pub fn path(&self, name: &str) -> Option<PathBuf> {
-        self.value(name).map(PathBuf::from)
-    }
-
-    /// The value of `name` parsed as `T`, or `default`.
-    pub fn parsed<T: std::str::FromStr>(&self, name: &str, default: T) -> Result<T> {
-        match self.value(name) {
-            None => Ok(default),
-            Some(v) => v
-                .parse()
-                .map_err(|_| Error::Config(format!("`--{name} {v}`: not a valid value"))),
-        }
+        let c = Config::preset(&self.config)?;
+        let w = Weights::synthetic(&c, &network::specs(&c), self.seed);
+        Ok((w, format!("synthetic {} (seed {})", c.name, self.seed)))
     }
 }
 
-/// Where the weights come from: `--weights FILE`, or synthetic ones for `--config NAME`
-/// (default `default_config`) drawn from `--seed N`.
-pub fn weights(args: &Args, default_config: &str) -> Result<(Weights, String)> {
-    if let Some(path) = args.path("weights") {
-        if args.has("synthetic") {
-            return Err(Error::Config(
-                "give either --weights or --synthetic, not both".into(),
-            ));
-        }
-        let w = Weights::load(Path::new(&path))?;
-        return Ok((w, path.display().to_string()));
-    }
-    let c = Config::preset(args.value("config").unwrap_or(default_config))?;
-    let seed = args.parsed("seed", 0u64)?;
-    let w = Weights::synthetic(&c, &network::specs(&c), seed);
-    Ok((w, format!("synthetic {} (seed {seed})", c.name)))
+/// A progress bar on stderr for `n` frames, with frames per second and the time left
+/// (drawn only where stderr is a terminal).
+pub fn progress(n: usize) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(n as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} frames, {per_sec}, {eta} left",
+        )
+        .expect("a valid template"),
+    );
+    bar
 }

@@ -93,6 +93,12 @@ impl<'c> Engine<'c> {
         })
     }
 
+    /// Whether `frame` has the size, normal source and depth intrinsics this engine
+    /// was built for ([`Engine::run`] refuses any other).
+    pub fn fits(&self, frame: &Frame) -> bool {
+        template(frame) == self.template
+    }
+
     /// Uploads `frame`, runs the plan (one submit) and reads the output.
     pub fn run(&mut self, frame: &Frame) -> Result<Output> {
         self.submit(frame)?;
@@ -101,7 +107,7 @@ impl<'c> Engine<'c> {
 
     /// Uploads `frame` and submits the plan without waiting.
     pub fn submit(&mut self, frame: &Frame) -> Result<()> {
-        if template(frame) != self.template {
+        if !self.fits(frame) {
             return Err(Error::Config(format!(
                 "this engine was built for {:?}; frame is {:?}: build another Engine",
                 self.template,

@@ -51,11 +51,51 @@ pub fn load_depth_png(path: &Path) -> Result<HostTensor> {
     Ok(HostTensor::new(&[h as usize, w as usize], data))
 }
 
-fn save(
-    img: impl FnOnce() -> std::result::Result<(), image::ImageError>,
-    path: &Path,
-) -> Result<()> {
-    img().map_err(|e| Error::Io(format!("{}: {e}", path.display())))
+/// Writes `bytes` to `path` through a temporary file in the same folder, renamed into
+/// place: a failed or interrupted write leaves the old file or none, never part of one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let err = |e: &dyn std::fmt::Display| Error::Io(format!("{}: {e}", path.display()));
+    let name = path.file_name().ok_or_else(|| err(&"not a file name"))?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let tmp = dir.join(format!(
+        ".{}.{}.tmp",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    std::fs::write(&tmp, bytes).map_err(|e| err(&e))?;
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        err(&e)
+    })
+}
+
+/// Encodes `img` as PNG and writes it with [`write_atomic`].
+fn save<P, C>(img: &ImageBuffer<P, C>, path: &Path) -> Result<()>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+    C: std::ops::Deref<Target = [P::Subpixel]>,
+{
+    let mut png = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| Error::Io(format!("{}: {e}", path.display())))?;
+    write_atomic(path, &png)
+}
+
+/// The traversable decision as a mono8 PNG: 255 where channel 1 > channel 0, else 0.
+pub fn save_decision_png(out: &Output, path: &Path) -> Result<()> {
+    let (h, w) = (out.prob.shape[1], out.prob.shape[2]);
+    let img = GrayImage::from_fn(w as u32, h as u32, |x, y| {
+        image::Luma([if out.traversable(y as usize * w + x as usize) {
+            255
+        } else {
+            0
+        }])
+    });
+    save(&img, path)
 }
 
 /// The traversable probability (channel 1) as an 8-bit grey PNG.
@@ -66,7 +106,7 @@ pub fn save_mask_png(out: &Output, path: &Path) -> Result<()> {
         let v = p[y as usize * w + x as usize];
         image::Luma([(v.clamp(0.0, 1.0) * 255.0).round() as u8])
     });
-    save(|| img.save(path), path)
+    save(&img, path)
 }
 
 /// The RGB frame with the traversable area (channel 1 > channel 0) tinted green.
@@ -84,7 +124,7 @@ pub fn save_overlay_png(rgb: &HostTensor, out: &Output, path: &Path) -> Result<(
             (0.55 * px[c] + 0.45 * tint[c]).round() as u8
         }))
     });
-    save(|| img.save(path), path)
+    save(&img, path)
 }
 
 #[cfg(test)]

@@ -11,11 +11,13 @@ pub mod config;
 pub mod convert;
 pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod io;
 pub mod model;
 pub mod ops;
 pub mod rng;
+pub mod runner;
 pub mod tensor;
 pub mod testing;
 

@@ -97,14 +97,84 @@ fn an_adapter_filter_that_matches_nothing_is_a_clear_error() {
 }
 
 #[test]
-fn an_unknown_command_prints_usage_and_exits_2() {
+fn an_unknown_command_prints_usage_suggests_the_nearest_and_exits_2() {
     let out = otdrive(&["segmnet"]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("unknown command `segmnet`") && err.contains("usage:"),
+        err.contains("unrecognized subcommand 'segmnet'")
+            && err.contains("similar subcommand exists: 'segment'")
+            && err.contains("Usage:"),
         "{err}"
     );
+}
+
+#[test]
+fn help_lists_every_command_option_and_default() {
+    let help = |bin: &str, args: &[&str]| {
+        let out = Command::new(bin).args(args).output().unwrap();
+        assert_ok(&out);
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let top = help(env!("CARGO_BIN_EXE_otdrive"), &["--help"]);
+    for needle in ["info", "segment", "eval", "OTDRIVE_ADAPTER"] {
+        assert!(top.contains(needle), "`{needle}` missing from:\n{top}");
+    }
+    let seg = help(env!("CARGO_BIN_EXE_otdrive"), &["segment", "--help"]);
+    for needle in [
+        "--weights",
+        "--synthetic",
+        "--config",
+        "--seed",
+        "--rgb",
+        "--depth",
+        "--calib",
+        "--d2nt",
+        "--normal",
+        "--out",
+        "--mask",
+        "--overlay",
+        "--json",
+        "--dump",
+        "--backend",
+        "[default: auto]",
+        "[default: v3]",
+        "[default: eva02_b16_512]",
+    ] {
+        assert!(seg.contains(needle), "`{needle}` missing from:\n{seg}");
+    }
+    let eval = help(env!("CARGO_BIN_EXE_otdrive"), &["eval", "--help"]);
+    for needle in [
+        "<ROOT>",
+        "--split",
+        "[default: testing]",
+        "--pred",
+        "--save-pred",
+        "--groups",
+        "--json",
+        "--markdown",
+        "--limit",
+        "--normal-folder",
+        "--backend",
+    ] {
+        assert!(eval.contains(needle), "`{needle}` missing from:\n{eval}");
+    }
+    let bench = help(env!("CARGO_BIN_EXE_otdrive-bench"), &["--help"]);
+    for needle in [
+        "--frames",
+        "--warmup",
+        "[default: 720]",
+        "[default: 1280]",
+        "--json",
+        "--no-profile",
+        "--backend",
+    ] {
+        assert!(bench.contains(needle), "`{needle}` missing from:\n{bench}");
+    }
+    let conv = help(env!("CARGO_BIN_EXE_otdrive-convert"), &["--help"]);
+    for needle in ["<IN>", "-o, --out", "--config", "--check", "--report"] {
+        assert!(conv.contains(needle), "`{needle}` missing from:\n{conv}");
+    }
 }
 
 /// A fresh directory under the system's temp dir for one test's files.
@@ -139,8 +209,16 @@ fn segment_synthetic_writes_mask_overlay_json_and_dump() {
         &p("result.json"),
         "--dump",
         &p("dump.safetensors"),
+        "--mask",
+        &p("decision.png"),
     ]);
     assert_ok(&out);
+    let decision = image::open(d.join("decision.png")).unwrap();
+    assert_eq!(decision.color(), image::ColorType::L8);
+    assert!(decision
+        .to_luma8()
+        .pixels()
+        .all(|p| p[0] == 0 || p[0] == 255));
     let mask = image::open(d.join("mask.png")).unwrap();
     assert_eq!((mask.width(), mask.height()), (1280, 720));
     let over = image::open(d.join("over.png")).unwrap();
@@ -148,7 +226,13 @@ fn segment_synthetic_writes_mask_overlay_json_and_dump() {
     assert_eq!((over.width(), over.height()), (1280, 720));
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("result.json")).unwrap()).unwrap();
-    for k in ["scene", "most_likely", "timings_ms", "traversable_share"] {
+    for k in [
+        "scene",
+        "most_likely",
+        "timings_ms",
+        "traversable_share",
+        "executor",
+    ] {
         assert!(json.get(k).is_some(), "result.json lacks `{k}`: {json}");
     }
     let weather: f64 = json["scene"]["weather"]
@@ -235,31 +319,195 @@ fn segment_reads_orfd_files_on_both_backends() {
 
 #[test]
 fn segment_errors_name_the_problem() {
-    for (args, needle) in [
+    for (args, needles) in [
         (
             vec!["segment", "--rgb", "x.png"],
-            "--weights FILE or --synthetic",
+            vec!["--weights FILE or --synthetic"],
         ),
         (
             vec!["segment", "--synthetic", "--rgb", "nope.png"],
-            "nope.png",
+            vec!["nope.png"],
         ),
         (
             vec!["segment", "--synthetic", "--bogus"],
-            "unknown option `--bogus`",
+            vec!["unexpected argument '--bogus'"],
+        ),
+        (
+            vec!["segment", "--synthetic", "--backnd", "gpu"],
+            vec![
+                "unexpected argument '--backnd'",
+                "similar argument exists: '--backend'",
+            ],
         ),
         (
             vec!["segment", "--synthetic", "--backend", "tpu"],
-            "--backend tpu",
+            vec![
+                "invalid value 'tpu'",
+                "--backend",
+                "[possible values: auto, gpu, cpu]",
+            ],
+        ),
+        (
+            vec!["segment", "--synthetic", "--d2nt", "v9"],
+            vec!["invalid value 'v9'", "[possible values: basic, v2, v3]"],
+        ),
+        (
+            vec!["segment", "--synthetic", "--seed", "minus-one"],
+            vec!["invalid value 'minus-one'", "--seed"],
+        ),
+        (
+            vec!["segment", "--synthetic", "--depth", "d.png"],
+            vec!["--calib"],
+        ),
+        (
+            vec!["segment", "--weights", "w.safetensors", "--synthetic"],
+            vec!["'--weights <W.safetensors>' cannot be used with '--synthetic'"],
         ),
     ] {
         let out = otdrive(&args);
         let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        for needle in needles {
+            assert!(
+                err.contains(needle),
+                "{args:?}: `{needle}` missing from:\n{err}"
+            );
+        }
+    }
+}
+
+#[test]
+fn backend_auto_falls_back_to_the_cpu_reference_and_gpu_refuses_without_an_adapter() {
+    let d = scratch("auto");
+    let mask = d.join("mask.png");
+    let run = |backend: &str| {
+        Command::new(env!("CARGO_BIN_EXE_otdrive"))
+            .args(["segment", "--synthetic", "--config", "tiny", "--rgb"])
+            .arg(tiny_rgb(&d))
+            .args(["--normal"])
+            .arg(d.join("normal.png"))
+            .args(["--backend", backend, "--mask"])
+            .arg(&mask)
+            .env("OTDRIVE_ADAPTER", "no-such-gpu-xyz")
+            .output()
+            .unwrap()
+    };
+    let auto = run("auto");
+    assert_ok(&auto);
+    let err = String::from_utf8_lossy(&auto.stderr);
+    assert!(
+        err.contains("note:")
+            && err.contains("CPU reference")
+            && err.contains("cpu: the f32 reference"),
+        "{err}"
+    );
+    let m = image::open(&mask).unwrap();
+    assert_eq!(m.color(), image::ColorType::L8);
+    std::fs::remove_file(&mask).unwrap();
+    let gpu = run("gpu");
+    assert!(!gpu.status.success());
+    let err = String::from_utf8_lossy(&gpu.stderr);
+    assert!(
+        err.contains("OTDRIVE_ADAPTER") && err.contains("matches none"),
+        "{err}"
+    );
+    assert!(!mask.exists(), "a failed run wrote its output");
+    std::fs::remove_dir_all(&d).unwrap();
+}
+
+/// A small RGB frame and a normal map beside it; returns the frame's path.
+fn tiny_rgb(d: &std::path::Path) -> std::path::PathBuf {
+    let (w, h) = (40u32, 30u32);
+    image::RgbImage::from_fn(w, h, |x, y| image::Rgb([(x * 6) as u8, (y * 8) as u8, 90]))
+        .save(d.join("rgb.png"))
+        .unwrap();
+    image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(w, h, |x, _| {
+        image::Rgb([x as u16 * 1500, 30000, 65535])
+    })
+    .save(d.join("normal.png"))
+    .unwrap();
+    d.join("rgb.png")
+}
+
+#[test]
+fn segment_a_folder_names_each_output_after_its_frame() {
+    let d = scratch("folder");
+    for sub in ["rgb", "depth", "calib", "out", "mask"] {
+        std::fs::create_dir_all(d.join(sub)).unwrap();
+    }
+    let (w, h) = (48u32, 36u32);
+    for (i, stamp) in ["1623721491895", "1623721491995"].iter().enumerate() {
+        image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 5) as u8, (y * 7) as u8, 40 * i as u8])
+        })
+        .save(d.join("rgb").join(format!("{stamp}.png")))
+        .unwrap();
+        image::ImageBuffer::<image::Luma<u16>, _>::from_fn(w, h, |_, y| {
+            image::Luma([(256 * (60 - y)) as u16])
+        })
+        .save(d.join("depth").join(format!("{stamp}.png")))
+        .unwrap();
+        std::fs::write(
+            d.join("calib").join(format!("{stamp}.txt")),
+            "cam_K: 40 0 24 0 40 18 0 0 1\n",
+        )
+        .unwrap();
+    }
+    let p = |f: &str| d.join(f).to_str().unwrap().to_string();
+    let out = otdrive(&[
+        "segment",
+        "--synthetic",
+        "--config",
+        "tiny",
+        "--rgb",
+        &p("rgb"),
+        "--depth",
+        &p("depth"),
+        "--calib",
+        &p("calib"),
+        "--out",
+        &p("out"),
+        "--mask",
+        &p("mask"),
+    ]);
+    assert_ok(&out);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("2 frames") && err.contains("1 plan build"),
+        "{err}"
+    );
+    for stamp in ["1623721491895", "1623721491995"] {
+        let prob = image::open(d.join("out").join(format!("{stamp}.png"))).unwrap();
+        assert_eq!((prob.width(), prob.height()), (w, h));
+        let mask = image::open(d.join("mask").join(format!("{stamp}.png")))
+            .unwrap()
+            .to_luma8();
         assert!(
-            !out.status.success() && err.contains(needle),
-            "{args:?}: {err}"
+            mask.pixels().all(|p| p[0] == 0 || p[0] == 255),
+            "mono8 0 / 255"
         );
     }
+    // Outputs into a folder that is not there: an error naming it, before any frame runs.
+    let out = otdrive(&[
+        "segment",
+        "--synthetic",
+        "--config",
+        "tiny",
+        "--rgb",
+        &p("rgb"),
+        "--depth",
+        &p("depth"),
+        "--calib",
+        &p("calib"),
+        "--out",
+        &p("missing"),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("missing") && err.contains("--out"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&d).unwrap();
 }
 
 #[test]
@@ -299,6 +547,7 @@ fn bench_prints_a_complete_report() {
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(json["median_fps"].as_f64().unwrap() > 0.0);
     assert_eq!(json["timed_frames"], 1);
+    assert_eq!(json["executor"], "gpu");
     let stages = json["stages"].as_array().unwrap();
     let dispatches: u64 = stages
         .iter()
@@ -306,6 +555,26 @@ fn bench_prints_a_complete_report() {
         .sum();
     assert_eq!(json["dispatches_per_frame"].as_u64(), Some(dispatches));
     assert!(json["coop_dispatches_per_frame"].as_u64().unwrap() <= dispatches);
+    // The CPU reference, named as the executor.
+    let out = Command::new(env!("CARGO_BIN_EXE_otdrive-bench"))
+        .args([
+            "--config",
+            "tiny",
+            "--height",
+            "45",
+            "--width",
+            "80",
+            "--json",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
+    assert_ok(&out);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["executor"], "cpu");
+    assert_eq!(json["timed_frames"], 1);
+    assert!(json["median_fps"].as_f64().unwrap() > 0.0);
 }
 
 #[test]
@@ -380,4 +649,116 @@ fn convert_gives_one_weight_file_from_both_fixture_formats() {
         files[0] == files[1],
         "the .pth and .safetensors fixtures gave different files"
     );
+}
+
+#[test]
+fn eval_scores_the_network_and_its_saved_masks_alike() {
+    // ROOT/testing/<two sequences>/{image_data,dense_depth,calib,gt_image}, 48x36 frames.
+    let d = scratch("eval");
+    let root = d.join("orfd");
+    let (w, h) = (48u32, 36u32);
+    for (seq, stamps) in [
+        ("y0613_1242", ["100", "101"]),
+        ("x0609_1923", ["200", "201"]),
+    ] {
+        let s = root.join("testing").join(seq);
+        for sub in ["image_data", "dense_depth", "calib", "gt_image"] {
+            std::fs::create_dir_all(s.join(sub)).unwrap();
+        }
+        for (i, stamp) in stamps.iter().enumerate() {
+            image::RgbImage::from_fn(w, h, |x, y| {
+                image::Rgb([(x * 5) as u8, (y * 7) as u8, 60 * i as u8])
+            })
+            .save(s.join("image_data").join(format!("{stamp}.png")))
+            .unwrap();
+            image::ImageBuffer::<image::Luma<u16>, _>::from_fn(w, h, |_, y| {
+                image::Luma([(256 * (60 - y)) as u16])
+            })
+            .save(s.join("dense_depth").join(format!("{stamp}.png")))
+            .unwrap();
+            std::fs::write(
+                s.join("calib").join(format!("{stamp}.txt")),
+                "cam_K: 40 0 24 0 40 18 0 0 1\n",
+            )
+            .unwrap();
+            // Traversable (blue > 200) below a horizon that moves with the frame.
+            image::RgbImage::from_fn(w, h, |_, y| {
+                image::Rgb([0, 0, if y as usize > 14 + 3 * i { 255 } else { 0 }])
+            })
+            .save(s.join("gt_image").join(format!("{stamp}_fillcolor.png")))
+            .unwrap();
+        }
+    }
+    std::fs::write(
+        d.join("groups.txt"),
+        "known: y0613_1242\nunknown: 0609-1923\n",
+    )
+    .unwrap();
+    std::fs::create_dir_all(d.join("pred")).unwrap();
+    let p = |f: &str| d.join(f).to_str().unwrap().to_string();
+    let eval = |extra: &[&str], json: &str| {
+        let mut args = vec!["eval", root.to_str().unwrap()];
+        args.extend(extra);
+        let groups = p("groups.txt");
+        let json = p(json);
+        args.extend(["--groups", &groups, "--json", &json]);
+        let out = otdrive(&args);
+        assert_ok(&out);
+        let table = String::from_utf8_lossy(&out.stdout).into_owned();
+        let report: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        (table, report)
+    };
+    let pred = p("pred");
+    let (table, net) = eval(
+        &[
+            "--synthetic",
+            "--config",
+            "tiny",
+            "--save-pred",
+            &pred,
+            "--markdown",
+            &p("r.md"),
+        ],
+        "net.json",
+    );
+    for needle in [
+        "testing split, 4 frames",
+        "Acc",
+        "mIoU",
+        "known",
+        "unknown",
+        "all",
+    ] {
+        assert!(table.contains(needle), "`{needle}` missing from:\n{table}");
+    }
+    assert!(std::fs::read_to_string(d.join("r.md"))
+        .unwrap()
+        .contains("| known | 2 |"));
+    let (_, files) = eval(&["--pred", &pred], "files.json");
+    assert!(files["predictor"]
+        .as_str()
+        .unwrap()
+        .starts_with("masks from"));
+    for key in ["overall", "groups"] {
+        assert_eq!(
+            net[key], files[key],
+            "network and --pred reports differ in `{key}`"
+        );
+    }
+    assert_eq!(net["overall"]["pixels"], 4 * 48 * 36);
+    // --limit scores the first frames only; a split that is not there is an error.
+    let (_, one) = eval(&["--pred", &pred, "--limit", "1"], "one.json");
+    assert_eq!(one["overall"]["frames"], 1);
+    let out = otdrive(&[
+        "eval",
+        root.to_str().unwrap(),
+        "--pred",
+        &pred,
+        "--split",
+        "validation",
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("validation"), "{err}");
+    std::fs::remove_dir_all(&d).unwrap();
 }

@@ -4,41 +4,55 @@
 use std::process::ExitCode;
 use std::time::Instant;
 
-use otdrive::cli::{self, Args};
+use clap::Parser;
+use otdrive::cli::WeightArgs;
 use otdrive::gpu::stage_of;
 use otdrive::model::frame::Frame;
-use otdrive::{Engine, Error, GpuContext, Result};
+use otdrive::model::weights::Weights;
+use otdrive::runner::{self, Executor, Runner};
+use otdrive::{Engine, Error, Result};
 
-const USAGE: &str = "usage: otdrive-bench [options]
-
-Times the whole pipeline from a synthetic 1280x720 RGB frame and depth map (D2NT v3):
-upload, preprocessing, D2NT, the network and reading the map back.
-
-options:
-  --weights W.safetensors   the engine's weight file; default: synthetic weights for
-  --config NAME             eva02_b16_512 (default) or tiny, with --seed N
-  --frames N                timed frames (default 20; 1 on a CPU adapter)
-  --warmup N                untimed frames first (default 3; 0 on a CPU adapter)
-  --height H --width W      frame size (default 720 x 1280)
-  --json                    print the report as JSON
-  --no-profile              skip the per-stage GPU timing run";
+/// Times the whole pipeline from a synthetic RGB frame and depth map (D2NT v3): upload,
+/// preprocessing, D2NT, the network and reading the map back.
+#[derive(Parser)]
+#[command(name = "otdrive-bench", version)]
+struct Args {
+    /// The engine's weight file; default: synthetic weights for --config, --seed
+    #[command(flatten)]
+    weights: WeightArgs,
+    /// Timed frames [default: 20; 1 on a CPU adapter or the CPU reference]
+    #[arg(long, value_name = "N")]
+    frames: Option<usize>,
+    /// Untimed frames first [default: 3; 0 on a CPU adapter or the CPU reference]
+    #[arg(long, value_name = "N")]
+    warmup: Option<usize>,
+    /// Frame height
+    #[arg(long, value_name = "H", default_value_t = 720)]
+    height: usize,
+    /// Frame width
+    #[arg(long, value_name = "W", default_value_t = 1280)]
+    width: usize,
+    /// Print the report as JSON
+    #[arg(long)]
+    json: bool,
+    /// Skip the per-stage GPU timing run
+    #[arg(long)]
+    no_profile: bool,
+    /// The GPU where one is found, else the CPU reference
+    #[arg(long, value_enum, default_value_t = Executor::Auto)]
+    backend: Executor,
+}
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.iter().any(|a| a == "-h" || a == "--help") {
-        println!("{USAGE}");
-        return ExitCode::SUCCESS;
-    }
-    match run(&args) {
+    match run(&Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e}\n\n{USAGE}");
+            eprintln!("error: {e}");
             ExitCode::FAILURE
         }
     }
 }
 
-/// Three significant digits, however small (a CPU adapter's FPS is far below 1).
 /// One stage of the frame: GPU time (when profiled), dispatches, cooperative ones.
 #[derive(Default)]
 struct Stage {
@@ -48,39 +62,37 @@ struct Stage {
     coop: usize,
 }
 
+/// Three significant digits, however small (a CPU adapter's FPS is far below 1).
 fn sig3(v: f64) -> String {
     let digits = (2 - v.abs().log10().floor() as i32).max(0) as usize;
     format!("{v:.digits$}")
 }
 
+/// The `p` quantile of sorted values (nearest rank).
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() - 1) as f64 * p).round() as usize;
     sorted[i]
 }
 
-fn run(args: &[String]) -> Result<()> {
-    let a = Args::parse(
-        args,
-        &[
-            "weights", "config", "seed", "frames", "warmup", "height", "width",
-        ],
-        &["json", "no-profile"],
-    )?;
-    let (weights, source) = cli::weights(&a, "eva02_b16_512")?;
-    let c = weights.config.clone().expect("weights carry a config");
-    let (h, w) = (a.parsed("height", 720usize)?, a.parsed("width", 1280usize)?);
+fn run(a: &Args) -> Result<()> {
+    let (weights, source) = a.weights.load()?;
+    let c = weights
+        .config
+        .clone()
+        .expect("loaded weights carry a config");
+    let (h, w) = (a.height, a.width);
     if h == 0 || w == 0 {
         return Err(Error::Config(
             "--height and --width must be positive".into(),
         ));
     }
-    let ctx = GpuContext::new()?;
+    let Some(ctx) = runner::open(a.backend, &mut |n| eprintln!("note: {n}"))? else {
+        return run_cpu(a, &weights, &source);
+    };
     let cpu_adapter = ctx.info.device_type == wgpu::DeviceType::Cpu;
-    let short = cpu_adapter && !a.has("frames") && !a.has("warmup");
-    let frames = a
-        .parsed("frames", if cpu_adapter { 1 } else { 20usize })?
-        .max(1);
-    let warmup = a.parsed("warmup", if cpu_adapter { 0 } else { 3usize })?;
+    let short = cpu_adapter && a.frames.is_none() && a.warmup.is_none();
+    let frames = a.frames.unwrap_or(if cpu_adapter { 1 } else { 20 }).max(1);
+    let warmup = a.warmup.unwrap_or(if cpu_adapter { 0 } else { 3 });
     let mut notes = Vec::new();
     if short {
         notes.push(format!(
@@ -106,7 +118,7 @@ fn run(args: &[String]) -> Result<()> {
         encode_ms.push(t.elapsed().as_secs_f64() * 1e3);
     }
     encode_ms.sort_by(f64::total_cmp);
-    let profile = !a.has("no-profile") && ctx.has_timestamps();
+    let profile = !a.no_profile && ctx.has_timestamps();
     if !ctx.has_timestamps() {
         notes.push("the adapter has no timestamp queries: no per-stage GPU times".into());
     }
@@ -164,6 +176,7 @@ fn run(args: &[String]) -> Result<()> {
     let report = serde_json::json!({
         "config": c.name,
         "weights": source,
+        "executor": "gpu",
         "adapter": ctx.info.name,
         "device_type": format!("{:?}", ctx.info.device_type),
         "backend": format!("{:?}", ctx.info.backend),
@@ -191,7 +204,7 @@ fn run(args: &[String]) -> Result<()> {
             .collect::<Vec<_>>(),
         "notes": notes,
     });
-    if a.has("json") {
+    if a.json {
         println!(
             "{}",
             serde_json::to_string_pretty(&report).expect("JSON serialises")
@@ -257,5 +270,61 @@ fn run(args: &[String]) -> Result<()> {
     if profile {
         println!("  {:<14} {gpu_total:>10.2}", "total");
     }
+    Ok(())
+}
+
+/// The CPU reference's frame rate: `--backend cpu`, or `auto` without a GPU.
+fn run_cpu(a: &Args, weights: &Weights, source: &str) -> Result<()> {
+    let c = weights
+        .config
+        .clone()
+        .expect("loaded weights carry a config");
+    let frame = Frame::synthetic(a.height, a.width, 0);
+    let (frames, warmup) = (a.frames.unwrap_or(1).max(1), a.warmup.unwrap_or(0));
+    let mut r = Runner::new(weights, None);
+    for _ in 0..warmup {
+        r.run(&frame, false)?;
+    }
+    let mut frame_s = Vec::new();
+    for _ in 0..frames {
+        let t = Instant::now();
+        r.run(&frame, false)?;
+        frame_s.push(t.elapsed().as_secs_f64());
+    }
+    frame_s.sort_by(f64::total_cmp);
+    let (median, p90) = (percentile(&frame_s, 0.5), percentile(&frame_s, 0.9));
+    if a.json {
+        let report = serde_json::json!({
+            "config": c.name,
+            "weights": source,
+            "executor": "cpu",
+            "adapter": r.executor(),
+            "frame": { "height": a.height, "width": a.width, "normals": "depth + D2NT v3" },
+            "warmup_frames": warmup,
+            "timed_frames": frames,
+            "median_fps": 1.0 / median,
+            "p90_fps": 1.0 / p90,
+            "median_frame_ms": median * 1e3,
+            "p90_frame_ms": p90 * 1e3,
+        });
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).expect("JSON serialises")
+        );
+        return Ok(());
+    }
+    println!(
+        "otdrive-bench: {} ({source}), frame {}x{} with depth (D2NT v3)",
+        c.name, a.width, a.height
+    );
+    println!("executor: {}", r.executor());
+    println!("frames: {warmup} warm-up, {frames} timed (the whole frame on the host, f32)");
+    println!(
+        "fps: median {} ({:.1} ms), p90 {} ({:.1} ms)",
+        sig3(1.0 / median),
+        median * 1e3,
+        sig3(1.0 / p90),
+        p90 * 1e3
+    );
     Ok(())
 }

@@ -4,33 +4,38 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use otdrive::cli::Args;
+use clap::Parser;
 use otdrive::convert::{convert, ignore_reason, Source};
 use otdrive::{Error, Result};
 
-const USAGE: &str = "usage: otdrive-convert IN -o OUT.safetensors [options]
-
-IN is a tqt checkpoint: .pth (torch.save's zip format) or .safetensors, in f32, f16 or
-bf16, with the weights at the top level or under state_dict, optional `module.` prefixes. It must carry the deploy-time
-buffers of switch_to_deploy() (cached_prototypes, cached_{weather,light,road}_embs).
-
-options:
-  -o, --out OUT.safetensors   the engine's weight file
-  --config NAME               eva02_b16_512 or tiny (default: inferred from the shapes)
-  --check                     validate only; write nothing
-  --report                    print engine tensor, source key, shape and dtype per tensor";
+/// Converts a tqt checkpoint to the engine's weight file.
+///
+/// IN is a tqt checkpoint: .pth (torch.save's zip format) or .safetensors, in f32, f16 or
+/// bf16, with the weights at the top level or under state_dict, optional `module.`
+/// prefixes. It must carry the deploy-time buffers of switch_to_deploy()
+/// (cached_prototypes, cached_{weather,light,road}_embs).
+#[derive(Parser)]
+#[command(name = "otdrive-convert", version)]
+struct Args {
+    /// The checkpoint
+    #[arg(value_name = "IN")]
+    input: PathBuf,
+    /// The engine's weight file
+    #[arg(short, long, value_name = "OUT.safetensors")]
+    out: Option<PathBuf>,
+    /// eva02_b16_512 or tiny [default: inferred from the shapes]
+    #[arg(long, value_name = "NAME")]
+    config: Option<String>,
+    /// Validate only; write nothing (even with -o)
+    #[arg(long)]
+    check: bool,
+    /// Print engine tensor, source key, shape and dtype per tensor
+    #[arg(long)]
+    report: bool,
+}
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.is_empty() || args.iter().any(|a| a == "-h" || a == "--help") {
-        println!("{USAGE}");
-        return if args.is_empty() {
-            ExitCode::from(2)
-        } else {
-            ExitCode::SUCCESS
-        };
-    }
-    match run(&args) {
+    match run(&Args::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");
@@ -39,31 +44,19 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(args: &[String]) -> Result<()> {
-    let input = PathBuf::from(&args[0]);
-    let rest: Vec<String> = args[1..]
-        .iter()
-        .map(|a| {
-            if a == "-o" {
-                "--out".to_string()
-            } else {
-                a.clone()
-            }
-        })
-        .collect();
-    let a = Args::parse(&rest, &["out", "config"], &["check", "report"])?;
-    let out = a.path("out");
-    if out.is_none() && !a.has("check") {
+fn run(a: &Args) -> Result<()> {
+    let input = &a.input;
+    if a.out.is_none() && !a.check {
         return Err(Error::Config("give -o OUT.safetensors, or --check".into()));
     }
-    let src = Source::read(&input)?;
-    let conv = convert(&src, a.value("config"))?;
+    let src = Source::read(input)?;
+    let conv = convert(&src, a.config.as_deref())?;
     let c = conv
         .weights
         .config
         .as_ref()
         .expect("converted weights carry a config");
-    if a.has("report") {
+    if a.report {
         println!(
             "{:<72} {:<72} {:<18} dtype",
             "engine tensor", "source key", "shape"
@@ -88,8 +81,8 @@ fn run(args: &[String]) -> Result<()> {
         c.name,
         conv.ignored.len()
     );
-    if let (Some(p), false) = (out, a.has("check")) {
-        conv.weights.save(&p)?;
+    if let (Some(p), false) = (&a.out, a.check) {
+        conv.weights.save(p)?;
         eprintln!("wrote {}", p.display());
     }
     Ok(())

@@ -1,61 +1,142 @@
-//! The otdrive command line: `info` describes the GPU, `segment` runs one frame.
+//! The otdrive command line: `info` describes the GPU, `segment` runs frames (one, or a
+//! folder), `eval` scores a dataset split in ORFD's layout.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
-use otdrive::cli::{self, Args};
+use clap::{Parser, Subcommand};
+use otdrive::cli::{progress, WeightArgs};
 use otdrive::engine::Output;
-use otdrive::model::cpu::CpuBackend;
+use otdrive::eval::{self, dataset, Predictor};
 use otdrive::model::dump;
-use otdrive::model::frame::{self, Frame, NormalSource};
+use otdrive::model::frame::{Frame, NormalSource};
 use otdrive::ops::d2nt::{Intrinsics, Version};
-use otdrive::{io, Config, Engine, Error, GpuContext, Result};
+use otdrive::runner::{self, Executor, Runner};
+use otdrive::{io, Config, Error, GpuContext, Result};
 
-const USAGE: &str = "usage: otdrive <command> [options]
+/// OT-Drive traversable-area segmentation on any GPU.
+#[derive(Parser)]
+#[command(name = "otdrive", version, after_help = ENVIRONMENT)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
 
-commands:
-  info      print the adapter, driver, backend, features and limits otdrive uses
-  segment   run one frame and write the traversable map
-
-segment options:
-  --weights W.safetensors      the engine's weight file (see otdrive-convert), or
-  --synthetic                  deterministic synthetic weights, with
-    --config NAME              eva02_b16_512 (default) or tiny, and --seed N
-  --rgb IMG                    the camera frame (PNG); with --synthetic it may be left
-                               out for a synthetic 1280x720 frame with depth
-  --depth D.png --calib K.txt  ORFD depth (uint16 metres x 256) and calibration
-                               (`cam_K: fx 0 u0 0 fy v0 0 0 1`), normals by D2NT
-    --d2nt basic|v2|v3         the D2NT version (default v3)
-  --normal N.png               or ORFD's precomputed 16-bit normal PNG
-  --out mask.png               8-bit traversable probability
-  --overlay over.png           the frame with the traversable area tinted green
-  --json result.json           scene marginals, most likely weather/light/road, timings
-  --dump FILE.safetensors      every intermediate tensor (DESIGN.md section 2), f32
-  --backend gpu|cpu            gpu (default) or the f32 CPU reference
-
-environment:
+const ENVIRONMENT: &str = "Environment:
   WGPU_BACKEND      restrict the backends (vulkan, metal, dx12)
-  OTDRIVE_ADAPTER   pick the adapter whose name contains this text";
+  OTDRIVE_ADAPTER   pick the adapter whose name contains this text
+  OTDRIVE_COOP      off | auto | on: the cooperative-matrix path";
+
+#[derive(Subcommand)]
+enum Command {
+    /// Print the adapter, driver, backend, features and limits otdrive uses
+    Info,
+    /// Segment one frame, or every frame of a folder, into the traversable map
+    Segment(SegmentArgs),
+    /// Score a split of a dataset in ORFD's layout: IoU, F1, precision, recall, accuracy
+    Eval(EvalArgs),
+}
+
+/// The D2NT versions.
+const D2NT: [&str; 3] = ["basic", "v2", "v3"];
+
+#[derive(clap::Args)]
+struct SegmentArgs {
+    #[command(flatten)]
+    weights: WeightArgs,
+    /// Deterministic synthetic weights (with --config and --seed)
+    #[arg(long, conflicts_with = "weights")]
+    synthetic: bool,
+    /// The camera frame (PNG), or a folder of them; with --synthetic it may be left out
+    /// for a synthetic 1280x720 frame with depth
+    #[arg(long, value_name = "IMG|DIR")]
+    rgb: Option<PathBuf>,
+    /// ORFD depth (uint16 metres x 256), or a folder of them named as the frames
+    #[arg(
+        long,
+        value_name = "D.png|DIR",
+        requires = "calib",
+        conflicts_with = "normal"
+    )]
+    depth: Option<PathBuf>,
+    /// Calibration (`cam_K: fx 0 u0 0 fy v0 0 0 1`), or a folder of STAMP.txt
+    #[arg(long, value_name = "K.txt|DIR", requires = "depth")]
+    calib: Option<PathBuf>,
+    /// The D2NT version that turns depth into normals
+    #[arg(long, value_name = "VERSION", default_value = "v3", value_parser = D2NT)]
+    d2nt: String,
+    /// ORFD's precomputed 16-bit normal PNG, or a folder of them
+    #[arg(long, value_name = "N.png|DIR")]
+    normal: Option<PathBuf>,
+    /// 8-bit traversable probability (a folder with --rgb DIR)
+    #[arg(long, value_name = "PNG|DIR")]
+    out: Option<PathBuf>,
+    /// The traversable decision as mono8 (0 / 255), the form `eval --pred` scores
+    #[arg(long, value_name = "PNG|DIR")]
+    mask: Option<PathBuf>,
+    /// The frame with the traversable area tinted green
+    #[arg(long, value_name = "PNG|DIR")]
+    overlay: Option<PathBuf>,
+    /// Scene marginals, most likely weather/light/road, timings
+    #[arg(long, value_name = "JSON|DIR")]
+    json: Option<PathBuf>,
+    /// Every intermediate tensor (DESIGN.md section 2), f32; one frame only
+    #[arg(long, value_name = "FILE.safetensors")]
+    dump: Option<PathBuf>,
+    /// The GPU where one is found, else the CPU reference
+    #[arg(long, value_enum, default_value_t = Executor::Auto)]
+    backend: Executor,
+}
+
+#[derive(clap::Args)]
+struct EvalArgs {
+    /// Dataset root: ROOT/{training,validation,testing}/<sequence>/{image_data,dense_depth,calib,gt_image}
+    root: PathBuf,
+    /// The split to score
+    #[arg(long, default_value = "testing", value_parser = dataset::SPLITS)]
+    split: String,
+    #[command(flatten)]
+    weights: WeightArgs,
+    /// Deterministic synthetic weights (with --config and --seed)
+    #[arg(long, conflicts_with = "weights")]
+    synthetic: bool,
+    /// Score the mono8 masks in DIR (DIR/<stamp>.png) instead of running the network
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["weights", "synthetic", "save_pred"])]
+    pred: Option<PathBuf>,
+    /// Also write the network's decision masks to DIR/<stamp>.png (what --pred scores)
+    #[arg(long, value_name = "DIR")]
+    save_pred: Option<PathBuf>,
+    /// Normals from this folder beside image_data (tqt: surface_normal_d2net_v3)
+    /// instead of D2NT on dense_depth
+    #[arg(long, value_name = "FOLDER")]
+    normal_folder: Option<String>,
+    /// The D2NT version that turns depth into normals
+    #[arg(long, value_name = "VERSION", default_value = "v3", value_parser = D2NT)]
+    d2nt: String,
+    /// Groups of sequences, one per line: `name: sequence sequence ...`
+    #[arg(long, value_name = "FILE")]
+    groups: Option<PathBuf>,
+    /// Write the report as JSON
+    #[arg(long, value_name = "FILE")]
+    json: Option<PathBuf>,
+    /// Write the summary as a Markdown table
+    #[arg(long, value_name = "FILE")]
+    markdown: Option<PathBuf>,
+    /// Score only the first N frames
+    #[arg(long, value_name = "N")]
+    limit: Option<usize>,
+    /// The GPU where one is found, else the CPU reference
+    #[arg(long, value_enum, default_value_t = Executor::Auto)]
+    backend: Executor,
+}
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let result = match args.first().map(String::as_str) {
-        Some("info") => GpuContext::new().map(|ctx| print!("{}", ctx.describe())),
-        Some("segment") => segment(&args[1..]),
-        Some("-h") | Some("--help") | Some("help") => {
-            println!("{USAGE}");
-            Ok(())
-        }
-        Some(other) => {
-            eprintln!("error: unknown command `{other}`\n\n{USAGE}");
-            return ExitCode::from(2);
-        }
-        None => {
-            eprintln!("{USAGE}");
-            return ExitCode::from(2);
-        }
+    let result = match Cli::parse().command {
+        Command::Info => GpuContext::new().map(|ctx| print!("{}", ctx.describe())),
+        Command::Segment(a) => segment(&a),
+        Command::Eval(a) => evaluate(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -66,25 +147,112 @@ fn main() -> ExitCode {
     }
 }
 
-/// The frame the options name.
-fn read_frame(a: &Args) -> Result<Frame> {
-    let Some(rgb_path) = a.path("rgb") else {
-        if a.has("synthetic") {
-            eprintln!("no --rgb: using a synthetic 1280x720 frame with depth (D2NT v3)");
-            return Ok(Frame::synthetic(720, 1280, 0));
+fn io_err(p: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Io(format!("{}: {e}", p.display()))
+}
+
+/// The GPU context `--backend` asks for (`None`: the CPU reference).
+fn open(backend: Executor) -> Result<Option<GpuContext>> {
+    runner::open(backend, &mut |note| eprintln!("note: {note}"))
+}
+
+/// One frame's input files and where its outputs go.
+struct Job {
+    rgb: PathBuf,
+    normal: Option<PathBuf>,
+    depth: Option<(PathBuf, PathBuf)>,
+    out: Outputs,
+}
+
+#[derive(Default)]
+struct Outputs {
+    prob: Option<PathBuf>,
+    mask: Option<PathBuf>,
+    overlay: Option<PathBuf>,
+    json: Option<PathBuf>,
+}
+
+/// The frames `--rgb` names: one file, or every PNG of a folder, whose depth, calibration,
+/// normals and outputs are named after it inside the other folders.
+fn jobs(a: &SegmentArgs, rgb: &Path) -> Result<Vec<Job>> {
+    if !rgb.is_dir() {
+        return Ok(vec![Job {
+            rgb: rgb.to_path_buf(),
+            normal: a.normal.clone(),
+            depth: a.depth.clone().zip(a.calib.clone()),
+            out: Outputs {
+                prob: a.out.clone(),
+                mask: a.mask.clone(),
+                overlay: a.overlay.clone(),
+                json: a.json.clone(),
+            },
+        }]);
+    }
+    if a.dump.is_some() {
+        return Err(Error::Config(
+            "--dump takes one frame, not --rgb DIR".into(),
+        ));
+    }
+    let mut names: Vec<String> = std::fs::read_dir(rgb)
+        .map_err(|e| io_err(rgb, e))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".png"))
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        return Err(io_err(rgb, "no .png frames in this folder"));
+    }
+    let inside = |dir: &Option<PathBuf>, what: &str| -> Result<()> {
+        match dir {
+            Some(d) if !d.is_dir() => {
+                Err(io_err(d, format!("{what} must be a folder with --rgb DIR")))
+            }
+            _ => Ok(()),
         }
-        return Err(Error::Config("--rgb IMG is required".into()));
     };
-    let rgb = io::load_rgb(&rgb_path)?;
-    let normal = match (a.path("normal"), a.path("depth"), a.path("calib")) {
-        (Some(n), None, None) => NormalSource::Png(io::load_normal_png(&n)?),
-        (None, Some(d), Some(k)) => {
-            let text = std::fs::read_to_string(&k)
-                .map_err(|e| Error::Io(format!("{}: {e}", k.display())))?;
+    for (d, what) in [
+        (&a.depth, "--depth"),
+        (&a.calib, "--calib"),
+        (&a.normal, "--normal"),
+        (&a.out, "--out"),
+        (&a.mask, "--mask"),
+        (&a.overlay, "--overlay"),
+        (&a.json, "--json"),
+    ] {
+        inside(d, what)?;
+    }
+    Ok(names
+        .iter()
+        .map(|n| {
+            let stem = n.trim_end_matches(".png");
+            let at = |d: &Option<PathBuf>, f: &str| d.as_ref().map(|d| d.join(f));
+            Job {
+                rgb: rgb.join(n),
+                normal: at(&a.normal, n),
+                depth: at(&a.depth, n).zip(at(&a.calib, &format!("{stem}.txt"))),
+                out: Outputs {
+                    prob: at(&a.out, n),
+                    mask: at(&a.mask, n),
+                    overlay: at(&a.overlay, n),
+                    json: at(&a.json, &format!("{stem}.json")),
+                },
+            }
+        })
+        .collect())
+}
+
+/// The frame of one job.
+fn read_frame(j: &Job, version: Version) -> Result<Frame> {
+    let rgb = io::load_rgb(&j.rgb)?;
+    let normal = match (&j.normal, &j.depth) {
+        (Some(n), None) => NormalSource::Png(io::load_normal_png(n)?),
+        (None, Some((d, k))) => {
+            let text = std::fs::read_to_string(k).map_err(|e| io_err(k, e))?;
             NormalSource::Depth {
-                depth: io::load_depth_png(&d)?,
-                intrinsics: Intrinsics::from_calib(&text)?,
-                version: Version::parse(a.value("d2nt").unwrap_or("v3"))?,
+                depth: io::load_depth_png(d)?,
+                intrinsics: Intrinsics::from_calib(&text).map_err(|e| io_err(k, e))?,
+                version,
             }
         }
         _ => {
@@ -93,80 +261,101 @@ fn read_frame(a: &Args) -> Result<Frame> {
             ))
         }
     };
-    Ok(Frame { rgb, normal })
+    let f = Frame { rgb, normal };
+    f.size().map_err(|e| io_err(&j.rgb, e))?;
+    Ok(f)
 }
 
-fn segment(args: &[String]) -> Result<()> {
-    let a = Args::parse(
-        args,
-        &[
-            "weights", "config", "seed", "rgb", "depth", "calib", "d2nt", "normal", "out",
-            "overlay", "json", "dump", "backend",
-        ],
-        &["synthetic"],
-    )?;
-    if !a.has("weights") && !a.has("synthetic") {
+fn segment(a: &SegmentArgs) -> Result<()> {
+    if a.weights.weights.is_none() && !a.synthetic {
         return Err(Error::Config("give --weights FILE or --synthetic".into()));
     }
-    let (weights, source) = cli::weights(&a, "eva02_b16_512")?;
-    let frame = read_frame(&a)?;
-    let c = weights.config.clone().expect("weights carry a config");
-    let backend = a.value("backend").unwrap_or("gpu");
-    let t0 = Instant::now();
-    let (out, dumps, build_ms, frame_ms, adapter) = match backend {
-        "gpu" => {
-            let ctx = GpuContext::new()?;
-            let mut engine = Engine::new(&ctx, &weights, &frame)?;
-            let build = t0.elapsed().as_secs_f64() * 1e3;
-            let t1 = Instant::now();
-            let out = engine.run(&frame)?;
-            let run = t1.elapsed().as_secs_f64() * 1e3;
-            let dumps = match a.has("dump") {
-                true => Some(engine.model.read_dumps(&ctx)?),
-                false => None,
-            };
-            (out, dumps, build, run, ctx.info.name.clone())
+    let version = Version::parse(&a.d2nt)?;
+    let synthetic_frame = a.rgb.is_none();
+    let jobs = match &a.rgb {
+        Some(rgb) => jobs(a, rgb)?,
+        None if a.synthetic => {
+            eprintln!("no --rgb: using a synthetic 1280x720 frame with depth (D2NT v3)");
+            vec![Job {
+                rgb: PathBuf::new(),
+                normal: None,
+                depth: None,
+                out: Outputs {
+                    prob: a.out.clone(),
+                    mask: a.mask.clone(),
+                    overlay: a.overlay.clone(),
+                    json: a.json.clone(),
+                },
+            }]
         }
-        "cpu" => {
-            let mut cpu = CpuBackend::new(&weights);
-            frame::forward(&mut cpu, &c, &frame)?;
-            let run = t0.elapsed().as_secs_f64() * 1e3;
-            let d = &cpu.dumps;
-            let out = Output {
-                prob: d["seg.prob"].clone(),
-                weather: d["sag.weather"].data.clone(),
-                light: d["sag.light"].data.clone(),
-                road: d["sag.road"].data.clone(),
-            };
-            (
-                out,
-                Some(cpu.dumps),
-                0.0,
-                run,
-                "CPU reference (f32)".to_string(),
-            )
-        }
-        other => return Err(Error::Config(format!("--backend {other}: use gpu or cpu"))),
+        None => return Err(Error::Config("--rgb IMG is required".into())),
     };
-    eprintln!(
-        "{source}, {} frame {}x{}: build {build_ms:.0} ms, frame {frame_ms:.0} ms; traversable {:.1}%",
-        adapter,
-        frame.rgb.shape[1],
-        frame.rgb.shape[0],
-        100.0 * out.traversable_share()
-    );
-    if let Some(p) = a.path("out") {
-        io::save_mask_png(&out, &p)?;
+    let (weights, source) = a.weights.load()?;
+    let c = weights
+        .config
+        .clone()
+        .expect("loaded weights carry a config");
+    let ctx = open(a.backend)?;
+    let mut runner = Runner::new(&weights, ctx.as_ref());
+    let executor = runner.executor();
+    let bar = (jobs.len() > 1).then(|| progress(jobs.len()));
+    for job in &jobs {
+        let frame = match synthetic_frame {
+            true => Frame::synthetic(720, 1280, 0),
+            false => read_frame(job, version)?,
+        };
+        let t0 = Instant::now();
+        let builds = runner.builds;
+        let (out, dumps) = runner.run(&frame, a.dump.is_some())?;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let built = runner.builds > builds;
+        if bar.is_none() {
+            eprintln!(
+                "{source}, {executor}, frame {}x{}: {ms:.0} ms{}; traversable {:.1}%",
+                frame.rgb.shape[1],
+                frame.rgb.shape[0],
+                if built { " with the plan's build" } else { "" },
+                100.0 * out.traversable_share()
+            );
+        }
+        write_outputs(&job.out, &frame, &out, &c, &executor, ms)?;
+        if let (Some(p), Some(d)) = (&a.dump, dumps.as_ref()) {
+            dump::write(p, d)?;
+        }
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
     }
-    if let Some(p) = a.path("overlay") {
-        io::save_overlay_png(&frame.rgb, &out, &p)?;
+    if let Some(b) = bar {
+        b.finish();
+        eprintln!(
+            "{} frames by {executor} ({source}), {} plan build(s)",
+            jobs.len(),
+            runner.builds
+        );
     }
-    if let Some(p) = a.path("json") {
-        let text = result_json(&c, &out, backend, &adapter, build_ms, frame_ms);
-        std::fs::write(&p, text + "\n").map_err(|e| Error::Io(format!("{}: {e}", p.display())))?;
+    Ok(())
+}
+
+fn write_outputs(
+    o: &Outputs,
+    frame: &Frame,
+    out: &Output,
+    c: &Config,
+    executor: &str,
+    ms: f64,
+) -> Result<()> {
+    if let Some(p) = &o.prob {
+        io::save_mask_png(out, p)?;
     }
-    if let (Some(p), Some(d)) = (a.path("dump"), dumps.as_ref()) {
-        dump::write(Path::new(&p), d)?;
+    if let Some(p) = &o.mask {
+        io::save_decision_png(out, p)?;
+    }
+    if let Some(p) = &o.overlay {
+        io::save_overlay_png(&frame.rgb, out, p)?;
+    }
+    if let Some(p) = &o.json {
+        io::write_atomic(p, (result_json(c, out, executor, ms) + "\n").as_bytes())?;
     }
     Ok(())
 }
@@ -183,26 +372,76 @@ fn marginal(names: &[String], p: &[f32]) -> (BTreeMap<String, f32>, String) {
     (map, best)
 }
 
-fn result_json(
-    c: &Config,
-    out: &Output,
-    backend: &str,
-    adapter: &str,
-    build: f64,
-    frame: f64,
-) -> String {
+fn result_json(c: &Config, out: &Output, executor: &str, frame_ms: f64) -> String {
     let (w, bw) = marginal(&c.scene.weather, &out.weather);
     let (l, bl) = marginal(&c.scene.light, &out.light);
     let (r, br) = marginal(&c.scene.road, &out.road);
     let v = serde_json::json!({
         "config": c.name,
-        "backend": backend,
-        "adapter": adapter,
+        "executor": executor,
         "frame": { "height": out.prob.shape[1], "width": out.prob.shape[2] },
         "traversable_share": out.traversable_share(),
         "scene": { "weather": w, "light": l, "road": r },
         "most_likely": { "weather": bw, "light": bl, "road": br },
-        "timings_ms": { "build": build, "frame": frame },
+        "timings_ms": { "frame": frame_ms },
     });
     serde_json::to_string_pretty(&v).expect("a JSON value serialises")
+}
+
+fn evaluate(a: &EvalArgs) -> Result<()> {
+    let normals = match &a.normal_folder {
+        Some(f) => dataset::Normals::Folder(f.clone()),
+        None => dataset::Normals::Depth(Version::parse(&a.d2nt)?),
+    };
+    if a.pred.is_none() && a.weights.weights.is_none() && !a.synthetic {
+        return Err(Error::Config(
+            "give --weights FILE (or --synthetic) to run the network, or --pred DIR to score masks on disk".into(),
+        ));
+    }
+    let groups = match &a.groups {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| io_err(p, e))?;
+            dataset::parse_groups(&text, p)?
+        }
+        None => Vec::new(),
+    };
+    if let Some(d) = a.save_pred.as_ref().filter(|d| !d.is_dir()) {
+        return Err(io_err(d, "--save-pred must be an existing folder"));
+    }
+    let mut samples = dataset::list(&a.root, &a.split, &normals)?;
+    eval::check_groups(&a.split, &samples, &groups)?;
+    if let Some(n) = a.limit {
+        samples.truncate(n.max(1));
+    }
+    let bar = progress(samples.len());
+    let mut tick = |i: usize| bar.set_position(i as u64);
+    let report = match &a.pred {
+        Some(dir) => eval::evaluate(
+            &a.split,
+            &samples,
+            Predictor::Files(dir.clone()),
+            &groups,
+            &mut tick,
+        )?,
+        None => {
+            let (weights, source) = a.weights.load()?;
+            let ctx = open(a.backend)?;
+            let mut runner = Runner::new(&weights, ctx.as_ref());
+            eprintln!("{source} on {}", runner.executor());
+            let pred = Predictor::Network {
+                runner: &mut runner,
+                save: a.save_pred.clone(),
+            };
+            eval::evaluate(&a.split, &samples, pred, &groups, &mut tick)?
+        }
+    };
+    bar.finish_and_clear();
+    print!("{}", report.table());
+    if let Some(p) = &a.json {
+        io::write_atomic(p, report.json().as_bytes())?;
+    }
+    if let Some(p) = &a.markdown {
+        io::write_atomic(p, report.markdown().as_bytes())?;
+    }
+    Ok(())
 }

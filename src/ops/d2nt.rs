@@ -61,9 +61,9 @@ impl Intrinsics {
             .map(|t| t.parse::<f32>())
             .collect::<std::result::Result<_, _>>()
             .map_err(|e| Error::Config(format!("calibration: `cam_K:{line}`: {e}")))?;
-        if v.len() != 9 || v[0] <= 0.0 || v[4] <= 0.0 {
+        if v.len() != 9 || !v.iter().all(|x| x.is_finite()) || v[0] <= 0.0 || v[4] <= 0.0 {
             return Err(Error::Config(format!(
-                "calibration: `cam_K:` needs 9 numbers `fx 0 u0 0 fy v0 0 0 1` with fx, fy > 0, got {v:?}"
+                "calibration: `cam_K:` needs 9 finite numbers `fx 0 u0 0 fy v0 0 0 1` with fx, fy > 0, got {v:?}"
             )));
         }
         Ok(Intrinsics {

@@ -229,7 +229,19 @@ fn orfd_calibration_is_read() {
     let e = Intrinsics::from_calib("cam_K: 1 0 2")
         .unwrap_err()
         .to_string();
-    assert!(e.contains("9 numbers"), "{e}");
+    assert!(e.contains("9 finite numbers"), "{e}");
+    // Focal lengths that are not a number, infinite, zero or negative; a stray NaN elsewhere.
+    for bad in [
+        "cam_K: NaN 0 640 0 1000 360 0 0 1",
+        "cam_K: 1000 0 640 0 inf 360 0 0 1",
+        "cam_K: 0 0 640 0 1000 360 0 0 1",
+        "cam_K: 1000 0 640 0 -5 360 0 0 1",
+        "cam_K: 1000 0 nan 0 1000 360 0 0 1",
+        "cam_K: 1000 0 640 0 1000 360 0 0 one",
+    ] {
+        let e = Intrinsics::from_calib(bad).unwrap_err().to_string();
+        assert!(e.contains("cam_K"), "{bad}: {e}");
+    }
     assert!(Intrinsics::from_calib("nothing")
         .unwrap_err()
         .to_string()
