@@ -4,13 +4,56 @@
 //! - Normals: a 16-bit PNG as ORFD ships them (8-bit ones are widened by 257).
 //! - Depth: a 16-bit grey PNG of metres x 256, 0 = unknown.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use image::{GrayImage, ImageBuffer, Rgb, RgbImage};
 
 use crate::engine::Output;
 use crate::error::{Error, Result};
+use crate::model::frame::{Frame, NormalSource};
+use crate::ops::d2nt::{Intrinsics, Version};
 use crate::tensor::HostTensor;
+
+/// Where a frame's normals come from, as files.
+#[derive(Clone, Debug)]
+pub enum NormalFiles {
+    /// A 16-bit normal PNG.
+    Png(PathBuf),
+    /// A depth PNG and its calibration text, turned into normals by D2NT `version`.
+    Depth {
+        depth: PathBuf,
+        calib: PathBuf,
+        version: Version,
+    },
+}
+
+/// A frame from its RGB PNG and normal files, sizes checked; errors name the file.
+pub fn load_frame(rgb: &Path, normals: &NormalFiles) -> Result<Frame> {
+    let rgb_image = load_rgb(rgb)?;
+    let normal = match normals {
+        NormalFiles::Png(p) => NormalSource::Png(load_normal_png(p)?),
+        NormalFiles::Depth {
+            depth,
+            calib,
+            version,
+        } => {
+            let err = |e: &dyn std::fmt::Display| Error::Io(format!("{}: {e}", calib.display()));
+            let text = std::fs::read_to_string(calib).map_err(|e| err(&e))?;
+            NormalSource::Depth {
+                depth: load_depth_png(depth)?,
+                intrinsics: Intrinsics::from_calib(&text).map_err(|e| err(&e))?,
+                version: *version,
+            }
+        }
+    };
+    let f = Frame {
+        rgb: rgb_image,
+        normal,
+    };
+    f.size()
+        .map_err(|e| Error::Io(format!("{}: {e}", rgb.display())))?;
+    Ok(f)
+}
 
 fn open(path: &Path) -> Result<image::DynamicImage> {
     image::open(path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))

@@ -325,8 +325,19 @@ fn segment_errors_name_the_problem() {
             vec!["--weights FILE or --synthetic"],
         ),
         (
-            vec!["segment", "--synthetic", "--rgb", "nope.png"],
+            vec![
+                "segment",
+                "--synthetic",
+                "--rgb",
+                "nope.png",
+                "--normal",
+                "n.png",
+            ],
             vec!["nope.png"],
+        ),
+        (
+            vec!["segment", "--synthetic", "--rgb", "x.png"],
+            vec!["give either --normal N.png or both --depth D.png and --calib K.txt"],
         ),
         (
             vec!["segment", "--synthetic", "--bogus"],
@@ -750,6 +761,7 @@ fn eval_scores_the_network_and_its_saved_masks_alike() {
     // --limit scores the first frames only; a split that is not there is an error.
     let (_, one) = eval(&["--pred", &pred, "--limit", "1"], "one.json");
     assert_eq!(one["overall"]["frames"], 1);
+    let no_report = p("none.json");
     let out = otdrive(&[
         "eval",
         root.to_str().unwrap(),
@@ -757,8 +769,30 @@ fn eval_scores_the_network_and_its_saved_masks_alike() {
         &pred,
         "--split",
         "validation",
+        "--json",
+        &no_report,
     ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("validation"), "{err}");
+    // A frame without ground truth: an error naming the file, and no report.
+    let gt = root.join("testing/x0609_1923/gt_image/201_fillcolor.png");
+    std::fs::remove_file(&gt).unwrap();
+    let out = otdrive(&[
+        "eval",
+        root.to_str().unwrap(),
+        "--pred",
+        &pred,
+        "--json",
+        &no_report,
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("201_fillcolor.png"),
+        "{err}"
+    );
+    assert!(
+        !std::path::Path::new(&no_report).exists(),
+        "a failed eval wrote a report"
+    );
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -142,9 +142,9 @@ fn run(a: &Args) -> Result<()> {
     }
     let mut profiled = |engine: &Engine| -> Result<()> {
         engine.model.write_inputs(&ctx)?;
-        for (label, ms) in engine.model.plan.run_profiled(&ctx)? {
-            if let Some(s) = stages.iter_mut().find(|s| s.name == stage_of(&label)) {
-                s.ms += ms;
+        for (name, ms) in engine.model.plan.run_profiled_stages(&ctx)? {
+            if let Some(s) = stages.iter_mut().find(|s| s.name == name) {
+                s.ms = ms;
             }
         }
         engine.read()?;

@@ -10,9 +10,10 @@ use clap::{Parser, Subcommand};
 use otdrive::cli::{progress, WeightArgs};
 use otdrive::engine::Output;
 use otdrive::eval::{self, dataset, Predictor};
+use otdrive::io::NormalFiles;
 use otdrive::model::dump;
-use otdrive::model::frame::{Frame, NormalSource};
-use otdrive::ops::d2nt::{Intrinsics, Version};
+use otdrive::model::frame::Frame;
+use otdrive::ops::d2nt::Version;
 use otdrive::runner::{self, Executor, Runner};
 use otdrive::{io, Config, Error, GpuContext, Result};
 
@@ -159,8 +160,8 @@ fn open(backend: Executor) -> Result<Option<GpuContext>> {
 /// One frame's input files and where its outputs go.
 struct Job {
     rgb: PathBuf,
-    normal: Option<PathBuf>,
-    depth: Option<(PathBuf, PathBuf)>,
+    /// `None` only for the synthetic frame.
+    normals: Option<NormalFiles>,
     out: Outputs,
 }
 
@@ -174,12 +175,25 @@ struct Outputs {
 
 /// The frames `--rgb` names: one file, or every PNG of a folder, whose depth, calibration,
 /// normals and outputs are named after it inside the other folders.
-fn jobs(a: &SegmentArgs, rgb: &Path) -> Result<Vec<Job>> {
+fn jobs(a: &SegmentArgs, rgb: &Path, version: Version) -> Result<Vec<Job>> {
+    let normals = |normal: Option<PathBuf>, depth: Option<PathBuf>, calib: Option<PathBuf>| match (
+        normal,
+        depth.zip(calib),
+    ) {
+        (Some(n), None) => Ok(NormalFiles::Png(n)),
+        (None, Some((depth, calib))) => Ok(NormalFiles::Depth {
+            depth,
+            calib,
+            version,
+        }),
+        _ => Err(Error::Config(
+            "give either --normal N.png or both --depth D.png and --calib K.txt".into(),
+        )),
+    };
     if !rgb.is_dir() {
         return Ok(vec![Job {
             rgb: rgb.to_path_buf(),
-            normal: a.normal.clone(),
-            depth: a.depth.clone().zip(a.calib.clone()),
+            normals: Some(normals(a.normal.clone(), a.depth.clone(), a.calib.clone())?),
             out: Outputs {
                 prob: a.out.clone(),
                 mask: a.mask.clone(),
@@ -222,48 +236,27 @@ fn jobs(a: &SegmentArgs, rgb: &Path) -> Result<Vec<Job>> {
     ] {
         inside(d, what)?;
     }
-    Ok(names
+    names
         .iter()
         .map(|n| {
             let stem = n.trim_end_matches(".png");
             let at = |d: &Option<PathBuf>, f: &str| d.as_ref().map(|d| d.join(f));
-            Job {
+            Ok(Job {
                 rgb: rgb.join(n),
-                normal: at(&a.normal, n),
-                depth: at(&a.depth, n).zip(at(&a.calib, &format!("{stem}.txt"))),
+                normals: Some(normals(
+                    at(&a.normal, n),
+                    at(&a.depth, n),
+                    at(&a.calib, &format!("{stem}.txt")),
+                )?),
                 out: Outputs {
                     prob: at(&a.out, n),
                     mask: at(&a.mask, n),
                     overlay: at(&a.overlay, n),
                     json: at(&a.json, &format!("{stem}.json")),
                 },
-            }
+            })
         })
-        .collect())
-}
-
-/// The frame of one job.
-fn read_frame(j: &Job, version: Version) -> Result<Frame> {
-    let rgb = io::load_rgb(&j.rgb)?;
-    let normal = match (&j.normal, &j.depth) {
-        (Some(n), None) => NormalSource::Png(io::load_normal_png(n)?),
-        (None, Some((d, k))) => {
-            let text = std::fs::read_to_string(k).map_err(|e| io_err(k, e))?;
-            NormalSource::Depth {
-                depth: io::load_depth_png(d)?,
-                intrinsics: Intrinsics::from_calib(&text).map_err(|e| io_err(k, e))?,
-                version,
-            }
-        }
-        _ => {
-            return Err(Error::Config(
-                "give either --normal N.png or both --depth D.png and --calib K.txt".into(),
-            ))
-        }
-    };
-    let f = Frame { rgb, normal };
-    f.size().map_err(|e| io_err(&j.rgb, e))?;
-    Ok(f)
+        .collect()
 }
 
 fn segment(a: &SegmentArgs) -> Result<()> {
@@ -271,15 +264,13 @@ fn segment(a: &SegmentArgs) -> Result<()> {
         return Err(Error::Config("give --weights FILE or --synthetic".into()));
     }
     let version = Version::parse(&a.d2nt)?;
-    let synthetic_frame = a.rgb.is_none();
     let jobs = match &a.rgb {
-        Some(rgb) => jobs(a, rgb)?,
+        Some(rgb) => jobs(a, rgb, version)?,
         None if a.synthetic => {
             eprintln!("no --rgb: using a synthetic 1280x720 frame with depth (D2NT v3)");
             vec![Job {
                 rgb: PathBuf::new(),
-                normal: None,
-                depth: None,
+                normals: None,
                 out: Outputs {
                     prob: a.out.clone(),
                     mask: a.mask.clone(),
@@ -300,9 +291,9 @@ fn segment(a: &SegmentArgs) -> Result<()> {
     let executor = runner.executor();
     let bar = (jobs.len() > 1).then(|| progress(jobs.len()));
     for job in &jobs {
-        let frame = match synthetic_frame {
-            true => Frame::synthetic(720, 1280, 0),
-            false => read_frame(job, version)?,
+        let frame = match &job.normals {
+            Some(n) => io::load_frame(&job.rgb, n)?,
+            None => Frame::synthetic(720, 1280, 0),
         };
         let t0 = Instant::now();
         let builds = runner.builds;

@@ -21,9 +21,9 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 use crate::eval::metrics::IGNORE;
-use crate::io;
-use crate::model::frame::{Frame, NormalSource};
-use crate::ops::d2nt::{Intrinsics, Version};
+use crate::io::{self, NormalFiles};
+use crate::model::frame::Frame;
+use crate::ops::d2nt::Version;
 
 /// The split folders ORFD ships.
 pub const SPLITS: [&str; 3] = ["training", "validation", "testing"];
@@ -46,17 +46,7 @@ pub struct Sample {
     pub rgb: PathBuf,
     pub truth: PathBuf,
     /// `dense_depth` and `calib` files, or the normal PNG.
-    pub normals: SampleNormals,
-}
-
-#[derive(Clone, Debug)]
-pub enum SampleNormals {
-    Depth {
-        depth: PathBuf,
-        calib: PathBuf,
-        version: Version,
-    },
-    Png(PathBuf),
+    pub normals: NormalFiles,
 }
 
 fn io_err(path: &Path, what: impl std::fmt::Display) -> Error {
@@ -124,7 +114,7 @@ pub fn list(root: &Path, split: &str, normals: &Normals) -> Result<Vec<Sample>> 
                 existing(fill, &rgb, "ground truth")?
             };
             let normals = match normals {
-                Normals::Depth(version) => SampleNormals::Depth {
+                Normals::Depth(version) => NormalFiles::Depth {
                     depth: existing(sdir.join("dense_depth").join(&name), &rgb, "depth")?,
                     calib: existing(
                         sdir.join("calib").join(format!("{stamp}.txt")),
@@ -134,7 +124,7 @@ pub fn list(root: &Path, split: &str, normals: &Normals) -> Result<Vec<Sample>> 
                     version: *version,
                 },
                 Normals::Folder(f) => {
-                    SampleNormals::Png(existing(sdir.join(f).join(&name), &rgb, "normal map")?)
+                    NormalFiles::Png(existing(sdir.join(f).join(&name), &rgb, "normal map")?)
                 }
             };
             out.push(Sample {
@@ -158,25 +148,7 @@ pub fn list(root: &Path, split: &str, normals: &Normals) -> Result<Vec<Sample>> 
 impl Sample {
     /// The frame as the engine takes it.
     pub fn frame(&self) -> Result<Frame> {
-        let rgb = io::load_rgb(&self.rgb)?;
-        let normal = match &self.normals {
-            SampleNormals::Png(p) => NormalSource::Png(io::load_normal_png(p)?),
-            SampleNormals::Depth {
-                depth,
-                calib,
-                version,
-            } => {
-                let text = std::fs::read_to_string(calib).map_err(|e| io_err(calib, e))?;
-                NormalSource::Depth {
-                    depth: io::load_depth_png(depth)?,
-                    intrinsics: Intrinsics::from_calib(&text).map_err(|e| io_err(calib, e))?,
-                    version: *version,
-                }
-            }
-        };
-        let f = Frame { rgb, normal };
-        f.size().map_err(|e| io_err(&self.rgb, e))?;
-        Ok(f)
+        io::load_frame(&self.rgb, &self.normals)
     }
 
     /// Whether the sequence is `name` as a folder name or in tqt's scene form.

@@ -43,8 +43,10 @@ fn rows(r: &Report) -> Vec<[String; 10]> {
 
 impl Report {
     fn title(&self) -> String {
+        // Three significant digits below 1 frame/s (a real-size frame on a CPU adapter).
+        let digits = if self.fps < 1.0 { 3 } else { 2 };
         format!(
-            "{} split, {} frames, {} ({:.2} frames/s)",
+            "{} split, {} frames, {} ({:.digits$} frames/s)",
             self.split, self.overall.frames, self.predictor, self.fps
         )
     }

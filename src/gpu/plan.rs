@@ -504,6 +504,20 @@ impl Plan {
         Ok(self.steps.iter().map(|s| s.label.clone()).zip(ms).collect())
     }
 
+    /// [`Plan::run_profiled`] summed per stage ([`stage_of`] each label), in the order the
+    /// stages first run.
+    pub fn run_profiled_stages(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
+        let mut stages: Vec<(String, f64)> = Vec::new();
+        for (label, ms) in self.run_profiled(ctx)? {
+            let stage = stage_of(&label);
+            match stages.iter_mut().find(|(s, _)| s == stage) {
+                Some((_, sum)) => *sum += ms,
+                None => stages.push((stage.to_string(), ms)),
+            }
+        }
+        Ok(stages)
+    }
+
     /// Each dispatch's label and whether it took the cooperative-matrix path, in run
     /// order (the order of [`Plan::run_profiled`]'s times).
     pub fn paths(&self) -> impl Iterator<Item = (&str, bool)> {

@@ -4,7 +4,6 @@
 use std::collections::BTreeMap;
 
 use super::*;
-use crate::gpu::stage_of;
 use crate::model::backend::Backend;
 use crate::model::cpu::CpuBackend;
 use crate::model::frame::{self, Frame, NormalSource};
@@ -92,14 +91,7 @@ pub(crate) fn gpu_frame_with(
     if ctx.has_timestamps() {
         // The frame itself, timed per dispatch: GPU milliseconds per stage, for the record.
         model.write_inputs(ctx).unwrap();
-        let mut ms: Vec<(String, f64)> = Vec::new();
-        for (label, t) in model.plan.run_profiled(ctx).unwrap() {
-            let stage = stage_of(&label);
-            match ms.iter_mut().find(|(s, _)| s == stage) {
-                Some((_, sum)) => *sum += t,
-                None => ms.push((stage.to_string(), t)),
-            }
-        }
+        let ms = model.plan.run_profiled_stages(ctx).unwrap();
         let line: Vec<String> = ms.iter().map(|(s, t)| format!("{s} {t:.0}")).collect();
         eprintln!("GPU ms per stage: {}", line.join(", "));
     } else {
