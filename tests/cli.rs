@@ -440,6 +440,27 @@ fn tiny_rgb(d: &std::path::Path) -> std::path::PathBuf {
     d.join("rgb.png")
 }
 
+/// Frame `i` of a folder as ORFD names its files: `rgb/STAMP.png` (48x36), `depth/STAMP.png`
+/// (uint16 metres x 256, a ground plane) and `calib/STAMP.txt`, in `[rgb, depth, calib]`.
+fn frame_files(dirs: &[&std::path::Path; 3], stamp: &str, i: usize) {
+    let (w, h) = (48u32, 36u32);
+    image::RgbImage::from_fn(w, h, |x, y| {
+        image::Rgb([(x * 5) as u8, (y * 7) as u8, 60 * i as u8])
+    })
+    .save(dirs[0].join(format!("{stamp}.png")))
+    .unwrap();
+    image::ImageBuffer::<image::Luma<u16>, _>::from_fn(w, h, |_, y| {
+        image::Luma([(256 * (60 - y)) as u16])
+    })
+    .save(dirs[1].join(format!("{stamp}.png")))
+    .unwrap();
+    std::fs::write(
+        dirs[2].join(format!("{stamp}.txt")),
+        "cam_K: 40 0 24 0 40 18 0 0 1\n",
+    )
+    .unwrap();
+}
+
 #[test]
 fn segment_a_folder_names_each_output_after_its_frame() {
     let d = scratch("folder");
@@ -448,39 +469,31 @@ fn segment_a_folder_names_each_output_after_its_frame() {
     }
     let (w, h) = (48u32, 36u32);
     for (i, stamp) in ["1623721491895", "1623721491995"].iter().enumerate() {
-        image::RgbImage::from_fn(w, h, |x, y| {
-            image::Rgb([(x * 5) as u8, (y * 7) as u8, 40 * i as u8])
-        })
-        .save(d.join("rgb").join(format!("{stamp}.png")))
-        .unwrap();
-        image::ImageBuffer::<image::Luma<u16>, _>::from_fn(w, h, |_, y| {
-            image::Luma([(256 * (60 - y)) as u16])
-        })
-        .save(d.join("depth").join(format!("{stamp}.png")))
-        .unwrap();
-        std::fs::write(
-            d.join("calib").join(format!("{stamp}.txt")),
-            "cam_K: 40 0 24 0 40 18 0 0 1\n",
-        )
-        .unwrap();
+        frame_files(
+            &[&d.join("rgb"), &d.join("depth"), &d.join("calib")],
+            stamp,
+            i,
+        );
     }
     let p = |f: &str| d.join(f).to_str().unwrap().to_string();
-    let out = otdrive(&[
-        "segment",
-        "--synthetic",
-        "--config",
-        "tiny",
-        "--rgb",
-        &p("rgb"),
-        "--depth",
-        &p("depth"),
-        "--calib",
-        &p("calib"),
-        "--out",
-        &p("out"),
-        "--mask",
-        &p("mask"),
-    ]);
+    let (rgb, depth, calib) = (p("rgb"), p("depth"), p("calib"));
+    let folder = |outputs: &[&str]| {
+        let mut args = vec![
+            "segment",
+            "--synthetic",
+            "--config",
+            "tiny",
+            "--rgb",
+            &rgb,
+            "--depth",
+            &depth,
+            "--calib",
+            &calib,
+        ];
+        args.extend(outputs);
+        otdrive(&args)
+    };
+    let out = folder(&["--out", &p("out"), "--mask", &p("mask")]);
     assert_ok(&out);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -499,20 +512,7 @@ fn segment_a_folder_names_each_output_after_its_frame() {
         );
     }
     // Outputs into a folder that is not there: an error naming it, before any frame runs.
-    let out = otdrive(&[
-        "segment",
-        "--synthetic",
-        "--config",
-        "tiny",
-        "--rgb",
-        &p("rgb"),
-        "--depth",
-        &p("depth"),
-        "--calib",
-        &p("calib"),
-        "--out",
-        &p("missing"),
-    ]);
+    let out = folder(&["--out", &p("missing")]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         !out.status.success() && err.contains("missing") && err.contains("--out"),
@@ -677,21 +677,8 @@ fn eval_scores_the_network_and_its_saved_masks_alike() {
             std::fs::create_dir_all(s.join(sub)).unwrap();
         }
         for (i, stamp) in stamps.iter().enumerate() {
-            image::RgbImage::from_fn(w, h, |x, y| {
-                image::Rgb([(x * 5) as u8, (y * 7) as u8, 60 * i as u8])
-            })
-            .save(s.join("image_data").join(format!("{stamp}.png")))
-            .unwrap();
-            image::ImageBuffer::<image::Luma<u16>, _>::from_fn(w, h, |_, y| {
-                image::Luma([(256 * (60 - y)) as u16])
-            })
-            .save(s.join("dense_depth").join(format!("{stamp}.png")))
-            .unwrap();
-            std::fs::write(
-                s.join("calib").join(format!("{stamp}.txt")),
-                "cam_K: 40 0 24 0 40 18 0 0 1\n",
-            )
-            .unwrap();
+            let dirs = ["image_data", "dense_depth", "calib"].map(|f| s.join(f));
+            frame_files(&[&dirs[0], &dirs[1], &dirs[2]], stamp, i);
             // Traversable (blue > 200) below a horizon that moves with the frame.
             image::RgbImage::from_fn(w, h, |_, y| {
                 image::Rgb([0, 0, if y as usize > 14 + 3 * i { 255 } else { 0 }])

@@ -68,6 +68,23 @@ fn sig3(v: f64) -> String {
     format!("{v:.digits$}")
 }
 
+fn print_json(report: &serde_json::Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(report).expect("JSON serialises");
+    println!("{text}");
+    Ok(())
+}
+
+/// The median and p90 frame rates of frame times in seconds.
+fn print_fps(median: f64, p90: f64) {
+    println!(
+        "fps: median {} ({:.1} ms), p90 {} ({:.1} ms)",
+        sig3(1.0 / median),
+        median * 1e3,
+        sig3(1.0 / p90),
+        p90 * 1e3
+    );
+}
+
 /// The `p` quantile of sorted values (nearest rank).
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     let i = ((sorted.len() - 1) as f64 * p).round() as usize;
@@ -205,11 +222,7 @@ fn run(a: &Args) -> Result<()> {
         "notes": notes,
     });
     if a.json {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&report).expect("JSON serialises")
-        );
-        return Ok(());
+        return print_json(&report);
     }
     println!(
         "otdrive-bench: {} ({source}), frame {w}x{h} with depth (D2NT v3)",
@@ -229,13 +242,7 @@ fn run(a: &Args) -> Result<()> {
     );
     println!("GEMM path: {}", ctx.coop_reason);
     println!("frames: {warmup} warm-up, {frames} timed (upload + GPU + reading the map back)");
-    println!(
-        "fps: median {} ({:.1} ms), p90 {} ({:.1} ms)",
-        sig3(1.0 / median),
-        median * 1e3,
-        sig3(1.0 / p90),
-        p90 * 1e3
-    );
+    print_fps(median, p90);
     println!(
         "host encode per frame: {:.2} ms (recording the commands; uploads are in the frame time)",
         percentile(&encode_ms, 0.5)
@@ -307,11 +314,7 @@ fn run_cpu(a: &Args, weights: &Weights, source: &str) -> Result<()> {
             "median_frame_ms": median * 1e3,
             "p90_frame_ms": p90 * 1e3,
         });
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&report).expect("JSON serialises")
-        );
-        return Ok(());
+        return print_json(&report);
     }
     println!(
         "otdrive-bench: {} ({source}), frame {}x{} with depth (D2NT v3)",
@@ -319,12 +322,6 @@ fn run_cpu(a: &Args, weights: &Weights, source: &str) -> Result<()> {
     );
     println!("executor: {}", r.executor());
     println!("frames: {warmup} warm-up, {frames} timed (the whole frame on the host, f32)");
-    println!(
-        "fps: median {} ({:.1} ms), p90 {} ({:.1} ms)",
-        sig3(1.0 / median),
-        median * 1e3,
-        sig3(1.0 / p90),
-        p90 * 1e3
-    );
+    print_fps(median, p90);
     Ok(())
 }

@@ -209,6 +209,19 @@ fn network_predictions_saved_and_scored_from_disk_give_the_same_numbers() {
     std::fs::remove_dir_all(&root).unwrap();
 }
 
+/// The error of scoring the masks in `pred`.
+fn scored_err(samples: &[dataset::Sample], pred: &Path) -> String {
+    evaluate(
+        "testing",
+        samples,
+        Predictor::Files(pred.to_path_buf()),
+        &[],
+        &mut |_| {},
+    )
+    .unwrap_err()
+    .to_string()
+}
+
 #[test]
 fn bad_layouts_are_errors_naming_the_file() {
     let normals = Normals::Depth(Version::V3);
@@ -238,41 +251,17 @@ fn bad_layouts_are_errors_naming_the_file() {
     assert!(e.contains("200.txt") && e.contains("cam_K"), "{e}");
     // A prediction of another size than the ground truth.
     GrayImage::new(W + 1, H).save(pred.join("100.png")).unwrap();
-    let e = evaluate(
-        "testing",
-        &samples,
-        Predictor::Files(pred.clone()),
-        &[],
-        &mut |_| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let e = scored_err(&samples, &pred);
     assert!(
         e.contains("100_fillcolor.png") && e.contains("8x6") && e.contains("9x6"),
         "{e}"
     );
     // A prediction that is not mono8, and one that is missing.
     RgbImage::new(W, H).save(pred.join("100.png")).unwrap();
-    let e = evaluate(
-        "testing",
-        &samples,
-        Predictor::Files(pred.clone()),
-        &[],
-        &mut |_| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let e = scored_err(&samples, &pred);
     assert!(e.contains("100.png") && e.contains("mono8"), "{e}");
     std::fs::remove_file(pred.join("100.png")).unwrap();
-    let e = evaluate(
-        "testing",
-        &samples,
-        Predictor::Files(pred),
-        &[],
-        &mut |_| {},
-    )
-    .unwrap_err()
-    .to_string();
+    let e = scored_err(&samples, &pred);
     assert!(e.contains("100.png"), "{e}");
     // A group naming no sequence of the split.
     let g = vec![("ghost".to_string(), vec!["0101-0000".to_string()])];
