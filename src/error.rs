@@ -16,6 +16,10 @@ pub enum Error {
     /// The device could not be created, or a command failed validation.
     #[error("gpu: {0}")]
     Gpu(String),
+    /// The device was lost (a driver reset, a removed GPU, or `destroy`): build a new
+    /// `GpuContext` and new engines on it.
+    #[error("gpu: the device of adapter `{adapter}` was lost ({why}); build a new GpuContext")]
+    DeviceLost { adapter: String, why: String },
     /// A shader failed to parse or validate.
     #[error("shader `{name}`: {message}")]
     Shader { name: String, message: String },
@@ -28,6 +32,20 @@ pub enum Error {
     /// A plan was used in a way its construction does not allow.
     #[error("plan: {0}")]
     Plan(String),
+    /// A frame needs buffers larger than the adapter binds.
+    #[error(
+        "frame {width}x{height}: {need} bytes for its largest buffer, but adapter `{adapter}` binds at most {limit}; it takes frames of up to {max_pixels} pixels (about {max_width}x{max_height} at this aspect ratio)"
+    )]
+    FrameTooLarge {
+        width: usize,
+        height: usize,
+        need: u64,
+        limit: u64,
+        adapter: String,
+        max_pixels: u64,
+        max_width: usize,
+        max_height: usize,
+    },
     /// A file could not be read, decoded or written; the message names it.
     #[error("{0}")]
     Io(String),

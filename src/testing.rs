@@ -162,3 +162,58 @@ pub fn fast_gemm_variants() -> Vec<crate::ops::gemm::Variant> {
     }
     v
 }
+
+/// What [`soak`] saw: host memory, the context's buffers, and whether every frame's
+/// output repeated its first run's bits.
+#[derive(Debug)]
+pub struct Soak {
+    pub frames: usize,
+    /// Resident set size in bytes before the first timed frame and after the last (Linux;
+    /// 0 elsewhere).
+    pub rss: (u64, u64),
+    /// Buffers and bytes the context created before the first timed frame and after the
+    /// last.
+    pub buffers: (usize, usize),
+    pub bytes: (u64, u64),
+    /// Frames whose output differed from the same input's first output.
+    pub mismatches: usize,
+    pub seconds: f64,
+}
+
+/// Resident set size of this process in bytes (`/proc/self/statm`), 0 where unreadable.
+pub fn rss_bytes() -> u64 {
+    std::fs::read_to_string("/proc/self/statm")
+        .ok()
+        .and_then(|s| s.split_whitespace().nth(1)?.parse::<u64>().ok())
+        .map_or(0, |pages| pages * 4096)
+}
+
+/// Runs `frames` tiny-config frames through one engine on a context of its own, two
+/// different inputs in turn, and compares each output with that input's first.
+pub fn soak(frames: usize) -> crate::Result<Soak> {
+    use crate::model::{frame::Frame, network, weights::Weights};
+    let c = crate::Config::tiny();
+    let weights = Weights::synthetic(&c, &network::specs(&c), 11);
+    let ctx = GpuContext::new()?;
+    let inputs = [Frame::synthetic(45, 80, 1), Frame::synthetic(45, 80, 2)];
+    let mut engine = crate::Engine::new(&ctx, &weights, &inputs[0])?;
+    let first = [engine.run(&inputs[0])?, engine.run(&inputs[1])?];
+    let (rss, buffers, bytes) = (rss_bytes(), ctx.buffers_created(), ctx.bytes_created());
+    let t = std::time::Instant::now();
+    let mut mismatches = 0;
+    for i in 0..frames {
+        let out = engine.run(&inputs[i % 2])?;
+        let want = &first[i % 2];
+        let same = out.prob.data == want.prob.data
+            && (out.weather == want.weather && out.light == want.light && out.road == want.road);
+        mismatches += usize::from(!same);
+    }
+    Ok(Soak {
+        frames,
+        rss: (rss, rss_bytes()),
+        buffers: (buffers, ctx.buffers_created()),
+        bytes: (bytes, ctx.bytes_created()),
+        mismatches,
+        seconds: t.elapsed().as_secs_f64(),
+    })
+}

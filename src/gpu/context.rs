@@ -1,6 +1,7 @@
 //! The GPU context: adapter choice, device with the features otdrive uses, and buffer accounting.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
 
 use super::coop::{self, CoopMode, CoopShape, COOP_ENV};
 use super::pipeline::PipelineCache;
@@ -29,6 +30,8 @@ pub struct GpuContext {
     buffers_created: AtomicUsize,
     bytes_created: AtomicU64,
     largest_buffer: AtomicU64,
+    /// Why the device was lost, once it is (set by wgpu's device-lost callback).
+    lost: Arc<Mutex<Option<String>>>,
 }
 
 /// Ranks adapter types: discrete first, CPU last.
@@ -151,6 +154,13 @@ impl GpuContext {
             })
             .await
             .map_err(|e| Error::Gpu(format!("request_device on `{}`: {e}", info.name)))?;
+        let lost = Arc::new(Mutex::new(None));
+        let sink = lost.clone();
+        device.set_device_lost_callback(move |reason, message| {
+            // A poisoned lock only means another thread panicked while holding it.
+            let mut l = sink.lock().unwrap_or_else(|p| p.into_inner());
+            *l = Some(format!("{reason:?}: {message}"));
+        });
         Ok(GpuContext {
             device,
             queue,
@@ -164,6 +174,20 @@ impl GpuContext {
             buffers_created: AtomicUsize::new(0),
             bytes_created: AtomicU64::new(0),
             largest_buffer: AtomicU64::new(0),
+            lost,
+        })
+    }
+
+    /// Why the device was lost, if it was: nothing on this context works after that; build
+    /// a new context (and engines on it).
+    pub fn lost(&self) -> Option<String> {
+        self.lost.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    fn lost_error(&self) -> Option<Error> {
+        self.lost().map(|why| Error::DeviceLost {
+            adapter: self.info.name.clone(),
+            why,
         })
     }
 
@@ -209,10 +233,18 @@ impl GpuContext {
     }
 
     /// Runs `f` inside a validation error scope and turns any wgpu error into [`Error::Gpu`].
+    /// A lost device is [`Error::DeviceLost`], before or after `f`.
     pub fn checked<T>(&self, what: &str, f: impl FnOnce() -> T) -> Result<T> {
+        if let Some(e) = self.lost_error() {
+            return Err(e);
+        }
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let value = f();
-        match pollster::block_on(scope.pop()) {
+        let error = pollster::block_on(scope.pop());
+        if let Some(e) = self.lost_error() {
+            return Err(e);
+        }
+        match error {
             None => Ok(value),
             Some(e) => Err(Error::Gpu(format!("{what}: {e}"))),
         }
@@ -220,10 +252,20 @@ impl GpuContext {
 
     /// Blocks until all submitted work is done.
     pub fn wait(&self) -> Result<()> {
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map(|_| ())
+        let r = self.device.poll(wgpu::PollType::wait_indefinitely());
+        if let Some(e) = self.lost_error() {
+            return Err(e);
+        }
+        r.map(|_| ())
             .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
+    }
+
+    /// The largest buffer a dispatch can bind whole here: the smaller of the adapter's
+    /// storage-binding and buffer limits.
+    pub fn max_binding_bytes(&self) -> u64 {
+        self.limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size)
     }
 
     /// A human-readable report of the adapter, driver, backend, features and key limits.

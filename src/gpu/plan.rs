@@ -267,6 +267,23 @@ impl<'c> PlanBuilder<'c> {
     /// Allocates the arena, compiles the pipelines and creates every bind group.
     pub fn finish(self) -> Result<Plan> {
         let ctx = self.ctx;
+        // Inputs and intermediates are bound whole: none may exceed what the adapter binds.
+        let limit = ctx.max_binding_bytes();
+        if let Some(d) = self
+            .tensors
+            .iter()
+            .filter(|d| d.kind != Kind::Constant)
+            .find(|d| padded_bytes(&d.shape, d.dtype) > limit)
+        {
+            return Err(Error::Plan(format!(
+                "`{}` {:?} {:?} needs {} bytes, over the {limit} bytes adapter `{}` binds at most",
+                d.label,
+                d.shape,
+                d.dtype,
+                padded_bytes(&d.shape, d.dtype),
+                ctx.info.name
+            )));
+        }
         let life = self.lifetimes()?;
         let temps: Vec<usize> = (0..life.len()).filter(|&i| life[i].is_some()).collect();
         let arena = arena::assign(&temps.iter().map(|&i| life[i].unwrap()).collect::<Vec<_>>());
@@ -532,6 +549,14 @@ impl Plan {
     /// Bytes of the arena's buffers (intermediates only).
     pub fn arena_bytes(&self) -> u64 {
         self.arena.total_bytes()
+    }
+
+    /// Each input's and intermediate's label and bytes, in recording order.
+    pub fn tensor_bytes(&self) -> impl Iterator<Item = (&str, u64)> {
+        self.descs
+            .iter()
+            .filter(|d| d.kind != Kind::Constant)
+            .map(|d| (d.label.as_str(), padded_bytes(&d.shape, d.dtype)))
     }
 
     /// Bytes of every buffer the plan holds: arena, inputs and constants.

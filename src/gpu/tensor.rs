@@ -39,9 +39,10 @@ impl GpuTensor {
     /// Allocates a tensor and uploads `host` into it, converting to `dtype`.
     pub fn upload(ctx: &GpuContext, label: &str, host: &HostTensor, dtype: DType) -> Self {
         let t = GpuTensor::empty(ctx, label, &host.shape, dtype);
-        // Same shape by construction, so the length check in `write` cannot fail.
-        t.write(ctx, &host.data)
-            .expect("upload into a tensor of its own shape");
+        // Same shape by construction, so the length check cannot fail. (A lost device
+        // shows at the plan's first checked call.)
+        let bytes = t.encoded(&host.data).expect("a tensor of its own shape");
+        ctx.queue.write_buffer(&t.buffer, 0, &bytes);
         t
     }
 
@@ -57,6 +58,15 @@ impl GpuTensor {
 
     /// Queues a write of `values` (converted to this tensor's dtype).
     pub fn write(&self, ctx: &GpuContext, values: &[f32]) -> Result<()> {
+        let bytes = self.encoded(values)?;
+        ctx.checked("uploading an input", || {
+            ctx.queue.write_buffer(&self.buffer, 0, &bytes)
+        })
+    }
+
+    /// `values` in this tensor's dtype, padded to its bytes; a length other than its
+    /// element count is an error.
+    fn encoded(&self, values: &[f32]) -> Result<Vec<u8>> {
         if values.len() != self.numel() {
             return Err(Error::Plan(format!(
                 "writing {} values into a tensor of shape {:?}",
@@ -66,39 +76,79 @@ impl GpuTensor {
         }
         let mut bytes = self.dtype.encode(values);
         bytes.resize(self.bytes() as usize, 0);
-        ctx.queue.write_buffer(&self.buffer, 0, &bytes);
-        Ok(())
+        Ok(bytes)
     }
 
-    /// Copies the tensor back to the host as f32. Waits for the device.
+    /// Copies the tensor back to the host as f32. Waits for the device. A staging buffer
+    /// per call: for tests, dumps and tools (frames read through a [`ReadBack`]).
     pub fn download(&self, ctx: &GpuContext) -> Result<HostTensor> {
-        let size = self.bytes();
-        // A staging buffer per download: downloads are for tests, dumps and tools; the
-        // per-frame path reads its outputs through buffers the plan owns.
+        let mut v = ReadBack::new(ctx, vec![self.clone()]).read(ctx)?;
+        Ok(v.pop().expect("one tensor in, one out"))
+    }
+}
+
+/// Reads a fixed set of tensors back in one copy, one submit and one map, through a
+/// staging buffer made once: the per-frame read-back allocates nothing.
+pub struct ReadBack {
+    staging: wgpu::Buffer,
+    /// Each tensor and its byte offset in `staging`.
+    parts: Vec<(GpuTensor, u64)>,
+}
+
+impl ReadBack {
+    pub fn new(ctx: &GpuContext, tensors: Vec<GpuTensor>) -> Self {
+        let mut offset = 0;
+        let parts: Vec<(GpuTensor, u64)> = tensors
+            .into_iter()
+            .map(|t| {
+                let at = offset;
+                offset += t.bytes(); // a multiple of 4, as copies require
+                (t, at)
+            })
+            .collect();
         let staging = ctx.create_buffer(
-            "download",
-            size,
+            "read-back",
+            offset,
             wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         );
-        let mut enc = ctx.device.create_command_encoder(&Default::default());
-        enc.copy_buffer_to_buffer(&self.buffer, 0, &staging, 0, size);
-        ctx.queue.submit([enc.finish()]);
+        ReadBack { staging, parts }
+    }
+
+    /// The tensors' current values, in the order given to [`ReadBack::new`]. Waits for
+    /// the device.
+    pub fn read(&self, ctx: &GpuContext) -> Result<Vec<HostTensor>> {
+        ctx.checked("reading back the outputs", || {
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            for (t, at) in &self.parts {
+                enc.copy_buffer_to_buffer(&t.buffer, 0, &self.staging, *at, t.bytes());
+            }
+            ctx.queue.submit([enc.finish()]);
+        })?;
         let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+        self.staging.map_async(wgpu::MapMode::Read, .., move |r| {
             // The receiver waits below; a send error means it is gone, nothing to do.
             let _ = tx.send(r);
         });
         ctx.wait()?;
         rx.recv()
-            .map_err(|_| Error::Gpu("download: map callback never ran".into()))?
-            .map_err(|e| Error::Gpu(format!("download: mapping failed: {e}")))?;
-        let view = staging
-            .get_mapped_range(..)
-            .map_err(|e| Error::Gpu(format!("download: {e}")))?;
-        let mut data = self.dtype.decode(&view);
-        data.truncate(self.numel());
-        drop(view);
-        staging.unmap();
-        Ok(HostTensor::new(&self.shape, data))
+            .map_err(|_| Error::Gpu("read-back: map callback never ran".into()))?
+            .map_err(|e| Error::Gpu(format!("read-back: mapping failed: {e}")))?;
+        let out = {
+            let view = self
+                .staging
+                .get_mapped_range(..)
+                .map_err(|e| Error::Gpu(format!("read-back: {e}")))?;
+            self.parts
+                .iter()
+                .map(|(t, at)| {
+                    let bytes = &view[*at as usize..(*at + t.bytes()) as usize];
+                    let mut data = t.dtype.decode(bytes);
+                    data.truncate(t.numel());
+                    HostTensor::new(&t.shape, data)
+                })
+                .collect()
+        };
+        self.staging.unmap();
+        Ok(out)
     }
 }

@@ -29,8 +29,9 @@ pub fn write(path: &Path, tensors: &BTreeMap<String, HostTensor>) -> Result<()> 
                 .map_err(|e| Error::Config(format!("dump: `{k}`: {e}")))
         })
         .collect::<Result<_>>()?;
-    safetensors::serialize_to_file(views, None, path)
-        .map_err(|e| Error::Config(format!("dump: writing {}: {e}", path.display())))
+    let bytes = safetensors::serialize(views, None)
+        .map_err(|e| Error::Config(format!("dump: writing {}: {e}", path.display())))?;
+    crate::io::write_atomic(path, &bytes)
 }
 
 /// Reads a dump written by [`write`] (or any safetensors file of float32 tensors).

@@ -7,6 +7,7 @@ use super::backend::{Backend, ConvSpec};
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
+use crate::gpu::tensor::ReadBack;
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
 use crate::ops::d2nt::{self, Intrinsics, Version};
@@ -111,6 +112,23 @@ impl GpuModel {
             .get(name)
             .ok_or_else(|| Error::Plan(format!("the plan dumps no `{name}`")))?;
         Ok(HostTensor::new(shape, self.plan.read(ctx, *id)?.data))
+    }
+
+    /// A [`ReadBack`] of the dumps `names`, in their dump shapes, in that order.
+    pub fn read_back(&self, ctx: &GpuContext, names: &[&str]) -> Result<ReadBack> {
+        let tensors = names
+            .iter()
+            .map(|name| {
+                let (id, shape) = self
+                    .dumps
+                    .get(*name)
+                    .ok_or_else(|| Error::Plan(format!("the plan dumps no `{name}`")))?;
+                let mut t = self.plan.tensor(*id)?.clone();
+                t.shape.clone_from(shape); // the same elements, in the dump's shape
+                Ok(t)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(ReadBack::new(ctx, tensors))
     }
 
     /// Every dumped tensor, read back as f32 in its dump shape.

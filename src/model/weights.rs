@@ -134,6 +134,8 @@ impl Weights {
             .config
             .as_ref()
             .ok_or_else(|| Error::Config("weights: no config to save".into()))?;
+        self.check()
+            .map_err(|e| Error::Config(format!("weights: not writing {}: {e}", path.display())))?;
         // serde_json's default map is ordered by key.
         let mut header = serde_json::Map::new();
         header.insert(
@@ -164,8 +166,75 @@ impl Weights {
         let mut file = (text.len() as u64).to_le_bytes().to_vec();
         file.extend_from_slice(text.as_bytes());
         file.extend_from_slice(&data);
-        std::fs::write(path, file)
-            .map_err(|e| Error::Config(format!("weights: writing {}: {e}", path.display())))
+        crate::io::write_atomic(path, &file)
+    }
+
+    /// Checks the tensors against the network of their config: every tensor it reads
+    /// present with its shape, none it does not read, every value finite. One error lists
+    /// every problem (the first few of each kind).
+    pub fn check(&self) -> Result<()> {
+        let config = self
+            .config
+            .as_ref()
+            .ok_or_else(|| Error::Config("no otdrive.config".into()))?;
+        let specs = crate::model::network::specs(config);
+        let mut problems = Vec::new();
+        let mut push = |kind: &str, names: Vec<String>| {
+            if !names.is_empty() {
+                let more = names.len().saturating_sub(5);
+                let mut list = names.into_iter().take(5).collect::<Vec<_>>().join(", ");
+                if more > 0 {
+                    list += &format!(" and {more} more");
+                }
+                problems.push(format!("{kind}: {list}"));
+            }
+        };
+        push(
+            "missing",
+            specs
+                .iter()
+                .filter(|s| !self.map.contains_key(&s.name))
+                .map(|s| format!("`{}` {:?}", s.name, s.shape))
+                .collect(),
+        );
+        push(
+            "not read by the network",
+            self.map
+                .keys()
+                .filter(|k| !specs.iter().any(|s| &s.name == *k))
+                .map(|k| format!("`{k}`"))
+                .collect(),
+        );
+        push(
+            "wrong shape",
+            specs
+                .iter()
+                .filter_map(|s| {
+                    let t = self.map.get(&s.name)?;
+                    (t.shape != s.shape)
+                        .then(|| format!("`{}` is {:?}, expected {:?}", s.name, t.shape, s.shape))
+                })
+                .collect(),
+        );
+        push(
+            "non-finite values",
+            self.map
+                .iter()
+                .filter_map(|(k, t)| {
+                    let bad = t.data.iter().filter(|v| !v.is_finite()).count();
+                    (bad > 0).then(|| format!("`{k}` ({bad} of {})", t.data.len()))
+                })
+                .collect(),
+        );
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(Error::Config(format!(
+                "weights for config `{}`: {}",
+                config.name,
+                problems.join("; ")
+            )))
+        }
     }
 
     /// Reads a weight file written by [`Weights::save`] (or `otdrive-convert`); the config
@@ -187,7 +256,8 @@ impl Weights {
         let config = Config::from_json(
             meta.get(METADATA_KEY)
                 .ok_or_else(|| what(&format!("no {METADATA_KEY} in the metadata")))?,
-        )?;
+        )
+        .map_err(|e| what(&format!("{METADATA_KEY}: {e}")))?;
         let st = SafeTensors::deserialize(&bytes).map_err(|e| what(&e))?;
         let mut map = BTreeMap::new();
         for (name, view) in st.iter() {
@@ -201,10 +271,12 @@ impl Weights {
                 HostTensor::new(view.shape(), dtype.decode(view.data())),
             );
         }
-        Ok(Weights {
+        let w = Weights {
             config: Some(config),
             map,
-        })
+        };
+        w.check().map_err(|e| what(&e))?;
+        Ok(w)
     }
 
     /// The tensor named `name`.
@@ -240,12 +312,12 @@ impl Weights {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::encoder;
+    use crate::model::network;
 
     #[test]
     fn synthetic_weights_are_deterministic_and_round_trip_with_their_config() {
         let c = Config::tiny();
-        let specs = encoder::specs(&c);
+        let specs = network::specs(&c);
         let (a, b) = (
             Weights::synthetic(&c, &specs, 9),
             Weights::synthetic(&c, &specs, 9),
@@ -276,3 +348,7 @@ mod tests {
             .contains("/nonexistent.safetensors"));
     }
 }
+
+#[cfg(test)]
+#[path = "weights_tests.rs"]
+mod bad_files;
