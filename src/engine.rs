@@ -81,8 +81,8 @@ pub struct Engine<'c> {
 /// The dumps a frame's [`Output`] is read from.
 const OUTPUTS: [&str; 4] = ["seg.prob", "sag.weather", "sag.light", "sag.road"];
 
-/// Bytes per frame pixel of the largest buffer that grows with the frame: the RGB frame
-/// as f32 [H, W, 3] (measured on recorded plans by
+/// Bytes per frame pixel of the largest buffer that grows with the frame: D2NT's normals,
+/// f32 [H, W, 3] (measured on recorded plans by
 /// `tests::frame_sized_buffers_stay_within_the_bytes_per_pixel_bound`).
 pub const FRAME_BYTES_PER_PIXEL: u64 = 12;
 

@@ -3,7 +3,12 @@
 use std::path::Path;
 use std::process::Command;
 
-const SCRIPTS: [&str; 3] = ["tools/device-check.sh", "tools/mesa26.sh", ".ci/run"];
+const SCRIPTS: [&str; 4] = [
+    "tools/device-check.sh",
+    "tools/mesa26.sh",
+    "tools/seeds.sh",
+    ".ci/run",
+];
 
 fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
