@@ -293,4 +293,23 @@ mod tests {
         assert_eq!(s.buffers.0, s.buffers.1, "buffers created per frame");
         assert_eq!(s.bytes.0, s.bytes.1);
     }
+
+    #[test]
+    fn tiny_odd_and_depthless_frames_give_finite_maps_of_their_size() {
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &network::specs(&c), 3);
+        let mut zero = Frame::synthetic(9, 14, 0);
+        if let NormalSource::Depth { depth, .. } = &mut zero.normal {
+            depth.data.fill(0.0); // no depth anywhere: D2NT's zero normals
+        }
+        for frame in [Frame::synthetic(1, 1, 0), Frame::synthetic(5, 7, 0), zero] {
+            let (h, w) = frame.size().unwrap();
+            let out = Engine::new(gpu(), &weights, &frame)
+                .unwrap()
+                .run(&frame)
+                .unwrap();
+            assert_eq!(out.prob.shape, [2, h, w]);
+            assert!(out.prob.data.iter().all(|v| v.is_finite()), "{h}x{w}");
+        }
+    }
 }

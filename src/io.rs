@@ -196,4 +196,149 @@ mod tests {
             .contains("missing.png"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
+
+    /// Writes `bytes` as `name` in `dir`.
+    fn put(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+
+    #[test]
+    fn broken_frames_are_errors_naming_the_file() {
+        let dir = crate::testing::scratch_dir("io-broken");
+        let good = dir.join("good.png");
+        RgbImage::from_fn(5, 4, |x, y| Rgb([x as u8, y as u8, 7]))
+            .save(&good)
+            .unwrap();
+        let png = std::fs::read(&good).unwrap();
+        let cases = [
+            put(&dir, "empty.png", b""),
+            put(&dir, "text.png", b"not an image at all\n"),
+            put(&dir, "truncated.png", &png[..png.len() / 2]),
+            put(&dir, "header-only.png", &png[..8]),
+        ];
+        for p in &cases {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            for e in [
+                load_rgb(p).unwrap_err(),
+                load_depth_png(p).unwrap_err(),
+                load_normal_png(p).unwrap_err(),
+            ] {
+                assert!(matches!(e, Error::Io(_)), "{name}: {e:?}");
+                assert!(e.to_string().contains(&name), "{name}: {e}");
+            }
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn grey_rgba_and_16_bit_frames_become_8_bit_rgb() {
+        let dir = crate::testing::scratch_dir("io-kinds");
+        let grey = dir.join("grey.png");
+        GrayImage::from_fn(3, 2, |x, _| image::Luma([40 * x as u8]))
+            .save(&grey)
+            .unwrap();
+        let t = load_rgb(&grey).unwrap();
+        assert_eq!(t.shape, [2, 3, 3]);
+        assert_eq!(
+            &t.data[3..6],
+            &[40.0, 40.0, 40.0],
+            "grey copied to each channel"
+        );
+        let rgba = dir.join("rgba.png");
+        ImageBuffer::<image::Rgba<u8>, _>::from_fn(3, 2, |_, _| image::Rgba([10, 20, 30, 0]))
+            .save(&rgba)
+            .unwrap();
+        assert_eq!(
+            &load_rgb(&rgba).unwrap().data[..3],
+            &[10.0, 20.0, 30.0],
+            "alpha dropped"
+        );
+        let deep = dir.join("rgb16.png");
+        ImageBuffer::<Rgb<u16>, _>::from_fn(3, 2, |_, _| Rgb([0xFFFF, 0x8080, 0x0101]))
+            .save(&deep)
+            .unwrap();
+        // 16-bit values scaled by 255 / 65535, that is v / 257, rounded.
+        assert_eq!(&load_rgb(&deep).unwrap().data[..3], &[255.0, 128.0, 1.0]);
+        // An 8-bit normal map is widened by 257 (255 -> 65535).
+        let n8 = dir.join("n8.png");
+        RgbImage::from_fn(3, 2, |_, _| Rgb([255, 0, 128]))
+            .save(&n8)
+            .unwrap();
+        assert_eq!(
+            &load_normal_png(&n8).unwrap().data[..3],
+            &[65535.0, 0.0, 128.0 * 257.0]
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn mismatched_normal_or_depth_sizes_and_bad_calibrations_name_the_file() {
+        let dir = crate::testing::scratch_dir("io-frames");
+        let rgb = dir.join("rgb.png");
+        RgbImage::new(6, 4).save(&rgb).unwrap();
+        let normal = dir.join("normal.png");
+        ImageBuffer::<Rgb<u16>, _>::new(5, 4).save(&normal).unwrap();
+        let e = load_frame(&rgb, &NormalFiles::Png(normal))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rgb.png") && e.contains("must match"), "{e}");
+        let depth = dir.join("depth.png");
+        ImageBuffer::<image::Luma<u16>, _>::new(6, 3)
+            .save(&depth)
+            .unwrap();
+        let calib = put(&dir, "calib.txt", b"cam_K: 10 0 3 0 10 2 0 0 1\n");
+        let files = |depth: &Path, calib: &Path| NormalFiles::Depth {
+            depth: depth.to_path_buf(),
+            calib: calib.to_path_buf(),
+            version: Version::V3,
+        };
+        let e = load_frame(&rgb, &files(&depth, &calib))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rgb.png") && e.contains("must match"), "{e}");
+        // The right size, all zero (no depth anywhere): a frame, and D2NT makes it zero normals.
+        ImageBuffer::<image::Luma<u16>, _>::new(6, 4)
+            .save(&depth)
+            .unwrap();
+        assert!(load_frame(&rgb, &files(&depth, &calib)).is_ok());
+        for (name, text) in [
+            ("no-line.txt", "P2: 1 2 3\n"),
+            ("count.txt", "cam_K: 10 0 3 0 10 2\n"),
+            ("zero.txt", "cam_K: 0 0 3 0 10 2 0 0 1\n"),
+            ("negative.txt", "cam_K: 10 0 3 0 -10 2 0 0 1\n"),
+            ("nan.txt", "cam_K: NaN 0 3 0 10 2 0 0 1\n"),
+        ] {
+            let k = put(&dir, name, text.as_bytes());
+            let e = load_frame(&rgb, &files(&depth, &k))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(name) && e.contains("cam_K"), "{name}: {e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn outputs_onto_a_folder_or_into_a_missing_one_fail_and_leave_nothing() {
+        let dir = crate::testing::scratch_dir("io-out");
+        let e = write_atomic(&dir, b"x").unwrap_err().to_string();
+        assert!(e.contains(&*dir.to_string_lossy()), "{e}");
+        let missing = dir.join("no-such-folder").join("mask.png");
+        let e = write_atomic(&missing, b"x").unwrap_err().to_string();
+        assert!(e.contains("no-such-folder"), "{e}");
+        // Nothing half-written is left beside either target.
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert!(left.is_empty(), "{left:?}");
+        let name = dir.file_name().unwrap().to_string_lossy();
+        let tmp = format!(".{name}.{}.tmp", std::process::id());
+        assert!(!dir.parent().unwrap().join(tmp).exists());
+        // A whole file replaces the old one at once.
+        let p = dir.join("report.json");
+        write_atomic(&p, b"old").unwrap();
+        write_atomic(&p, b"new").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"new");
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -319,7 +319,19 @@ fn segment_reads_orfd_files_on_both_backends() {
 
 #[test]
 fn segment_errors_name_the_problem() {
+    let folder = std::env::temp_dir().to_string_lossy().into_owned();
     for (args, needles) in [
+        (
+            vec![
+                "segment",
+                "--synthetic",
+                "--config",
+                "tiny",
+                "--out",
+                &folder,
+            ],
+            vec![folder.as_str(), "directory"],
+        ),
         (
             vec!["segment", "--rgb", "x.png"],
             vec!["--weights FILE or --synthetic"],
