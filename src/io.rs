@@ -55,13 +55,28 @@ pub fn load_frame(rgb: &Path, normals: &NormalFiles) -> Result<Frame> {
     Ok(f)
 }
 
-fn open(path: &Path) -> Result<image::DynamicImage> {
-    image::open(path).map_err(|e| Error::Io(format!("{}: {e}", path.display())))
+fn io_err(what: &str, e: impl std::fmt::Display) -> Error {
+    Error::Io(format!("{what}: {e}"))
+}
+
+/// A PNG's bytes from `path`.
+fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| io_err(&path.display().to_string(), e))
+}
+
+/// Decodes an image (PNG) within the image crate's default memory limits.
+fn decode(bytes: &[u8], what: &str) -> Result<image::DynamicImage> {
+    image::load_from_memory(bytes).map_err(|e| io_err(what, e))
 }
 
 /// An RGB frame [H, W, 3] with 0..255 values.
 pub fn load_rgb(path: &Path) -> Result<HostTensor> {
-    let img = open(path)?.to_rgb8();
+    rgb_from_png(&read(path)?, &path.display().to_string())
+}
+
+/// [`load_rgb`] of a file's bytes; errors name `what`.
+pub fn rgb_from_png(bytes: &[u8], what: &str) -> Result<HostTensor> {
+    let img = decode(bytes, what)?.to_rgb8();
     let (w, h) = img.dimensions();
     let data = img.into_raw().into_iter().map(f32::from).collect();
     Ok(HostTensor::new(&[h as usize, w as usize, 3], data))
@@ -69,7 +84,12 @@ pub fn load_rgb(path: &Path) -> Result<HostTensor> {
 
 /// A normal PNG [H, W, 3] with 0..65535 values, in the file's channel order.
 pub fn load_normal_png(path: &Path) -> Result<HostTensor> {
-    let img = open(path)?.to_rgb16();
+    normal_from_png(&read(path)?, &path.display().to_string())
+}
+
+/// [`load_normal_png`] of a file's bytes; errors name `what`.
+pub fn normal_from_png(bytes: &[u8], what: &str) -> Result<HostTensor> {
+    let img = decode(bytes, what)?.to_rgb16();
     let (w, h) = img.dimensions();
     let data = img.into_raw().into_iter().map(f32::from).collect();
     Ok(HostTensor::new(&[h as usize, w as usize, 3], data))
@@ -77,13 +97,20 @@ pub fn load_normal_png(path: &Path) -> Result<HostTensor> {
 
 /// A depth map [H, W] in metres from ORFD's 16-bit PNG (value / 256; 0 stays unknown).
 pub fn load_depth_png(path: &Path) -> Result<HostTensor> {
-    let img = open(path)?;
+    depth_from_png(&read(path)?, &path.display().to_string())
+}
+
+/// [`load_depth_png`] of a file's bytes; errors name `what`.
+pub fn depth_from_png(bytes: &[u8], what: &str) -> Result<HostTensor> {
+    let img = decode(bytes, what)?;
     let image::DynamicImage::ImageLuma16(g) = img else {
-        return Err(Error::Io(format!(
-            "{}: a depth map must be a 16-bit grey PNG (metres x 256), got {:?}",
-            path.display(),
-            img.color()
-        )));
+        return Err(io_err(
+            what,
+            format!(
+                "a depth map must be a 16-bit grey PNG (metres x 256), got {:?}",
+                img.color()
+            ),
+        ));
     };
     let (w, h) = g.dimensions();
     let data = g

@@ -12,6 +12,7 @@ pub mod convert;
 pub mod engine;
 pub mod error;
 pub mod eval;
+pub mod fuzzing;
 pub mod gpu;
 pub mod io;
 pub mod model;

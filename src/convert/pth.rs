@@ -376,6 +376,9 @@ fn dtype_name(storage: &str) -> String {
     .to_string()
 }
 
+/// Most elements a checkpoint tensor may have (2^31: 8 GiB as f32, far past any tqt weight).
+const MAX_ELEMENTS: usize = 1 << 31;
+
 /// Gathers a tensor's elements (row-major over `size`) from its storage's bytes.
 fn materialise(t: &TensorRef, bytes: &[u8], key: &str) -> Result<HostTensor> {
     let (es, dec) = decoder(&t.dtype).ok_or_else(|| {
@@ -390,16 +393,34 @@ fn materialise(t: &TensorRef, bytes: &[u8], key: &str) -> Result<HostTensor> {
             t.size, t.stride
         )));
     }
-    let n: usize = t.size.iter().product();
-    let mut out = Vec::with_capacity(n);
-    let mut idx = vec![0usize; t.size.len()];
-    for _ in 0..n {
-        let e = t.offset + idx.iter().zip(&t.stride).map(|(i, s)| i * s).sum::<usize>();
-        let b = bytes.get(e * es..(e + 1) * es).ok_or_else(|| {
-            Error::Io(format!(
-                "`{key}` reaches past its storage (truncated file?)"
+    // A size from the file is not trusted: its product may overflow, or (with stride-0
+    // views) ask for far more elements than the storage holds.
+    let n = t
+        .size
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(d))
+        .filter(|&n| n <= MAX_ELEMENTS)
+        .ok_or_else(|| {
+            bad(format!(
+                "`{key}`: size {:?} is over {MAX_ELEMENTS} elements",
+                t.size
             ))
         })?;
+    let mut out = Vec::with_capacity(n.min(bytes.len() / es + 1));
+    let mut idx = vec![0usize; t.size.len()];
+    for _ in 0..n {
+        // Saturating: an offset or stride past any storage fails the lookup below.
+        let e = idx
+            .iter()
+            .zip(&t.stride)
+            .fold(t.offset, |a, (i, s)| a.saturating_add(i.saturating_mul(*s)));
+        let b = bytes
+            .get(e.saturating_mul(es)..e.saturating_add(1).saturating_mul(es))
+            .ok_or_else(|| {
+                Error::Io(format!(
+                    "`{key}` reaches past its storage (truncated file?)"
+                ))
+            })?;
         out.push(dec(b));
         for d in (0..idx.len()).rev() {
             idx[d] += 1;
@@ -515,5 +536,102 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("0xff"));
+    }
+
+    /// A zip archive of `entries` (stored, uncompressed), as torch.save writes them.
+    fn zip_of(entries: &[(&str, &[u8])]) -> Vec<u8> {
+        let mut w = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+        let opt = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        for (name, data) in entries {
+            w.start_file(*name, opt).unwrap();
+            std::io::Write::write_all(&mut w, data).unwrap();
+        }
+        w.finish().unwrap().into_inner()
+    }
+
+    /// small.pth's entries, with `edit` applied to each (name, bytes).
+    fn small_edited(edit: impl Fn(&str, Vec<u8>) -> Vec<u8>) -> Vec<u8> {
+        let bytes = include_bytes!("../../tests/fixtures/small.pth");
+        let mut z = zip::ZipArchive::new(std::io::Cursor::new(&bytes[..])).unwrap();
+        let mut entries = Vec::new();
+        for i in 0..z.len() {
+            let mut f = z.by_index(i).unwrap();
+            let mut v = Vec::new();
+            f.read_to_end(&mut v).unwrap();
+            let name = f.name().to_string();
+            let v = edit(&name, v);
+            entries.push((name, v));
+        }
+        let refs: Vec<(&str, &[u8])> = entries
+            .iter()
+            .map(|(n, v)| (n.as_str(), v.as_slice()))
+            .collect();
+        zip_of(&refs)
+    }
+
+    #[test]
+    fn a_global_outside_the_allow_list_is_refused_without_running_it() {
+        // {"w": os.system("touch MARKER")}: a pickle that would run a command if executed.
+        let marker =
+            std::env::temp_dir().join(format!("otdrive-pickle-ran-{}", std::process::id()));
+        let cmd = format!("touch {}", marker.display());
+        let mut pkl = b"\x80\x02}X\x01\x00\x00\x00wcos\nsystem\nX".to_vec();
+        pkl.extend_from_slice(&(cmd.len() as u32).to_le_bytes());
+        pkl.extend_from_slice(cmd.as_bytes());
+        pkl.extend_from_slice(b"\x85Rs.");
+        let e = read(&zip_of(&[("ckpt/data.pkl", &pkl)]), "evil.pth")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("evil.pth:") && e.contains("os") && e.contains("system"),
+            "{e}"
+        );
+        assert!(!marker.exists(), "the pickle's global was executed");
+        // Under state_dict as well.
+        let mut sd = b"\x80\x02}X\n\x00\x00\x00state_dict".to_vec();
+        sd.extend_from_slice(&pkl[2..pkl.len() - 1]);
+        sd.extend_from_slice(b"s.");
+        let e = read(&zip_of(&[("ckpt/data.pkl", &sd)]), "evil2.pth")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("system"), "{e}");
+        assert!(!marker.exists());
+    }
+
+    #[test]
+    fn an_archive_without_data_pkl_and_a_short_storage_are_errors() {
+        let e = read(&zip_of(&[("ckpt/version", b"3")]), "nopkl.pth")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("nopkl.pth:") && e.contains("data.pkl"), "{e}");
+        // Storage 3 (120 bytes) cut to 60: its tensor reaches past it.
+        let short = small_edited(|n, v| {
+            if n.ends_with("data/3") {
+                v[..60].to_vec()
+            } else {
+                v
+            }
+        });
+        let e = read(&short, "short.pth").unwrap_err().to_string();
+        assert!(e.contains("reaches past its storage"), "{e}");
+        // A size whose product overflows is refused before anything is allocated.
+        let huge = small_edited(|n, v| {
+            if !n.ends_with("data.pkl") {
+                return v;
+            }
+            // The pickled sizes are small ints (BININT1 `K n`); make the first tensor's
+            // size huge by widening its first dimension to a BININT of 2^31 - 1.
+            let at = v
+                .windows(2)
+                .position(|w| w == b"K\x02")
+                .expect("a size of 2");
+            let mut out = v[..at].to_vec();
+            out.extend_from_slice(b"J\xff\xff\xff\x7f");
+            out.extend_from_slice(&v[at + 2..]);
+            out
+        });
+        let e = read(&huge, "huge.pth").unwrap_err().to_string();
+        assert!(e.starts_with("huge.pth:") && e.contains("is over"), "{e}");
     }
 }

@@ -240,10 +240,15 @@ impl Weights {
     /// Reads a weight file written by [`Weights::save`] (or `otdrive-convert`); the config
     /// comes from its metadata and is validated.
     pub fn load(path: &Path) -> Result<Self> {
-        let what =
-            |e: &dyn std::fmt::Display| Error::Config(format!("weights: {}: {e}", path.display()));
-        let bytes = std::fs::read(path).map_err(|e| what(&e))?;
-        let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| what(&e))?;
+        let bytes = std::fs::read(path)
+            .map_err(|e| Error::Config(format!("weights: {}: {e}", path.display())))?;
+        Self::from_bytes(&bytes, &path.display().to_string())
+    }
+
+    /// [`Weights::load`] of a file's bytes; errors name `what` (the file).
+    pub fn from_bytes(bytes: &[u8], what: &str) -> Result<Self> {
+        let what = |e: &dyn std::fmt::Display| Error::Config(format!("weights: {what}: {e}"));
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| what(&e))?;
         let meta = header.metadata().clone().unwrap_or_default();
         match meta.get(FORMAT_KEY).map(String::as_str) {
             Some(FORMAT_VERSION) => {}
@@ -258,7 +263,7 @@ impl Weights {
                 .ok_or_else(|| what(&format!("no {METADATA_KEY} in the metadata")))?,
         )
         .map_err(|e| what(&format!("{METADATA_KEY}: {e}")))?;
-        let st = SafeTensors::deserialize(&bytes).map_err(|e| what(&e))?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| what(&e))?;
         let mut map = BTreeMap::new();
         for (name, view) in st.iter() {
             let dtype = match view.dtype() {
