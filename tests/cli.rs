@@ -332,6 +332,19 @@ fn segment_errors_name_the_problem() {
             ],
             vec![folder.as_str(), "directory"],
         ),
+        // A folder nothing can be written into, even by root (CI runs as root, so a
+        // read-only file's permissions would not stop it).
+        (
+            vec![
+                "segment",
+                "--synthetic",
+                "--config",
+                "tiny",
+                "--out",
+                "/proc/otdrive-mask.png",
+            ],
+            vec!["/proc/otdrive-mask.png"],
+        ),
         (
             vec!["segment", "--rgb", "x.png"],
             vec!["--weights FILE or --synthetic"],
