@@ -69,6 +69,11 @@ fn decode(bytes: &[u8], what: &str) -> Result<image::DynamicImage> {
     image::load_from_memory(bytes).map_err(|e| io_err(what, e))
 }
 
+/// Reads and decodes the image at `path` (by its content, not its name); errors name it.
+pub fn open_image(path: &Path) -> Result<image::DynamicImage> {
+    decode(&read(path)?, &path.display().to_string())
+}
+
 /// An RGB frame [H, W, 3] with 0..255 values.
 pub fn load_rgb(path: &Path) -> Result<HostTensor> {
     rgb_from_png(&read(path)?, &path.display().to_string())

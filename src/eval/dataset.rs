@@ -165,7 +165,7 @@ impl Sample {
 
 /// Ground-truth labels [H * W] (0 non-traversable, 1 traversable, [`IGNORE`]) and (H, W).
 pub fn load_truth(path: &Path) -> Result<(Vec<u8>, (usize, usize))> {
-    let img = image::open(path).map_err(|e| io_err(path, e))?;
+    let img = io::open_image(path)?;
     let (w, h) = (img.width() as usize, img.height() as usize);
     let labels = if path.to_string_lossy().ends_with("_labelTrainIds.png") {
         let g = img.to_luma8().into_raw();
@@ -189,7 +189,7 @@ pub fn load_truth(path: &Path) -> Result<(Vec<u8>, (usize, usize))> {
 /// A mono8 decision mask [H * W] as labels: traversable where the value is above 127
 /// (masks are written 0 / 255).
 pub fn load_mask(path: &Path) -> Result<(Vec<u8>, (usize, usize))> {
-    let img = image::open(path).map_err(|e| io_err(path, e))?;
+    let img = io::open_image(path)?;
     let image::DynamicImage::ImageLuma8(g) = img else {
         return Err(io_err(
             path,
