@@ -38,6 +38,12 @@ pub trait Backend {
     fn precision(&self) -> Precision {
         Precision::F32
     }
+    /// The logits that the threshold decision on the dump `name` (`dec.{i}.mask`, which
+    /// keys the next decoder layer hides) is made on: `x` itself, except where the CPU
+    /// reference is told to decide as another run did ([`super::cpu::CpuBackend::deciding_as`]).
+    fn decision_logits(&mut self, _name: &str, x: &Self::T) -> Result<Self::T> {
+        Ok(x.clone())
+    }
     /// The weight named `name` (the engine's name), an error if absent.
     fn weight(&mut self, name: &str) -> Result<Self::T>;
     /// A scalar weight (a temperature), read on the host at build time.

@@ -23,6 +23,9 @@ use crate::tensor::{DType, HostTensor};
 pub struct CpuBackend<'w> {
     weights: &'w Weights,
     pub dumps: BTreeMap<String, HostTensor>,
+    /// Another run's logits by dump name, on which threshold decisions are made instead
+    /// of this run's own ([`Backend::decision_logits`]).
+    decide_on: BTreeMap<String, HostTensor>,
 }
 
 impl<'w> CpuBackend<'w> {
@@ -30,12 +33,36 @@ impl<'w> CpuBackend<'w> {
         CpuBackend {
             weights,
             dumps: BTreeMap::new(),
+            decide_on: BTreeMap::new(),
         }
+    }
+
+    /// Makes every threshold decision on the tensor of that name in `other` (another
+    /// run's dumps, shaped as this run's), so that both runs hide the same keys: what the
+    /// tests use to compare two runs past a decision that their rounding made differently.
+    pub fn deciding_as(mut self, other: &BTreeMap<String, HostTensor>) -> Self {
+        self.decide_on = other
+            .iter()
+            .filter(|(name, _)| name.starts_with("dec.") && name.ends_with(".mask"))
+            .map(|(name, t)| (name.clone(), t.clone()))
+            .collect();
+        self
     }
 }
 
 impl Backend for CpuBackend<'_> {
     type T = HostTensor;
+
+    fn decision_logits(&mut self, name: &str, x: &HostTensor) -> Result<HostTensor> {
+        match self.decide_on.get(name) {
+            Some(t) if t.shape == x.shape => Ok(t.clone()),
+            Some(t) => Err(Error::Plan(format!(
+                "decision `{name}`: the other run's {:?} is not this run's {:?}",
+                t.shape, x.shape
+            ))),
+            None => Ok(x.clone()),
+        }
+    }
 
     fn weight(&mut self, name: &str) -> Result<HostTensor> {
         self.weights.get(name).cloned()

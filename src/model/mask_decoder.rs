@@ -83,9 +83,11 @@ struct Prediction<T> {
     hide: Option<T>,
 }
 
+/// Prediction `i` (dumped as `dec.{i}.*`).
 fn predict<B: Backend>(
     be: &mut B,
     c: &Config,
+    i: usize,
     query: &B::T,
     mask_features: &B::T,
     hide_at: Option<(usize, usize)>,
@@ -130,6 +132,7 @@ fn predict<B: Backend>(
     let mask = be.reshape(&mask, &[q, fs[1], fs[2]])?;
     let hide = match hide_at {
         Some((hl, wl)) => {
+            let mask = be.decision_logits(&format!("dec.{i}.mask"), &mask)?;
             let mask = precision::at(be, &mask, p.mask_resize)?;
             let small = be.resize(&mask, (hl, wl), Mode::Bilinear)?;
             let small = be.reshape(&small, &[q, hl * wl])?;
@@ -183,7 +186,7 @@ pub fn forward<B: Backend>(
         be.dump(&format!("dec.{i}.mask"), &p.mask)
     };
     let hide_at = |i: usize| (i < d.decoder_layers).then(|| px.sizes[i % levels]);
-    let mut pred = predict(be, c, &query, &px.mask_features, hide_at(0))?;
+    let mut pred = predict(be, c, 0, &query, &px.mask_features, hide_at(0))?;
     dump(be, 0, &pred)?;
     for i in 0..d.decoder_layers {
         let l = i % levels;
@@ -215,7 +218,7 @@ pub fn forward<B: Backend>(
         query = norm(be, &query, &format!("{ln}.norms.1"), d.ln_eps)?;
         query = ffn(be, &format!("{ln}.ffns.0"), &query)?;
         query = norm(be, &query, &format!("{ln}.norms.2"), d.ln_eps)?;
-        pred = predict(be, c, &query, &px.mask_features, hide_at(i + 1))?;
+        pred = predict(be, c, i + 1, &query, &px.mask_features, hide_at(i + 1))?;
         dump(be, i + 1, &pred)?;
     }
     // The semantic map reads both in f32 (exact casts where they are f16).

@@ -114,7 +114,9 @@ enum Kind {
     /// Issue 10: the final map (`seg.prob`) and the semantic map before its resize
     /// (`seg.logits128`) within 5e-3 absolute, argmax agreeing on at least 99.9% (issue
     /// 4's 1e-2 and 99.5%, halved by the f32 steps of `model::precision`; see
-    /// `golden::MAP_F16`).
+    /// `golden::MAP_F16`), or within what the last prediction's measured errors account
+    /// for ([`output_bound`]) where that is larger, as synthetic weights' larger mask
+    /// logits make it at real size.
     Output,
     /// Class logits [Q, C + 1] within 1e-2 + 5e-3 max|logit| (a normwise mixed bound with
     /// the features' relative one): near zero 1e-2 absolute, which moves a softmax
@@ -163,16 +165,72 @@ pub(crate) fn argmax_agreement(a: &HostTensor, b: &HostTensor) -> f64 {
     same as f64 / n as f64
 }
 
-/// Prediction index of a `dec.{i}.*` dump.
-fn prediction_index(name: &str) -> Option<usize> {
-    name.strip_prefix("dec.")?.split('.').next()?.parse().ok()
+/// `reference`'s dumps with the transformer decoder's (`dec.*`, `seg.*`) replaced by the
+/// CPU reference's decoder run on `reference`'s own inputs to it (`pixel.*`,
+/// `text.refined`), every attention-mask decision made on `decider`'s `dec.{i}.mask`
+/// (`CpuBackend::deciding_as`). Where the two runs decide alike this is `reference`'s
+/// decoder again, to f32 rounding; where their rounding put an entry on either side of
+/// sigmoid 0.5, `decider` can be compared with it with no flipped entry between them.
+pub(crate) fn with_decisions_of(
+    c: &Config,
+    w: &Weights,
+    reference: &Dumps,
+    decider: &Dumps,
+) -> Dumps {
+    let mut cpu = CpuBackend::new(w).deciding_as(decider);
+    let sizes = pixel_decoder::level_sizes(c);
+    let memory = sizes.iter().enumerate().map(|(l, &(h, ww))| {
+        let map = &reference[&format!("pixel.memory.{l}")]; // [width, h, ww]
+        let map = cpu.reshape(map, &[map.shape[0], h * ww]).unwrap();
+        cpu.transpose(&map, &[h * ww, map.shape[0]]).unwrap()
+    });
+    let px = pixel_decoder::PixelOut {
+        mask_features: reference["pixel.mask_features"].clone(),
+        memory: memory.collect::<Vec<_>>().try_into().unwrap(),
+        sizes,
+    };
+    let seg = mask_decoder::forward(&mut cpu, c, &px, &reference["text.refined"]).unwrap();
+    let frame = &reference["seg.prob"].shape;
+    let prob = cpu
+        .resize(&seg, (frame[1], frame[2]), Mode::Bilinear)
+        .unwrap();
+    cpu.dump("seg.prob", &prob).unwrap();
+    let mut out = reference.clone();
+    for (name, t) in cpu.dumps {
+        assert!(
+            out.insert(name.clone(), t).is_some(),
+            "the decoder dumped `{name}` anew"
+        );
+    }
+    out
 }
 
-/// Bounds on what is computed after a flipped attention-mask entry, rel-L2 for decoder
-/// features and max-abs for class logits and the output maps. A flip adds or removes one
-/// key of one query at one layer (of 16 to 4096 keys), so what follows parts by more
-/// than rounding, but boundedly; the argmax bound holds regardless.
-const AFTER_FLIP: f64 = 5e-2;
+/// What the last prediction's measured errors let the output maps move by: for
+/// `seg = sum_q softmax(class_q)[c] sigmoid(mask_q)`, class logits off by at most d move
+/// each softmax share s multiplicatively, within [s e^-2d, s e^2d], and mask logits off
+/// by at most e move a sigmoid by at most e / 4, so a map entry moves by at most
+/// `sum_q s_q[c] ((e^2d - 1) + e^2d e / 4)`, the largest over the classes c. The final
+/// map is a bilinear resize of it (a convex combination) and moves by no more.
+fn output_bound(c: &Config, got: &Dumps, want: &Dumps) -> f64 {
+    let last = c.decode.decoder_layers;
+    let (class, mask) = (format!("dec.{last}.class"), format!("dec.{last}.mask"));
+    let d = stats(&got[&class].data, &want[&class].data).max_abs;
+    let e = stats(&got[&mask].data, &want[&mask].data).max_abs;
+    let cls = &want[&class];
+    let width = cls.shape[1]; // C + 1, the last column "no object"
+    let mut share = vec![0f64; width - 1];
+    for row in cls.data.chunks(width) {
+        let top = row.iter().fold(f32::MIN, |m, &x| m.max(x));
+        let exp: Vec<f64> = row.iter().map(|&x| ((x - top) as f64).exp()).collect();
+        let sum: f64 = exp.iter().sum();
+        for (s, x) in share.iter_mut().zip(&exp) {
+            *s += x / sum;
+        }
+    }
+    let most = share.iter().fold(0f64, |m, &s| m.max(s));
+    let grow = (2.0 * d).exp();
+    most * ((grow - 1.0) + grow * e / 4.0)
+}
 
 /// The bounds of one comparison, by kind of dump (see [`Kind`]).
 pub(crate) struct Bounds {
@@ -219,11 +277,14 @@ pub(crate) struct Worst {
     pub agreement: f64,
     /// Flipped attention-mask entries per decoder layer.
     pub flips: Vec<usize>,
+    /// Max-abs change of the reference's `seg.prob` when it decides as the compared run.
+    pub flips_moved: f64,
 }
 
 /// Compares every dump of one frame with its kind's bound in `bounds`. Flipped mask entries
-/// are counted first; decoder predictions made after the first flip, and the output maps
-/// when any entry flipped, are held to [`AFTER_FLIP`] instead (and reported as such).
+/// are counted first; where there are any, the decoder's dumps are compared with `want`'s
+/// decoder rerun on the CPU with `got`'s decisions ([`with_decisions_of`]), so that every
+/// bound holds as it does without a flip, and what the flips moved in `want` is reported.
 pub(crate) fn compare(
     c: &Config,
     weights: &Weights,
@@ -243,12 +304,29 @@ pub(crate) fn compare(
         want.keys().collect::<Vec<_>>()
     );
     let flips = golden::flipped_mask_entries(c, got, want);
-    let first_flip = flips.iter().position(|&f| f > 0);
-    let after_flip =
-        |name: &str| matches!((prediction_index(name), first_flip), (Some(i), Some(f)) if i > f);
     eprintln!("flipped attention-mask entries per decoder layer: {flips:?}");
+    let decided;
+    let mut moved = 0.0;
+    let want = if flips.iter().any(|&f| f > 0) {
+        decided = with_decisions_of(c, weights, want, got);
+        moved = stats(&decided["seg.prob"].data, &want["seg.prob"].data).max_abs;
+        eprintln!(
+            "the decoder is compared with the reference's decoder deciding as this run did; \
+             that moved the reference's seg.prob by max-abs {moved:.2e}"
+        );
+        &decided
+    } else {
+        want
+    };
+    let map_bound = bounds.output.max(output_bound(c, got, want));
+    eprintln!(
+        "output maps bound {map_bound:.2e} (the larger of {:.0e} and what the last \
+         prediction's errors allow)",
+        bounds.output
+    );
     let mut w = Worst {
         flips,
+        flips_moved: moved,
         agreement: 1.0,
         ..Default::default()
     };
@@ -271,20 +349,16 @@ pub(crate) fn compare(
             Kind::Output => {
                 let s = stats(&a.data, &b.data);
                 let agree = argmax_agreement(a, b);
-                let bound = if first_flip.is_some() {
-                    AFTER_FLIP
-                } else {
-                    bounds.output
-                };
+                let bound = map_bound;
                 eprintln!(
-                    "{name}: max_abs {:.3e} (tol {bound:.0e}), argmax agreement {:.4}% (tol 99.9%)",
+                    "{name}: max_abs {:.3e} (tol {bound:.2e}), argmax agreement {:.4}% (tol 99.9%)",
                     s.max_abs,
                     100.0 * agree
                 );
                 assert_eq!(s.non_finite, 0, "{name}: non-finite outputs");
                 assert!(
                     s.max_abs <= bound,
-                    "{name}: max_abs {:.3e} > {bound:.0e}",
+                    "{name}: max_abs {:.3e} > {bound:.2e}",
                     s.max_abs
                 );
                 assert!(
@@ -295,11 +369,7 @@ pub(crate) fn compare(
                 w.agreement = w.agreement.min(agree);
             }
             Kind::Logits => {
-                let (atol, rtol) = if after_flip(name) {
-                    (AFTER_FLIP, AFTER_FLIP)
-                } else {
-                    (bounds.logits, bounds.feature)
-                };
+                let (atol, rtol) = (bounds.logits, bounds.feature);
                 let s = stats(&a.data, &b.data);
                 let scale = b.data.iter().fold(0f64, |m, y| m.max(y.abs() as f64));
                 let bound = atol + rtol * scale;
@@ -315,14 +385,8 @@ pub(crate) fn compare(
                 w.logits = w.logits.max(s.max_abs);
             }
             Kind::Feature => {
-                let after_flip = after_flip(name);
-                let bound = if after_flip {
-                    AFTER_FLIP
-                } else {
-                    bounds.feature
-                };
-                let rel = assert_close(name, a, b, bound, f64::INFINITY).rel_l2;
-                if !after_flip && rel > w.feature.0 {
+                let rel = assert_close(name, a, b, bounds.feature, f64::INFINITY).rel_l2;
+                if rel > w.feature.0 {
                     w.feature = (rel, name.clone());
                 }
             }
@@ -332,7 +396,7 @@ pub(crate) fn compare(
         "worst feature rel-L2 {:.2e} ({}), worst probability max-abs {:.2e}, nu max-abs {:.2e}, score max-abs {:.2e}, \
          class logits \
          max-abs {:.2e}, output max-abs {:.2e}, argmax agreement {:.3}%, flipped mask \
-         entries {:?}",
+         entries {:?} (moving the reference's seg.prob by {:.2e})",
         w.feature.0,
         w.feature.1,
         w.probability,
@@ -341,7 +405,8 @@ pub(crate) fn compare(
         w.logits,
         w.output,
         100.0 * w.agreement,
-        w.flips
+        w.flips,
+        w.flips_moved
     );
     w
 }
@@ -383,6 +448,31 @@ fn tiny_camera_frame_gpu_matches_cpu_reference_for_every_dump() {
     let want = cpu_frame(&c, &weights, &input);
     assert_eq!(want["input.normal"].shape, [3, 128, 128]);
     let _ = compare(&c, &weights, &got, &want, &Bounds::F16);
+}
+
+#[test]
+fn the_decoder_rerun_reproduces_its_reference_and_decides_as_told() {
+    let c = Config::tiny();
+    let weights = Weights::synthetic(&c, &specs(&c), 6);
+    let want = cpu_frame(&c, &weights, &prepared(&c));
+    // Deciding as itself, the rerun is the reference's own decoder, bit for bit.
+    let same = with_decisions_of(&c, &weights, &want, &want);
+    for (name, t) in &want {
+        assert_eq!(t.data, same[name].data, "{name} differs when rerun");
+    }
+    // Deciding on the negated first prediction hides the other keys: the first
+    // prediction (made before any decision) stays, the next one moves.
+    let mut decider = want.clone();
+    let first = decider.get_mut("dec.0.mask").unwrap();
+    first.data.iter_mut().for_each(|x| *x = -*x);
+    let other = with_decisions_of(&c, &weights, &want, &decider);
+    assert_eq!(other["dec.0.class"].data, want["dec.0.class"].data);
+    assert_eq!(other["dec.0.mask"].data, want["dec.0.mask"].data);
+    let moved = stats(&other["dec.1.class"].data, &want["dec.1.class"].data).max_abs;
+    assert!(
+        moved > 1e-3,
+        "dec.1.class moved only {moved:.1e}: the decision was not taken"
+    );
 }
 
 #[test]
