@@ -142,15 +142,6 @@ fn gemm_cases() -> Vec<GemmCase> {
     ]
 }
 
-/// A short name of a GEMM core for the table.
-fn core_name(v: Variant) -> String {
-    match v {
-        Variant::Plain => "plain".into(),
-        Variant::Tiled => "tiled".into(),
-        Variant::Coop(c) => format!("coop{}", c.size),
-    }
-}
-
 fn cases() -> Vec<Case> {
     let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
     vec![
@@ -331,7 +322,7 @@ fn main() {
             let m = measure(&ctx, &plan, 1, iters).unwrap_or_else(|e| panic!("{}: {e}", c.name));
             clock = m.clock;
             let g = c.flops / (m.median_ms / 1e3) / 1e9;
-            let name = format!("{} {}", c.name, core_name(v));
+            let name = format!("{} {}", c.name, v.name());
             println!(
                 "{name:<20} {:<26} {:>11.3} {g:>9.2} {:>9}",
                 c.shape, m.median_ms, "-"

@@ -351,6 +351,12 @@ fn bench_prints_a_complete_report() {
             "backbone.rgb",
             "d2nt",
             "mask_decoder",
+            "GFLOP per frame",
+            "effective rate:",
+            "GFLOPS of the GEMM probe",
+            "GPU ms per op kind",
+            "matmul",
+            "layer_norm",
         ],
     );
     let out = Command::new(env!("CARGO_BIN_EXE_otdrive-bench"))
@@ -371,6 +377,27 @@ fn bench_prints_a_complete_report() {
         .sum();
     assert_eq!(json["dispatches_per_frame"].as_u64(), Some(dispatches));
     assert!(json["coop_dispatches_per_frame"].as_u64().unwrap() <= dispatches);
+    // The FLOPs per stage and per op kind add up to the frame's (the count itself is
+    // checked against the config in the library's network tests).
+    let gflop = json["gflop_per_frame"].as_f64().unwrap();
+    assert!(gflop > 0.0);
+    for groups in ["stages", "ops"] {
+        let sum: f64 = json[groups]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|g| g["gflop"].as_f64().unwrap())
+            .sum();
+        // Sums of the same integers over 1e9, in another order: f64 rounding only.
+        assert!(
+            (sum - gflop).abs() <= 1e-9 * gflop,
+            "{groups}: {sum} != {gflop}"
+        );
+    }
+    let probe = json["gemm_probe"]["gflops"].as_f64().unwrap();
+    let effective = json["effective_gflops"].as_f64().unwrap();
+    assert!(probe > 0.0 && effective > 0.0);
+    assert_eq!(json["effective_to_gemm"].as_f64(), Some(effective / probe));
     // The CPU reference, named as the executor.
     let out = Command::new(env!("CARGO_BIN_EXE_otdrive-bench"))
         .args([

@@ -6,9 +6,10 @@ use std::time::Instant;
 
 use clap::Parser;
 use otdrive::cli::WeightArgs;
-use otdrive::gpu::stage_of;
+use otdrive::gpu::{op_of, stage_of, Plan};
 use otdrive::model::frame::Frame;
 use otdrive::model::weights::Weights;
+use otdrive::ops::probe;
 use otdrive::runner::{self, Executor, Runner};
 use otdrive::{Engine, Error, Result};
 
@@ -53,13 +54,39 @@ fn main() -> ExitCode {
     }
 }
 
-/// One stage of the frame: GPU time (when profiled), dispatches, cooperative ones.
+/// Dispatches of a frame grouped by stage or by op kind: GPU time (when profiled),
+/// dispatches, cooperative ones, and the FLOPs of the matrix products, convolutions and
+/// attention among them.
 #[derive(Default)]
-struct Stage {
+struct Group {
     name: String,
     ms: f64,
     dispatches: usize,
     coop: usize,
+    flops: u64,
+}
+
+/// `plan`'s dispatches grouped by `key` of their labels, in the order each group first
+/// runs.
+fn group(plan: &Plan, key: fn(&str) -> &str) -> Vec<Group> {
+    let mut groups: Vec<Group> = Vec::new();
+    for ((label, coop), (_, flops)) in plan.paths().zip(plan.dispatch_flops()) {
+        let name = key(label);
+        let i = match groups.iter().position(|g| g.name == name) {
+            Some(i) => i,
+            None => {
+                groups.push(Group {
+                    name: name.to_string(),
+                    ..Default::default()
+                });
+                groups.len() - 1
+            }
+        };
+        groups[i].dispatches += 1;
+        groups[i].coop += coop as usize;
+        groups[i].flops += flops;
+    }
+    groups
 }
 
 /// Three significant digits, however small (a CPU adapter's FPS is far below 1).
@@ -139,29 +166,17 @@ fn run(a: &Args) -> Result<()> {
     if !ctx.has_timestamps() {
         notes.push("the adapter has no timestamp queries: no per-stage GPU times".into());
     }
-    // Stages in the order the frame runs them, with their dispatches and how many of
-    // those ran on cooperative matrices.
-    let mut stages: Vec<Stage> = Vec::new();
-    for (label, coop) in engine.model.plan.paths() {
-        let name = stage_of(label);
-        let i = match stages.iter().position(|s| s.name == name) {
-            Some(i) => i,
-            None => {
-                stages.push(Stage {
-                    name: name.to_string(),
-                    ..Default::default()
-                });
-                stages.len() - 1
-            }
-        };
-        stages[i].dispatches += 1;
-        stages[i].coop += coop as usize;
-    }
+    // Stages and op kinds in the order the frame first runs them, with their dispatches,
+    // how many of those ran on cooperative matrices, and their FLOPs.
+    let mut stages = group(&engine.model.plan, stage_of);
+    let mut ops = group(&engine.model.plan, op_of);
     let mut profiled = |engine: &Engine| -> Result<()> {
         engine.model.write_inputs(&ctx)?;
-        for (name, ms) in engine.model.plan.run_profiled_stages(&ctx)? {
-            if let Some(s) = stages.iter_mut().find(|s| s.name == name) {
-                s.ms = ms;
+        for (label, ms) in engine.model.plan.run_profiled(&ctx)? {
+            for (groups, key) in [(&mut stages, stage_of(&label)), (&mut ops, op_of(&label))] {
+                if let Some(g) = groups.iter_mut().find(|g| g.name == key) {
+                    g.ms += ms;
+                }
             }
         }
         engine.read()?;
@@ -187,8 +202,13 @@ fn run(a: &Args) -> Result<()> {
     frame_s.sort_by(f64::total_cmp);
     let median = percentile(&frame_s, 0.5);
     let p90 = percentile(&frame_s, 0.9);
-    let gpu_total: f64 = stages.iter().map(|s| s.ms).sum();
     let coop_total: usize = stages.iter().map(|s| s.coop).sum();
+    let dispatches = engine.model.plan.dispatches();
+    // The frame's effective rate against the adapter's GEMM rate on the same path,
+    // measured now, in this run.
+    let flops = engine.model.plan.flops();
+    let frame_gflops = flops as f64 / median / 1e9;
+    let gemm = probe::gemm(&ctx, 3)?;
 
     let report = serde_json::json!({
         "config": c.name,
@@ -199,7 +219,16 @@ fn run(a: &Args) -> Result<()> {
         "backend": format!("{:?}", ctx.info.backend),
         "frame": { "height": h, "width": w, "normals": "depth + D2NT v3" },
         "build_s": build_s,
-        "dispatches_per_frame": engine.model.plan.dispatches(),
+        "dispatches_per_frame": dispatches,
+        "gflop_per_frame": flops as f64 / 1e9,
+        "effective_gflops": frame_gflops,
+        "gemm_probe": {
+            "shape": format!("{}x{} @ {}x{}", probe::SHAPE.0, probe::SHAPE.1, probe::SHAPE.1, probe::SHAPE.2),
+            "path": gemm.path,
+            "gflops": gemm.gflops,
+            "clock": format!("{:?}", gemm.clock),
+        },
+        "effective_to_gemm": frame_gflops / gemm.gflops,
         "coop_dispatches_per_frame": coop_total,
         "gemm_path": ctx.coop_reason,
         "gpu_memory_bytes": memory,
@@ -210,15 +239,8 @@ fn run(a: &Args) -> Result<()> {
         "median_frame_ms": median * 1e3,
         "p90_frame_ms": p90 * 1e3,
         "host_encode_ms": percentile(&encode_ms, 0.5),
-        "stages": stages
-            .iter()
-            .map(|s| serde_json::json!({
-                "stage": s.name,
-                "gpu_ms": profile.then_some(s.ms),
-                "dispatches": s.dispatches,
-                "coop_dispatches": s.coop,
-            }))
-            .collect::<Vec<_>>(),
+        "stages": groups_json("stage", &stages, profile, dispatches),
+        "ops": groups_json("op", &ops, profile, dispatches),
         "notes": notes,
     });
     if a.json {
@@ -237,12 +259,28 @@ fn run(a: &Args) -> Result<()> {
     }
     println!(
         "plan: built in {build_s:.1} s, {} dispatches per frame ({coop_total} on cooperative matrices), {:.1} MiB of GPU memory",
-        engine.model.plan.dispatches(),
+        dispatches,
         memory as f64 / (1 << 20) as f64
     );
     println!("GEMM path: {}", ctx.coop_reason);
+    println!(
+        "work: {:.1} GFLOP per frame (matrix products, convolutions and attention's two \
+         products, 2 per multiply-add)",
+        flops as f64 / 1e9
+    );
     println!("frames: {warmup} warm-up, {frames} timed (upload + GPU + reading the map back)");
     print_fps(median, p90);
+    println!(
+        "effective rate: {} GFLOPS, against {} GFLOPS of the GEMM probe ({}x{} @ {}x{}, {}): {:.2}",
+        sig3(frame_gflops),
+        sig3(gemm.gflops),
+        probe::SHAPE.0,
+        probe::SHAPE.1,
+        probe::SHAPE.1,
+        probe::SHAPE.2,
+        gemm.path,
+        frame_gflops / gemm.gflops
+    );
     println!(
         "host encode per frame: {:.2} ms (recording the commands; uploads are in the frame time)",
         percentile(&encode_ms, 0.5)
@@ -252,32 +290,94 @@ fn run(a: &Args) -> Result<()> {
     } else {
         println!("dispatches per stage:");
     }
+    print_groups("stage", &stages, profile, dispatches);
+    if profile {
+        println!("GPU ms per op kind (the same frame):");
+        let mut by_time: Vec<&Group> = ops.iter().collect();
+        by_time.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        print_groups("op", &by_time, profile, dispatches);
+    }
+    Ok(())
+}
+
+/// `groups` for the JSON report, each named under `what`.
+fn groups_json(
+    what: &str,
+    groups: &[Group],
+    profile: bool,
+    dispatches: usize,
+) -> serde_json::Value {
+    let rows = groups.iter().map(|g| {
+        serde_json::json!({
+            what: g.name,
+            "gpu_ms": profile.then_some(g.ms),
+            "gflop": g.flops as f64 / 1e9,
+            "effective_gflops": (profile && g.flops > 0).then(|| gflops(g.flops, g.ms)),
+            "dispatches": g.dispatches,
+            "dispatch_share": g.dispatches as f64 / dispatches as f64,
+            "coop_dispatches": g.coop,
+        })
+    });
+    rows.collect()
+}
+
+/// GFLOPS of `flops` in `ms`.
+fn gflops(flops: u64, ms: f64) -> f64 {
+    flops as f64 / (ms / 1e3) / 1e9
+}
+
+/// A table of `groups` with a total row: GPU ms and share where `profile`, GFLOP,
+/// effective GFLOPS, dispatches and their share of `dispatches`, cooperative ones.
+fn print_groups<G: std::borrow::Borrow<Group>>(
+    what: &str,
+    groups: &[G],
+    profile: bool,
+    dispatches: usize,
+) {
     println!(
-        "  {:<14} {:>10}  {:>6}  {:>10}  {:>5}",
-        "stage", "ms", "share", "dispatches", "coop"
+        "  {what:<16} {:>10}  {:>6}  {:>8}  {:>8}  {:>10}  {:>6}  {:>5}",
+        "ms", "share", "GFLOP", "GFLOPS", "dispatches", "share", "coop"
     );
-    for s in &stages {
-        let name = if s.name.is_empty() {
+    let gpu_total: f64 = groups.iter().map(|g| g.borrow().ms).sum();
+    let flops: u64 = groups.iter().map(|g| g.borrow().flops).sum();
+    let rate = |flops: u64, ms: f64| match (profile, flops) {
+        (true, f) if f > 0 => sig3(gflops(f, ms)),
+        _ => "-".into(),
+    };
+    for g in groups {
+        let g = g.borrow();
+        let name = if g.name.is_empty() {
             "(other)"
         } else {
-            &s.name
+            &g.name
         };
         let (ms, share) = match profile {
             true => (
-                format!("{:.2}", s.ms),
-                format!("{:.1}%", 100.0 * s.ms / gpu_total),
+                format!("{:.2}", g.ms),
+                format!("{:.1}%", 100.0 * g.ms / gpu_total),
             ),
             false => ("-".into(), "-".into()),
         };
         println!(
-            "  {name:<14} {ms:>10}  {share:>6}  {:>10}  {:>5}",
-            s.dispatches, s.coop
+            "  {name:<16} {ms:>10}  {share:>6}  {:>8.2}  {:>8}  {:>10}  {:>5.1}%  {:>5}",
+            g.flops as f64 / 1e9,
+            rate(g.flops, g.ms),
+            g.dispatches,
+            100.0 * g.dispatches as f64 / dispatches as f64,
+            g.coop
         );
     }
-    if profile {
-        println!("  {:<14} {gpu_total:>10.2}", "total");
-    }
-    Ok(())
+    let ms = match profile {
+        true => format!("{gpu_total:.2}"),
+        false => "-".into(),
+    };
+    println!(
+        "  {:<16} {ms:>10}  {:>6}  {:>8.2}  {:>8}  {dispatches:>10}",
+        "total",
+        "",
+        flops as f64 / 1e9,
+        rate(flops, gpu_total)
+    );
 }
 
 /// The CPU reference's frame rate: `--backend cpu`, or `auto` without a GPU.

@@ -11,7 +11,7 @@ pub mod tensor;
 pub mod timing;
 
 pub use context::GpuContext;
-pub use plan::{stage_of, Bind, Plan, PlanBuilder, TensorId};
+pub use plan::{op_of, stage_of, Bind, Plan, PlanBuilder, TensorId};
 pub use shader::ShaderSource;
 pub use tensor::GpuTensor;
 

@@ -56,11 +56,18 @@ struct Pending {
     src: ShaderSource,
     binds: Vec<Bind>,
     groups: [u32; 3],
+    flops: u64,
 }
 
 /// The stage of a dispatch label made under [`PlanBuilder::set_stage`] (`""` if none).
 pub fn stage_of(label: &str) -> &str {
     label.split_once('/').map_or("", |(s, _)| s)
+}
+
+/// The op of a dispatch label, `matmul` of `backbone.rgb/matmul(x, w)`.
+pub fn op_of(label: &str) -> &str {
+    let op = label.split_once('/').map_or(label, |(_, op)| op);
+    op.split_once('(').map_or(op, |(name, _)| name).trim()
 }
 
 /// Records tensors and dispatches; [`PlanBuilder::finish`] turns them into a [`Plan`].
@@ -216,8 +223,18 @@ impl<'c> PlanBuilder<'c> {
             src,
             binds,
             groups,
+            flops: 0,
         });
         Ok(())
+    }
+
+    /// Credits the dispatch recorded last with `flops` floating-point operations, 2 per
+    /// multiply-add: what matrix products, convolutions and attention call after their
+    /// dispatch, for [`Plan::flops`].
+    pub fn count_flops(&mut self, flops: usize) {
+        if let Some(p) = self.pending.last_mut() {
+            p.flops += flops as u64;
+        }
     }
 
     /// Lifetimes of the temporaries, in dispatch indices; `None` for unused ones.
@@ -404,6 +421,7 @@ impl<'c> PlanBuilder<'c> {
         Ok(Step {
             label: p.label.clone(),
             coop: p.src.is_coop(),
+            flops: p.flops,
             pipeline,
             bind_group,
             groups: p.groups,
@@ -416,6 +434,8 @@ pub(crate) struct Step {
     pub label: String,
     /// Whether the kernel runs on cooperative matrices.
     pub coop: bool,
+    /// Credited by [`PlanBuilder::count_flops`].
+    pub flops: u64,
     pipeline: Arc<Pipeline>,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
@@ -539,6 +559,17 @@ impl Plan {
     /// order (the order of [`Plan::run_profiled`]'s times).
     pub fn paths(&self) -> impl Iterator<Item = (&str, bool)> {
         self.steps.iter().map(|s| (s.label.as_str(), s.coop))
+    }
+
+    /// Each dispatch's label and FLOPs (2 per multiply-add of the matrix products,
+    /// convolutions and attention; 0 for every other op), in run order.
+    pub fn dispatch_flops(&self) -> impl Iterator<Item = (&str, u64)> {
+        self.steps.iter().map(|s| (s.label.as_str(), s.flops))
+    }
+
+    /// FLOPs of one run: the sum of [`Plan::dispatch_flops`].
+    pub fn flops(&self) -> u64 {
+        self.steps.iter().map(|s| s.flops).sum()
     }
 
     /// Number of dispatches per run.

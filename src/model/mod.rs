@@ -9,6 +9,8 @@ pub mod context_decoder;
 pub mod cpu;
 pub mod dump;
 pub mod encoder;
+#[cfg(test)]
+pub(crate) mod flops_tests;
 pub mod frame;
 #[cfg(test)]
 pub(crate) mod golden_tests;

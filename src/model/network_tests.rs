@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use super::*;
 use crate::model::backend::Backend;
 use crate::model::cpu::CpuBackend;
+use crate::model::flops_tests;
 use crate::model::frame::{self, Frame, NormalSource};
 use crate::model::golden_tests as golden;
 use crate::model::gpu::GpuBackend;
@@ -87,6 +88,7 @@ pub(crate) fn gpu_frame_with(
     );
     // Every GEMM with f16 operands takes the cooperative core where the adapter has one.
     assert_eq!(coop > 0, ctx.coop.is_some(), "{}", ctx.coop_reason);
+    check_flops(c, &model.plan);
     model.plan.poison(ctx);
     if ctx.has_timestamps() {
         // The frame itself, timed per dispatch: GPU milliseconds per stage, for the record.
@@ -98,6 +100,24 @@ pub(crate) fn gpu_frame_with(
         model.run(ctx).unwrap();
     }
     model.read_dumps(ctx).unwrap()
+}
+
+/// The plan's FLOP counter (what `otdrive-bench` reports) against the closed-form count
+/// from the config, stage by stage.
+fn check_flops(c: &Config, plan: &crate::gpu::Plan) {
+    let mut counted: Vec<(&str, u64)> = Vec::new();
+    for (label, f) in plan.dispatch_flops().filter(|&(_, f)| f > 0) {
+        let stage = crate::gpu::stage_of(label);
+        match counted.iter_mut().find(|(s, _)| *s == stage) {
+            Some(e) => e.1 += f,
+            None => counted.push((stage, f)),
+        }
+    }
+    let mut want = flops_tests::flops_by_stage(c);
+    counted.sort();
+    want.sort();
+    assert_eq!(counted, want, "FLOPs per stage: plan, config");
+    assert_eq!(plan.flops(), flops_tests::flops_from_config(c));
 }
 
 pub(crate) fn cpu_frame(c: &Config, w: &Weights, input: &Input) -> Dumps {

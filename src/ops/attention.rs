@@ -224,6 +224,8 @@ pub fn attention(
         _ => [sq[0].div_ceil(64) as u32, h as u32, 1],
     };
     pb.dispatch(&label, src, binds, groups)?;
+    // q . k and p . v over every head, hidden keys included.
+    pb.count_flops(4 * sq[0] * sk[0] * sq[1]);
     Ok(o)
 }
 

@@ -120,6 +120,7 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
     let binds = ep.binds(&params, x, w, y);
     let src = ep.define(source(opt.variant, opt.out_tokens, t, ty));
     pb.dispatch(&label, src, binds, opt.variant.groups(cout, ho * wo, 1))?;
+    pb.count_flops(2 * cout * ho * wo * cin * sw[2] * sw[3]);
     Ok(y)
 }
 

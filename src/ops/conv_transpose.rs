@@ -64,6 +64,7 @@ pub fn conv_transpose(
     let binds = epilogue.binds(&[cin, h, wd, cout, s], x, w, y);
     let src = epilogue.define(source(variant, t));
     pb.dispatch(&label, src, binds, variant.groups(cout * s * s, h * wd, 1))?;
+    pb.count_flops(2 * cin * cout * s * s * h * wd);
     Ok(y)
 }
 

@@ -41,6 +41,15 @@ impl Variant {
         }
     }
 
+    /// A short name for reports: `plain`, `tiled`, `coop16`.
+    pub fn name(self) -> String {
+        match self {
+            Variant::Plain => "plain".into(),
+            Variant::Tiled => "tiled".into(),
+            Variant::Coop(c) => format!("coop{}", c.size),
+        }
+    }
+
     pub fn entry(self) -> &'static str {
         match self {
             Variant::Plain => "gemm_plain",

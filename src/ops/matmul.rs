@@ -111,6 +111,7 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let params = [m, n, k, m * k, if batched { k * n } else { 0 }, m * n];
     let binds = ep.binds(&params, a, b, c);
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
+    pb.count_flops(2 * batch * m * n * k);
     Ok(c)
 }
 

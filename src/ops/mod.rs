@@ -16,6 +16,7 @@ pub mod layer_norm;
 pub mod layout;
 pub mod matmul;
 pub mod preprocess;
+pub mod probe;
 pub mod resize;
 pub mod rope;
 pub mod rows;
