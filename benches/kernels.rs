@@ -6,7 +6,10 @@
 //!     cargo bench --bench kernels -- matmul       # cases whose name contains "matmul"
 //!     cargo bench --bench kernels -- --iters 10   # more timed runs per case (default 3)
 //!
-//! The best GEMM rate printed last is this adapter's roofline for the model's figures.
+//! The best GEMM rate printed last is this adapter's roofline for the model's figures;
+//! the memory-bound kernels' GB/s are also given as a share of the copy kernel's
+//! (`layout::slice_rows`, run first in every invocation), and the adapter's own buffer
+//! copy is printed above them.
 
 use otdrive::gpu::timing::{measure, Clock};
 use otdrive::gpu::{GpuContext, PlanBuilder, TensorId};
@@ -18,6 +21,7 @@ use otdrive::ops::elementwise::{binary, Binary};
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
 use otdrive::ops::layer_norm::layer_norm;
+use otdrive::ops::layout::slice_rows;
 use otdrive::ops::matmul::{matmul, Matmul};
 use otdrive::ops::resize::{resize, Mode};
 use otdrive::ops::softmax::softmax;
@@ -145,6 +149,17 @@ fn gemm_cases() -> Vec<GemmCase> {
 fn cases() -> Vec<Case> {
     let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
     vec![
+        // First: the copy bandwidth the memory-bound kernels are set against.
+        Case {
+            name: "copy",
+            shape: "12300x1025",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 12300.0 * 1025.0,
+            build: |pb, _| {
+                let x = input(pb, &[12300, 1025]);
+                slice_rows(pb, x, 0, 12300).unwrap()
+            },
+        },
         Case {
             name: "attention rows",
             shape: "1025x1025, 12x64",
@@ -277,6 +292,35 @@ fn cases() -> Vec<Case> {
     ]
 }
 
+/// The adapter's own copy rate, GB/s (bytes read plus written): `copy_buffer_to_buffer`
+/// of 50 MB, the median of `iters` wall-clock runs from submit to completion.
+fn buffer_copy_gbs(ctx: &GpuContext, iters: usize) -> f64 {
+    let bytes = 2 * 12300 * 1025 * 2; // the copy case's f16 [12300, 1025], rounded to 4
+    let buffer = |usage| {
+        ctx.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("bench.copy"),
+            size: bytes,
+            usage,
+            mapped_at_creation: false,
+        })
+    };
+    let src = buffer(wgpu::BufferUsages::COPY_SRC);
+    let dst = buffer(wgpu::BufferUsages::COPY_DST);
+    let mut times = Vec::new();
+    for i in 0..=iters {
+        let t = std::time::Instant::now();
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&src, 0, &dst, 0, bytes);
+        ctx.queue.submit([enc.finish()]);
+        ctx.wait().unwrap();
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64()); // the first is a warm-up
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    2.0 * bytes as f64 / times[times.len() / 2] / 1e9
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut iters = 3;
@@ -302,8 +346,8 @@ fn main() {
     );
     println!("timed runs per case: {iters} (median)\n");
     println!(
-        "{:<20} {:<26} {:>11} {:>9} {:>9}",
-        "kernel", "shape", "ms", "GFLOPS", "GB/s"
+        "{:<20} {:<26} {:>11} {:>9} {:>9} {:>8}",
+        "kernel", "shape", "ms", "GFLOPS", "GB/s", "of copy"
     );
     let mut rng = Rng::new(1);
     let mut best: Option<(f64, String)> = None;
@@ -332,9 +376,15 @@ fn main() {
             }
         }
     }
+    let adapter_copy = buffer_copy_gbs(&ctx, iters);
+    println!(
+        "{:<20} {:<26} {:>11} {:>9} {adapter_copy:>9.2} {:>8}",
+        "copy_buffer_to_buffer", "50 MB", "-", "-", "-"
+    );
+    let mut copy_gbs: Option<f64> = None;
     for c in cases()
         .iter()
-        .filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
+        .filter(|c| c.name == "copy" || filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
     {
         let mut pb = PlanBuilder::new(&ctx);
         let out = (c.build)(&mut pb, &mut rng);
@@ -345,14 +395,19 @@ fn main() {
         let s = m.median_ms / 1e3;
         let gflops = (c.flops > 0.0).then(|| c.flops / s / 1e9);
         let gbs = (c.bytes > 0.0).then(|| c.bytes / s / 1e9);
+        if c.name == "copy" {
+            copy_gbs = gbs;
+        }
+        let of_copy = gbs.zip(copy_gbs).map(|(g, c)| g / c);
         let show = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.2}"));
         println!(
-            "{:<20} {:<26} {:>11.3} {:>9} {:>9}",
+            "{:<20} {:<26} {:>11.3} {:>9} {:>9} {:>8}",
             c.name,
             c.shape,
             m.median_ms,
             show(gflops),
-            show(gbs)
+            show(gbs),
+            show(of_copy)
         );
     }
     println!("\nclock: {clock:?}");
