@@ -3,7 +3,7 @@
 //!
 //! ```no_run
 //! use otdrive::{Engine, GpuContext, model::frame::Frame, model::weights::Weights};
-//! let ctx = GpuContext::new()?;
+//! let ctx = std::sync::Arc::new(GpuContext::new()?);
 //! let weights = Weights::load(std::path::Path::new("weights/otdrive.safetensors"))?;
 //! let frame = Frame::synthetic(720, 1280, 0);
 //! let mut engine = Engine::new(&ctx, &weights, &frame)?;
@@ -11,6 +11,8 @@
 //! println!("traversable share {:.3}", out.traversable_share());
 //! # Ok::<(), otdrive::Error>(())
 //! ```
+
+use std::sync::Arc;
 
 use crate::config::Config;
 use crate::error::{Error, Result};
@@ -45,6 +47,64 @@ impl Output {
         let n = self.prob.shape[1] * self.prob.shape[2];
         (0..n).filter(|&i| self.traversable(i)).count() as f64 / n as f64
     }
+
+    /// The frame's (height, width).
+    pub fn size(&self) -> (usize, usize) {
+        (self.prob.shape[1], self.prob.shape[2])
+    }
+
+    fn check_len(&self, what: &str, len: usize, per_pixel: usize) -> Result<usize> {
+        let (h, w) = self.size();
+        match len == h * w * per_pixel {
+            true => Ok(h * w),
+            false => Err(Error::Input(format!(
+                "{what}: a buffer of {len} for a {w}x{h} frame, which needs {}",
+                h * w * per_pixel
+            ))),
+        }
+    }
+
+    /// The traversable probability (channel 1), row-major [H, W], into `out`.
+    pub fn probability_into(&self, out: &mut [f32]) -> Result<()> {
+        let n = self.check_len("probability", out.len(), 1)?;
+        out.copy_from_slice(&self.prob.data[n..2 * n]);
+        Ok(())
+    }
+
+    /// The traversable decision as mono8, row-major [H, W]: 255 where channel 1 >
+    /// channel 0, else 0.
+    pub fn mask_into(&self, out: &mut [u8]) -> Result<()> {
+        self.check_len("mask", out.len(), 1)?;
+        for (i, o) in out.iter_mut().enumerate() {
+            *o = if self.traversable(i) { 255 } else { 0 };
+        }
+        Ok(())
+    }
+
+    /// The frame's RGB [H, W, 3] (0..255, as `Frame::rgb`) with the traversable area
+    /// tinted green, into `out` as packed RGB8 [H, W, 3].
+    pub fn overlay_into(&self, rgb: &HostTensor, out: &mut [u8]) -> Result<()> {
+        let n = self.check_len("overlay", out.len(), 3)?;
+        if rgb.data.len() != 3 * n {
+            return Err(Error::Input(format!(
+                "overlay: an RGB frame of {:?} for a map of {:?}",
+                rgb.shape,
+                self.size()
+            )));
+        }
+        for (i, (px, o)) in rgb.data.chunks(3).zip(out.chunks_mut(3)).enumerate() {
+            let green = self.traversable(i);
+            for c in 0..3 {
+                let tint = match (green, c) {
+                    (true, 1) => 255.0,
+                    (true, _) => 0.0,
+                    (false, _) => px[c],
+                };
+                o[c] = (0.55 * px[c] + 0.45 * tint).round() as u8;
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What a plan is specialised to: rebuilding is needed when any of it changes.
@@ -69,13 +129,40 @@ fn template(f: &Frame) -> Template {
 }
 
 /// A built network on one GPU context; see the module doc.
-pub struct Engine<'c> {
-    ctx: &'c GpuContext,
+///
+/// An engine is `Send`: build it on one thread and drive it from another. Its methods
+/// take `&mut self`, so one engine serves one thread at a time; several engines (one
+/// per camera) may share one [`GpuContext`] from several threads, since wgpu's device
+/// and queue are thread-safe.
+pub struct Engine {
+    ctx: Arc<GpuContext>,
     pub config: Config,
     pub model: GpuModel,
     template: Template,
-    /// The outputs' read-back, made once: [`OUTPUTS`] in order.
-    outputs: ReadBack,
+    /// The outputs' read-backs, made once ([`OUTPUTS`] in order), one per frame in
+    /// flight, and the ticket each one holds.
+    slots: Vec<(ReadBack, Option<u64>)>,
+    next_ticket: u64,
+}
+
+/// Frames an engine keeps in flight at most: [`Engine::submit`] refuses a third until
+/// one is waited for.
+pub const IN_FLIGHT: usize = 2;
+
+/// A submitted frame, redeemed once by [`Engine::wait`].
+#[derive(Debug, PartialEq, Eq, Hash)]
+pub struct Ticket(u64);
+
+impl Ticket {
+    /// The ticket's number (increasing from 1 per engine), for the C ABI.
+    pub fn id(&self) -> u64 {
+        self.0
+    }
+
+    /// The ticket numbered `id`; [`Engine::wait`] refuses any it did not hand out.
+    pub fn from_id(id: u64) -> Ticket {
+        Ticket(id)
+    }
 }
 
 /// The dumps a frame's [`Output`] is read from.
@@ -107,12 +194,12 @@ pub fn check_frame_size(h: usize, w: usize, limit: u64, adapter: &str) -> Result
     })
 }
 
-impl<'c> Engine<'c> {
+impl Engine {
     /// Builds the plan for frames shaped like `frame` (size, normals or depth, and the
     /// depth's intrinsics and D2NT version). Weights are uploaded once, as f16. A frame
     /// larger than the adapter's buffers take is refused first ([`Error::FrameTooLarge`]),
     /// before any GPU call.
-    pub fn new(ctx: &'c GpuContext, weights: &Weights, frame: &Frame) -> Result<Self> {
+    pub fn new(ctx: &Arc<GpuContext>, weights: &Weights, frame: &Frame) -> Result<Self> {
         let config = weights
             .config
             .clone()
@@ -122,13 +209,16 @@ impl<'c> Engine<'c> {
         let mut g = GpuBackend::new(ctx, weights);
         frame::forward(&mut g, &config, frame)?;
         let model = g.finish()?;
-        let outputs = model.read_back(ctx, &OUTPUTS)?;
+        let slots = (0..IN_FLIGHT)
+            .map(|_| Ok((model.read_back(ctx, &OUTPUTS)?, None)))
+            .collect::<Result<_>>()?;
         Ok(Engine {
-            ctx,
+            ctx: Arc::clone(ctx),
             config,
             model,
             template: template(frame),
-            outputs,
+            slots,
+            next_ticket: 1,
         })
     }
 
@@ -138,39 +228,95 @@ impl<'c> Engine<'c> {
         template(frame) == self.template
     }
 
-    /// Uploads `frame`, runs the plan (one submit) and reads the output.
-    pub fn run(&mut self, frame: &Frame) -> Result<Output> {
-        self.submit(frame)?;
-        self.read()
+    /// The context the engine runs on.
+    pub fn context(&self) -> &Arc<GpuContext> {
+        &self.ctx
     }
 
-    /// Uploads `frame` and submits the plan without waiting.
-    pub fn submit(&mut self, frame: &Frame) -> Result<()> {
+    /// Uploads `frame`, runs the plan and reads the output: [`Engine::submit`], then
+    /// [`Engine::wait`].
+    pub fn run(&mut self, frame: &Frame) -> Result<Output> {
+        let t = self.submit(frame)?;
+        self.wait(t)
+    }
+
+    /// Uploads `frame`, submits the plan and the copy of its outputs, and returns at
+    /// once. Up to [`IN_FLIGHT`] frames may be submitted before the first is waited for;
+    /// the upload and read-back of one then overlap the GPU work of the other.
+    pub fn submit(&mut self, frame: &Frame) -> Result<Ticket> {
         if !self.fits(frame) {
-            return Err(Error::Config(format!(
+            return Err(Error::Input(format!(
                 "this engine was built for {:?}; frame is {:?}: build another Engine",
                 self.template,
                 template(frame)
             )));
         }
+        let slot = self
+            .slots
+            .iter()
+            .position(|(_, t)| t.is_none())
+            .ok_or_else(|| {
+                Error::Input(format!(
+                    "{IN_FLIGHT} frames are already in flight: wait for one before submitting another"
+                ))
+            })?;
         self.model.set_input("frame.rgb", &frame.rgb)?;
         match &frame.normal {
             NormalSource::Png(t) => self.model.set_input("frame.normal", t)?,
             NormalSource::Depth { depth, .. } => self.model.set_input("frame.depth", depth)?,
         }
-        self.model.run(self.ctx)
+        self.model.run(&self.ctx)?;
+        self.slots[slot].0.start(&self.ctx)?;
+        let ticket = self.next_ticket;
+        self.next_ticket += 1;
+        self.slots[slot].1 = Some(ticket);
+        Ok(Ticket(ticket))
     }
 
-    /// Reads the last submitted frame's output (waits for it).
-    pub fn read(&self) -> Result<Output> {
-        let mut v = self.outputs.read(self.ctx)?.into_iter();
-        let mut next = || v.next().expect("one tensor per name in OUTPUTS");
-        Ok(Output {
-            prob: next(),
-            weather: next().data,
-            light: next().data,
-            road: next().data,
-        })
+    /// Waits for the frame of `ticket` (not for frames submitted after it) and returns
+    /// its output. A ticket already waited for, or from another engine, is an error.
+    pub fn wait(&mut self, ticket: Ticket) -> Result<Output> {
+        let slot = self
+            .slots
+            .iter()
+            .position(|(_, t)| *t == Some(ticket.0))
+            .ok_or_else(|| {
+                Error::Input(format!(
+                    "ticket {} is not in flight on this engine (already waited for, or another engine's)",
+                    ticket.0
+                ))
+            })?;
+        self.slots[slot].1 = None;
+        let v = self.slots[slot].0.finish(&self.ctx)?;
+        Ok(output(v))
+    }
+
+    /// Reads the outputs as the work submitted so far leaves them (after a profiled
+    /// run, say), through a free slot; an error while [`IN_FLIGHT`] frames are in flight.
+    pub fn read(&mut self) -> Result<Output> {
+        let (rb, _) = self
+            .slots
+            .iter_mut()
+            .find(|(_, t)| t.is_none())
+            .ok_or_else(|| Error::Input("every read-back is in flight".into()))?;
+        Ok(output(rb.read(&self.ctx)?))
+    }
+
+    /// Frames submitted and not yet waited for.
+    pub fn in_flight(&self) -> usize {
+        self.slots.iter().filter(|(_, t)| t.is_some()).count()
+    }
+}
+
+/// An [`Output`] from the tensors of [`OUTPUTS`], in order.
+fn output(v: Vec<HostTensor>) -> Output {
+    let mut v = v.into_iter();
+    let mut next = || v.next().expect("one tensor per name in OUTPUTS");
+    Output {
+        prob: next(),
+        weather: next().data,
+        light: next().data,
+        road: next().data,
     }
 }
 
@@ -179,6 +325,90 @@ mod tests {
     use super::*;
     use crate::model::network;
     use crate::testing::gpu;
+
+    fn input_message(e: Error) -> String {
+        match e {
+            Error::Input(m) => m,
+            e => panic!("not Error::Input: {e:?}"),
+        }
+    }
+
+    #[test]
+    fn two_frames_in_flight_give_what_one_at_a_time_gives_and_tickets_are_checked() {
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &network::specs(&c), 3);
+        let frames = [1, 2, 3].map(|s| Frame::synthetic(45, 80, s));
+        let mut e = Engine::new(gpu(), &weights, &frames[0]).unwrap();
+        let want: Vec<Output> = frames.iter().map(|f| e.run(f).unwrap()).collect();
+        // Two in flight, redeemed out of order; a third is refused until one is.
+        let t1 = e.submit(&frames[0]).unwrap();
+        let t2 = e.submit(&frames[1]).unwrap();
+        assert_eq!(e.in_flight(), 2);
+        let m = input_message(e.submit(&frames[2]).unwrap_err());
+        assert!(m.contains("2 frames are already in flight"), "{m}");
+        let id2 = t2.id();
+        let got2 = e.wait(t2).unwrap();
+        let t3 = e.submit(&frames[2]).unwrap();
+        let got1 = e.wait(t1).unwrap();
+        let got3 = e.wait(t3).unwrap();
+        for (got, want) in [(&got1, &want[0]), (&got2, &want[1]), (&got3, &want[2])] {
+            assert_eq!(got.prob.data, want.prob.data);
+            assert_eq!(got.road, want.road);
+        }
+        // A ticket waited for, or never handed out, is refused.
+        for id in [id2, 99] {
+            let m = input_message(e.wait(Ticket::from_id(id)).unwrap_err());
+            assert!(m.contains(&format!("ticket {id} is not in flight")), "{m}");
+        }
+        assert_eq!(e.in_flight(), 0);
+        // A frame of another size is refused before anything is submitted.
+        let m = input_message(e.submit(&Frame::synthetic(46, 80, 1)).unwrap_err());
+        assert!(m.contains("build another Engine"), "{m}");
+    }
+
+    #[test]
+    fn an_engine_moves_to_another_thread_and_fills_caller_buffers() {
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &network::specs(&c), 3);
+        let frame = Frame::synthetic(45, 80, 4);
+        let mut e = Engine::new(gpu(), &weights, &frame).unwrap();
+        let want = e.run(&frame).unwrap();
+        let f = frame.clone();
+        let got = std::thread::spawn(move || e.run(&f).unwrap())
+            .join()
+            .unwrap();
+        assert_eq!(got.prob.data, want.prob.data);
+        // Caller buffers, poisoned first.
+        let n = 45 * 80;
+        let mut p = vec![f32::NAN; n];
+        got.probability_into(&mut p).unwrap();
+        assert_eq!(p, got.prob.data[n..2 * n]);
+        let mut mono = vec![7u8; n];
+        got.mask_into(&mut mono).unwrap();
+        for (i, &m) in mono.iter().enumerate() {
+            assert_eq!(m, if got.traversable(i) { 255 } else { 0 });
+        }
+        let mut rgb = vec![7u8; 3 * n];
+        got.overlay_into(&frame.rgb, &mut rgb).unwrap();
+        // A traversable pixel is 55% itself and 45% green; any other is itself.
+        for i in [0, n / 2, n - 1] {
+            let px = &frame.rgb.data[3 * i..3 * i + 3];
+            let green = got.traversable(i);
+            for ch in 0..3 {
+                let tint = [px[ch], [0.0, 255.0, 0.0][ch]][green as usize];
+                assert_eq!(rgb[3 * i + ch], (0.55 * px[ch] + 0.45 * tint).round() as u8);
+            }
+        }
+        let m = input_message(got.mask_into(&mut mono[1..]).unwrap_err());
+        assert!(
+            m.contains("mask: a buffer of 3599 for a 80x45 frame, which needs 3600"),
+            "{m}"
+        );
+        let m = input_message(got.probability_into(&mut p[..10]).unwrap_err());
+        assert!(m.contains("needs 3600"), "{m}");
+        let m = input_message(got.overlay_into(&frame.rgb, &mut rgb[..9]).unwrap_err());
+        assert!(m.contains("needs 10800"), "{m}");
+    }
 
     /// Each input's and intermediate's bytes in a tiny plan for a frame of `h` x `w`.
     fn plan_bytes(w8: &Weights, h: usize, w: usize) -> Vec<(String, u64)> {
@@ -267,7 +497,7 @@ mod tests {
         let weights = Weights::synthetic(&c, &network::specs(&c), 2);
         let frame = Frame::synthetic(45, 80, 0);
         // A context of its own: the shared one must outlive this test.
-        let ctx = GpuContext::new().unwrap();
+        let ctx = Arc::new(GpuContext::new().unwrap());
         let mut engine = Engine::new(&ctx, &weights, &frame).unwrap();
         let want = engine.run(&frame).unwrap();
         ctx.device.destroy();
@@ -275,7 +505,7 @@ mod tests {
         assert!(matches!(e, Error::DeviceLost { .. }), "{e:?}");
         assert!(e.to_string().contains("new GpuContext"), "{e}");
         drop(engine);
-        let fresh = GpuContext::new().unwrap();
+        let fresh = Arc::new(GpuContext::new().unwrap());
         let got = Engine::new(&fresh, &weights, &frame)
             .unwrap()
             .run(&frame)

@@ -46,6 +46,11 @@ pub enum Error {
         max_width: usize,
         max_height: usize,
     },
+    /// A buffer, size or option the caller passed is not what it must be (a camera
+    /// buffer shorter than its rows, a frame of another size than the engine's, a null
+    /// pointer through the C ABI); the message names it.
+    #[error("input: {0}")]
+    Input(String),
     /// A file could not be read, decoded or written; the message names it.
     #[error("{0}")]
     Io(String),

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use image::{GrayImage, ImageBuffer, Rgb, RgbImage};
+use image::{GrayImage, ImageBuffer, RgbImage};
 
 use crate::engine::Output;
 use crate::error::{Error, Result};
@@ -162,14 +162,10 @@ where
 
 /// The traversable decision as a mono8 PNG: 255 where channel 1 > channel 0, else 0.
 pub fn save_decision_png(out: &Output, path: &Path) -> Result<()> {
-    let (h, w) = (out.prob.shape[1], out.prob.shape[2]);
-    let img = GrayImage::from_fn(w as u32, h as u32, |x, y| {
-        image::Luma([if out.traversable(y as usize * w + x as usize) {
-            255
-        } else {
-            0
-        }])
-    });
+    let (h, w) = out.size();
+    let mut mono = vec![0; h * w];
+    out.mask_into(&mut mono)?;
+    let img = GrayImage::from_raw(w as u32, h as u32, mono).expect("h x w bytes");
     save(&img, path)
 }
 
@@ -186,25 +182,17 @@ pub fn save_mask_png(out: &Output, path: &Path) -> Result<()> {
 
 /// The RGB frame with the traversable area (channel 1 > channel 0) tinted green.
 pub fn save_overlay_png(rgb: &HostTensor, out: &Output, path: &Path) -> Result<()> {
-    let (h, w) = (rgb.shape[0], rgb.shape[1]);
-    let img: RgbImage = ImageBuffer::from_fn(w as u32, h as u32, |x, y| {
-        let i = y as usize * w + x as usize;
-        let px = [rgb.data[3 * i], rgb.data[3 * i + 1], rgb.data[3 * i + 2]];
-        let tint = if out.traversable(i) {
-            [0.0, 255.0, 0.0]
-        } else {
-            px
-        };
-        Rgb(std::array::from_fn(|c| {
-            (0.55 * px[c] + 0.45 * tint[c]).round() as u8
-        }))
-    });
+    let (h, w) = out.size();
+    let mut px = vec![0; h * w * 3];
+    out.overlay_into(rgb, &mut px)?;
+    let img = RgbImage::from_raw(w as u32, h as u32, px).expect("h x w x 3 bytes");
     save(&img, path)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use image::Rgb;
 
     #[test]
     fn depth_png_round_trips_metres_and_rejects_8_bit() {

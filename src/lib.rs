@@ -6,6 +6,7 @@
 //! - [`model`]: the network, written once, and its two executors.
 //! - [`Engine`]: build once for a frame size, then one call per camera frame.
 
+pub mod camera;
 pub mod cli;
 pub mod config;
 pub mod convert;

@@ -5,6 +5,7 @@
 //! that otdrive can run on, else the CPU reference, and says so on stderr.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use crate::engine::{Engine, Output};
 use crate::error::{Error, Result};
@@ -28,12 +29,12 @@ pub enum Executor {
 /// The GPU context `choice` asks for: `None` for the CPU reference. Under
 /// [`Executor::Auto`], an adapter that is missing or lacks a required feature means the
 /// CPU reference, with `note` told why.
-pub fn open(choice: Executor, note: &mut dyn FnMut(String)) -> Result<Option<GpuContext>> {
+pub fn open(choice: Executor, note: &mut dyn FnMut(String)) -> Result<Option<Arc<GpuContext>>> {
     match choice {
         Executor::Cpu => Ok(None),
-        Executor::Gpu => GpuContext::new().map(Some),
+        Executor::Gpu => GpuContext::new().map(|c| Some(Arc::new(c))),
         Executor::Auto => match GpuContext::new() {
-            Ok(ctx) => Ok(Some(ctx)),
+            Ok(ctx) => Ok(Some(Arc::new(ctx))),
             Err(e @ (Error::NoAdapter(_) | Error::MissingFeature { .. })) => {
                 note(format!(
                     "{e}; --backend auto runs the CPU reference instead (slow; --backend gpu to insist)"
@@ -51,14 +52,14 @@ pub type Dumps = BTreeMap<String, HostTensor>;
 /// Runs frames on the GPU context it was given, or on the CPU reference without one.
 pub struct Runner<'a> {
     weights: &'a Weights,
-    ctx: Option<&'a GpuContext>,
-    engine: Option<Engine<'a>>,
+    ctx: Option<&'a Arc<GpuContext>>,
+    engine: Option<Engine>,
     /// Plans built so far (one per frame template seen).
     pub builds: usize,
 }
 
 impl<'a> Runner<'a> {
-    pub fn new(weights: &'a Weights, ctx: Option<&'a GpuContext>) -> Self {
+    pub fn new(weights: &'a Weights, ctx: Option<&'a Arc<GpuContext>>) -> Self {
         Runner {
             weights,
             ctx,

@@ -1,7 +1,7 @@
 //! Support for tests and benchmarks: a seeded generator, one shared GPU context, and
 //! comparisons of GPU output against the CPU reference.
 
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 
 use crate::gpu::{GpuContext, Plan, TensorId};
 use crate::tensor::HostTensor;
@@ -32,10 +32,10 @@ pub fn seed() -> u64 {
 pub use crate::rng::Rng;
 
 /// The context every test in a process shares (lavapipe in CI).
-pub fn gpu() -> &'static GpuContext {
-    static CTX: OnceLock<GpuContext> = OnceLock::new();
+pub fn gpu() -> &'static Arc<GpuContext> {
+    static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
     CTX.get_or_init(|| {
-        GpuContext::new().unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}"))
+        Arc::new(GpuContext::new().unwrap_or_else(|e| panic!("GPU tests need an adapter: {e}")))
     })
 }
 
@@ -194,7 +194,7 @@ pub fn soak(frames: usize) -> crate::Result<Soak> {
     use crate::model::{frame::Frame, network, weights::Weights};
     let c = crate::Config::tiny();
     let weights = Weights::synthetic(&c, &network::specs(&c), 11);
-    let ctx = GpuContext::new()?;
+    let ctx = Arc::new(GpuContext::new()?);
     let inputs = [Frame::synthetic(45, 80, 1), Frame::synthetic(45, 80, 2)];
     let mut engine = crate::Engine::new(&ctx, &weights, &inputs[0])?;
     let first = [engine.run(&inputs[0])?, engine.run(&inputs[1])?];

@@ -39,6 +39,10 @@ struct Args {
     /// Skip the per-stage GPU timing run
     #[arg(long)]
     no_profile: bool,
+    /// Also time the frames with two in flight (Engine::submit / wait), against the
+    /// same count one at a time
+    #[arg(long)]
+    pipelined: bool,
     /// The GPU where one is found, else the CPU reference
     #[arg(long, value_enum, default_value_t = Executor::Auto)]
     backend: Executor,
@@ -170,7 +174,7 @@ fn run(a: &Args) -> Result<()> {
     // how many of those ran on cooperative matrices, and their FLOPs.
     let mut stages = group(&engine.model.plan, stage_of);
     let mut ops = group(&engine.model.plan, op_of);
-    let mut profiled = |engine: &Engine| -> Result<()> {
+    let mut profiled = |engine: &mut Engine| -> Result<()> {
         engine.model.write_inputs(&ctx)?;
         for (label, ms) in engine.model.plan.run_profiled(&ctx)? {
             for (groups, key) in [(&mut stages, stage_of(&label)), (&mut ops, op_of(&label))] {
@@ -187,7 +191,7 @@ fn run(a: &Args) -> Result<()> {
         // One frame is all a CPU adapter's default run affords: it is the profiled one.
         notes.push("the timed frame ran with a timestamp around every dispatch".into());
         let t = Instant::now();
-        profiled(&engine)?;
+        profiled(&mut engine)?;
         frame_s.push(t.elapsed().as_secs_f64());
     } else {
         for _ in 0..frames {
@@ -196,9 +200,17 @@ fn run(a: &Args) -> Result<()> {
             frame_s.push(t.elapsed().as_secs_f64());
         }
         if profile {
-            profiled(&engine)?;
+            profiled(&mut engine)?;
         }
     }
+    // The same count of frames one at a time and two in flight, each timed whole.
+    let pipelined = match a.pipelined {
+        true => Some((
+            frame_s.iter().sum::<f64>(),
+            pipelined_s(&mut engine, &frame, frames)?,
+        )),
+        false => None,
+    };
     frame_s.sort_by(f64::total_cmp);
     let median = percentile(&frame_s, 0.5);
     let p90 = percentile(&frame_s, 0.9);
@@ -238,6 +250,8 @@ fn run(a: &Args) -> Result<()> {
         "p90_fps": 1.0 / p90,
         "median_frame_ms": median * 1e3,
         "p90_frame_ms": p90 * 1e3,
+        "sequential_fps": pipelined.map(|(s, _)| frames as f64 / s),
+        "pipelined_fps": pipelined.map(|(_, p)| frames as f64 / p),
         "host_encode_ms": percentile(&encode_ms, 0.5),
         "stages": groups_json("stage", &stages, profile, dispatches),
         "ops": groups_json("op", &ops, profile, dispatches),
@@ -270,6 +284,14 @@ fn run(a: &Args) -> Result<()> {
     );
     println!("frames: {warmup} warm-up, {frames} timed (upload + GPU + reading the map back)");
     print_fps(median, p90);
+    if let Some((s, p)) = pipelined {
+        println!(
+            "pipelined: {frames} frames two in flight at {} fps, against {} fps one at a time ({:.2}x)",
+            sig3(frames as f64 / p),
+            sig3(frames as f64 / s),
+            s / p
+        );
+    }
     println!(
         "effective rate: {} GFLOPS, against {} GFLOPS of the GEMM probe ({}x{} @ {}x{}, {}): {:.2}",
         sig3(frame_gflops),
@@ -298,6 +320,20 @@ fn run(a: &Args) -> Result<()> {
         print_groups("op", &by_time, profile, dispatches);
     }
     Ok(())
+}
+
+/// Seconds for `frames` frames with two in flight: each submitted before the one
+/// ahead of it is waited for.
+fn pipelined_s(engine: &mut Engine, frame: &Frame, frames: usize) -> Result<f64> {
+    let t = Instant::now();
+    let mut ahead = engine.submit(frame)?;
+    for _ in 1..frames {
+        let next = engine.submit(frame)?;
+        engine.wait(ahead)?;
+        ahead = next;
+    }
+    engine.wait(ahead)?;
+    Ok(t.elapsed().as_secs_f64())
 }
 
 /// `groups` for the JSON report, each named under `what`.

@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::Arc;
 use std::time::Instant;
 
 use clap::{Parser, Subcommand};
@@ -153,7 +154,7 @@ fn io_err(p: &Path, e: impl std::fmt::Display) -> Error {
 }
 
 /// The GPU context `--backend` asks for (`None`: the CPU reference).
-fn open(backend: Executor) -> Result<Option<GpuContext>> {
+fn open(backend: Executor) -> Result<Option<Arc<GpuContext>>> {
     runner::open(backend, &mut |note| eprintln!("note: {note}"))
 }
 

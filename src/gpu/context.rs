@@ -260,6 +260,24 @@ impl GpuContext {
             .map_err(|e| Error::Gpu(format!("waiting for the device: {e}")))
     }
 
+    /// Blocks until the submission `index` (and all before it) is done, leaving later
+    /// ones running.
+    pub fn wait_for(&self, index: wgpu::SubmissionIndex) -> Result<()> {
+        let r = self.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(index),
+            timeout: None,
+        });
+        match r {
+            Ok(_) => self.lost_error().map_or(Ok(()), Err),
+            // A submission that failed (on a destroyed device, say) has no index to wait
+            // for: wait for everything, which reports a lost device as such.
+            Err(e) => {
+                self.wait()?;
+                Err(Error::Gpu(format!("waiting for the device: {e}")))
+            }
+        }
+    }
+
     /// The largest buffer a dispatch can bind whole here: the smaller of the adapter's
     /// storage-binding and buffer limits.
     pub fn max_binding_bytes(&self) -> u64 {

@@ -88,11 +88,23 @@ impl GpuTensor {
 }
 
 /// Reads a fixed set of tensors back in one copy, one submit and one map, through a
-/// staging buffer made once: the per-frame read-back allocates nothing.
+/// staging buffer made once: the per-frame read-back allocates nothing. [`ReadBack::start`]
+/// copies the tensors' values as the work submitted so far leaves them, without waiting;
+/// [`ReadBack::finish`] waits for that copy alone, so that later submissions may still
+/// be running.
 pub struct ReadBack {
     staging: wgpu::Buffer,
     /// Each tensor and its byte offset in `staging`.
     parts: Vec<(GpuTensor, u64)>,
+    /// The started copy: its submission and the map callback's result.
+    pending: Option<Pending>,
+}
+
+type MapResult = std::result::Result<(), wgpu::BufferAsyncError>;
+
+struct Pending {
+    submission: wgpu::SubmissionIndex,
+    mapped: std::sync::mpsc::Receiver<MapResult>,
 }
 
 impl ReadBack {
@@ -111,26 +123,54 @@ impl ReadBack {
             offset,
             wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
         );
-        ReadBack { staging, parts }
+        ReadBack {
+            staging,
+            parts,
+            pending: None,
+        }
     }
 
-    /// The tensors' current values, in the order given to [`ReadBack::new`]. Waits for
-    /// the device.
-    pub fn read(&self, ctx: &GpuContext) -> Result<Vec<HostTensor>> {
-        ctx.checked("reading back the outputs", || {
+    /// Whether a copy was started and not yet finished.
+    pub fn is_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// Submits the copy of the tensors' values (after all work submitted before it) and
+    /// asks for the staging buffer's mapping; returns at once. An error if one is already
+    /// started.
+    pub fn start(&mut self, ctx: &GpuContext) -> Result<()> {
+        if self.pending.is_some() {
+            return Err(Error::Plan("read-back: a copy is already in flight".into()));
+        }
+        let submission = ctx.checked("reading back the outputs", || {
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             for (t, at) in &self.parts {
                 enc.copy_buffer_to_buffer(&t.buffer, 0, &self.staging, *at, t.bytes());
             }
-            ctx.queue.submit([enc.finish()]);
+            ctx.queue.submit([enc.finish()])
         })?;
         let (tx, rx) = std::sync::mpsc::channel();
         self.staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            // The receiver waits below; a send error means it is gone, nothing to do.
+            // The receiver waits in `finish`; a send error means it is gone, nothing to do.
             let _ = tx.send(r);
         });
-        ctx.wait()?;
-        rx.recv()
+        self.pending = Some(Pending {
+            submission,
+            mapped: rx,
+        });
+        Ok(())
+    }
+
+    /// Waits for the started copy (not for anything submitted after it) and returns the
+    /// values, in the order given to [`ReadBack::new`].
+    pub fn finish(&mut self, ctx: &GpuContext) -> Result<Vec<HostTensor>> {
+        let p = self
+            .pending
+            .take()
+            .ok_or_else(|| Error::Plan("read-back: no copy was started".into()))?;
+        ctx.wait_for(p.submission)?;
+        p.mapped
+            .recv()
             .map_err(|_| Error::Gpu("read-back: map callback never ran".into()))?
             .map_err(|e| Error::Gpu(format!("read-back: mapping failed: {e}")))?;
         let out = {
@@ -150,5 +190,12 @@ impl ReadBack {
         };
         self.staging.unmap();
         Ok(out)
+    }
+
+    /// The tensors' values after all work submitted so far: [`ReadBack::start`], then
+    /// [`ReadBack::finish`].
+    pub fn read(&mut self, ctx: &GpuContext) -> Result<Vec<HostTensor>> {
+        self.start(ctx)?;
+        self.finish(ctx)
     }
 }
