@@ -7,6 +7,7 @@
 //! - [`Engine`]: build once for a frame size, then one call per camera frame.
 
 pub mod camera;
+pub mod capi;
 pub mod cli;
 pub mod config;
 pub mod convert;

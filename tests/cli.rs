@@ -400,7 +400,10 @@ fn bench_prints_a_complete_report() {
     // serde_json parses floats to within an ulp or so (without its float_roundtrip
     // feature), so the ratio of two parsed values matches the stored one to ~1e-15.
     let ratio = json["effective_to_gemm"].as_f64().unwrap();
-    assert!((ratio - effective / probe).abs() <= 1e-12 * ratio, "{ratio}");
+    assert!(
+        (ratio - effective / probe).abs() <= 1e-12 * ratio,
+        "{ratio}"
+    );
     // The CPU reference, named as the executor.
     let out = Command::new(env!("CARGO_BIN_EXE_otdrive-bench"))
         .args([

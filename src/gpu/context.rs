@@ -56,6 +56,12 @@ impl GpuContext {
         pollster::block_on(Self::create(filter.as_deref()))
     }
 
+    /// [`GpuContext::new`] with the adapter picked by `filter` (a substring of its name,
+    /// case-insensitive) instead of `OTDRIVE_ADAPTER`; `None`: the best adapter.
+    pub fn with_adapter(filter: Option<&str>) -> Result<Self> {
+        pollster::block_on(Self::create(filter.filter(|s| !s.is_empty())))
+    }
+
     async fn create(filter: Option<&str>) -> Result<Self> {
         let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
         let backends = desc.backends;
