@@ -8,7 +8,8 @@
 //!   made-up handle is `OTDRIVE_INVALID_ARGUMENT`, not a crash. Engines are locked per
 //!   call, so a handle may be used from any thread, one call at a time per engine
 //!   (calls on one engine from several threads are serialised).
-//! - Engines created with the same adapter name share one GPU device.
+//! - Engines created with the same adapter name share one GPU device, and those of the
+//!   same weight file on it one copy of the weights.
 //! - Buffers are the caller's: frames are read during the call, outputs are written
 //!   into buffers whose lengths the caller states and the library checks.
 
@@ -23,6 +24,7 @@ use crate::engine::{Engine, Output, Ticket};
 use crate::error::Error;
 use crate::gpu::GpuContext;
 use crate::model::frame::{Frame, NormalSource};
+use crate::model::gpu::GpuWeights;
 use crate::model::weights::Weights;
 use crate::ops::d2nt::{Intrinsics, Version};
 use crate::tensor::HostTensor;
@@ -159,6 +161,8 @@ pub struct OtdriveEngine {
 /// colour of each frame in flight (for the overlay).
 struct State {
     engine: Engine,
+    /// The device copy of the weights, shared with engines of the same file.
+    _weights: Arc<GpuWeights>,
     options: OtdriveOptions,
     result: Option<(Output, HostTensor)>,
     in_flight: HashMap<u64, HostTensor>,
@@ -172,6 +176,33 @@ type Handles = Mutex<(u64, HashMap<u64, Arc<Mutex<State>>>)>;
 fn handles() -> &'static Handles {
     static H: OnceLock<Handles> = OnceLock::new();
     H.get_or_init(|| Mutex::new((0, HashMap::new())))
+}
+
+/// The device copies of weight files, shared by the engines of one file on one device:
+/// keyed by the device, the file's canonical path, length and modification time.
+fn shared_weights(ctx: &Arc<GpuContext>, path: &std::path::Path) -> Arc<GpuWeights> {
+    type Key = (
+        usize,
+        std::path::PathBuf,
+        u64,
+        Option<std::time::SystemTime>,
+    );
+    static W: OnceLock<Mutex<HashMap<Key, Weak<GpuWeights>>>> = OnceLock::new();
+    let meta = std::fs::metadata(path).ok();
+    let key = (
+        Arc::as_ptr(ctx) as usize,
+        std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf()),
+        meta.as_ref().map_or(0, |m| m.len()),
+        meta.and_then(|m| m.modified().ok()),
+    );
+    let mut map = W.get_or_init(Default::default).lock().unwrap();
+    map.retain(|_, w| w.strong_count() > 0);
+    if let Some(w) = map.get(&key).and_then(Weak::upgrade) {
+        return w;
+    }
+    let w = GpuWeights::new();
+    map.insert(key, Arc::downgrade(&w));
+    w
 }
 
 /// The devices engines share, by adapter name filter.
@@ -453,11 +484,14 @@ pub unsafe extern "C" fn otdrive_engine_create(
             ),
         };
         let template = template(&o)?;
-        let weights = Weights::load(std::path::Path::new(path))?;
+        let path = std::path::Path::new(path);
+        let weights = Weights::load(path)?;
         let ctx = context(adapter)?;
-        let built = Engine::new(&ctx, &weights, &template)?;
+        let shared = shared_weights(&ctx, path);
+        let built = Engine::with_weights(&ctx, &weights, &shared, &template)?;
         let state = State {
             engine: built,
+            _weights: shared,
             options: OtdriveOptions {
                 adapter: std::ptr::null(),
                 ..o

@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::gpu::tensor::ReadBack;
 use crate::gpu::GpuContext;
 use crate::model::frame::{self, Frame, NormalSource};
-use crate::model::gpu::{GpuBackend, GpuModel};
+use crate::model::gpu::{GpuBackend, GpuModel, GpuWeights};
 use crate::model::weights::Weights;
 use crate::tensor::HostTensor;
 
@@ -200,13 +200,25 @@ impl Engine {
     /// larger than the adapter's buffers take is refused first ([`Error::FrameTooLarge`]),
     /// before any GPU call.
     pub fn new(ctx: &Arc<GpuContext>, weights: &Weights, frame: &Frame) -> Result<Self> {
+        Self::with_weights(ctx, weights, &GpuWeights::new(), frame)
+    }
+
+    /// [`Engine::new`] taking the weights' device copies from `shared`, which engines of
+    /// the same weight file on the same context (one per camera) pass alike so that the
+    /// device holds one copy.
+    pub fn with_weights(
+        ctx: &Arc<GpuContext>,
+        weights: &Weights,
+        shared: &Arc<GpuWeights>,
+        frame: &Frame,
+    ) -> Result<Self> {
         let config = weights
             .config
             .clone()
             .ok_or_else(|| Error::Config("weights carry no otdrive.config".into()))?;
         let (h, w) = frame.size()?;
         check_frame_size(h, w, ctx.max_binding_bytes(), &ctx.info.name)?;
-        let mut g = GpuBackend::new(ctx, weights);
+        let mut g = GpuBackend::new(ctx, weights).with_weights(shared);
         frame::forward(&mut g, &config, frame)?;
         let model = g.finish()?;
         let slots = (0..IN_FLIGHT)
@@ -364,6 +376,42 @@ mod tests {
         // A frame of another size is refused before anything is submitted.
         let m = input_message(e.submit(&Frame::synthetic(46, 80, 1)).unwrap_err());
         assert!(m.contains("build another Engine"), "{m}");
+    }
+
+    #[test]
+    fn engines_sharing_weights_hold_one_copy_and_run_alike_on_two_threads() {
+        // A context of its own, so that only these engines' bytes are counted.
+        let ctx = Arc::new(GpuContext::new().unwrap());
+        let c = Config::tiny();
+        let weights = Weights::synthetic(&c, &network::specs(&c), 5);
+        let frame = Frame::synthetic(45, 80, 5);
+        let shared = GpuWeights::new();
+        let b0 = ctx.bytes_created();
+        let mut a = Engine::with_weights(&ctx, &weights, &shared, &frame).unwrap();
+        let b1 = ctx.bytes_created();
+        let mut b = Engine::with_weights(&ctx, &weights, &shared, &frame).unwrap();
+        let b2 = ctx.bytes_created();
+        let mut alone = Engine::new(&ctx, &weights, &frame).unwrap();
+        let b3 = ctx.bytes_created();
+        eprintln!(
+            "bytes: first engine {}, second sharing {}, weights {}",
+            b1 - b0,
+            b2 - b1,
+            shared.bytes()
+        );
+        // The second engine allocates all that the first did but the weights; one
+        // that does not share allocates as much as the first.
+        assert!(shared.bytes() > 0);
+        assert_eq!((b1 - b0) - (b2 - b1), shared.bytes());
+        assert_eq!(b3 - b2, b1 - b0);
+        let want = alone.run(&frame).unwrap();
+        let (fa, fb) = (frame.clone(), frame.clone());
+        let ta = std::thread::spawn(move || a.run(&fa).unwrap());
+        let tb = std::thread::spawn(move || b.run(&fb).unwrap());
+        for got in [ta.join().unwrap(), tb.join().unwrap()] {
+            assert_eq!(got.prob.data, want.prob.data);
+            assert_eq!(got.weather, want.weather);
+        }
     }
 
     #[test]

@@ -123,7 +123,10 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 fn run(a: &Args) -> Result<()> {
+    // Cold start: loading (or making) the weights, then building the plan.
+    let t_load = Instant::now();
     let (weights, source) = a.weights.load()?;
+    let load_s = t_load.elapsed().as_secs_f64();
     let c = weights
         .config
         .clone()
@@ -230,6 +233,7 @@ fn run(a: &Args) -> Result<()> {
         "device_type": format!("{:?}", ctx.info.device_type),
         "backend": format!("{:?}", ctx.info.backend),
         "frame": { "height": h, "width": w, "normals": "depth + D2NT v3" },
+        "weights_load_s": load_s,
         "build_s": build_s,
         "dispatches_per_frame": dispatches,
         "gflop_per_frame": flops as f64 / 1e9,
@@ -272,7 +276,7 @@ fn run(a: &Args) -> Result<()> {
         println!("note: {n}");
     }
     println!(
-        "plan: built in {build_s:.1} s, {} dispatches per frame ({coop_total} on cooperative matrices), {:.1} MiB of GPU memory",
+        "weights: {load_s:.1} s to load or make; plan: built in {build_s:.1} s (uploads and pipelines), {} dispatches per frame ({coop_total} on cooperative matrices), {:.1} MiB of GPU memory",
         dispatches,
         memory as f64 / (1 << 20) as f64
     );

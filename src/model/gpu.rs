@@ -2,12 +2,13 @@
 //! input size; a frame writes the inputs, encodes the dispatches and submits once.
 
 use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
 
 use super::backend::{Backend, ConvSpec};
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
-use crate::gpu::tensor::ReadBack;
+use crate::gpu::tensor::{GpuTensor, ReadBack};
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
 use crate::ops::d2nt::{self, Intrinsics, Version};
@@ -23,10 +24,43 @@ use crate::ops::{
 };
 use crate::tensor::{DType, HostTensor};
 
-/// Records the network into a [`PlanBuilder`]; weights are uploaded once, as f16.
+/// A weight file's tensors on one device, uploaded (as f16) the first time a plan asks
+/// for each, and shared by every plan built with it: engines of one model on one
+/// device, one per camera, hold one copy of the weights.
+#[derive(Default)]
+pub struct GpuWeights {
+    uploaded: Mutex<HashMap<String, GpuTensor>>,
+}
+
+impl GpuWeights {
+    pub fn new() -> Arc<Self> {
+        Arc::default()
+    }
+
+    /// The device copy of `weights`' tensor `name`, uploaded now if it is not yet.
+    fn get(&self, ctx: &GpuContext, weights: &Weights, name: &str) -> Result<GpuTensor> {
+        let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(t) = map.get(name) {
+            return Ok(t.clone());
+        }
+        let t = GpuTensor::upload(ctx, name, weights.get(name)?, DType::F16);
+        map.insert(name.to_string(), t.clone());
+        Ok(t)
+    }
+
+    /// Bytes of the tensors uploaded so far.
+    pub fn bytes(&self) -> u64 {
+        let map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        map.values().map(|t| t.bytes()).sum()
+    }
+}
+
+/// Records the network into a [`PlanBuilder`]; weights are uploaded once, as f16,
+/// into the [`GpuWeights`] it was given (a fresh one by default).
 pub struct GpuBackend<'c, 'w> {
     pb: PlanBuilder<'c>,
     weights: &'w Weights,
+    shared: Arc<GpuWeights>,
     uploaded: HashMap<String, TensorId>,
     inputs: Vec<(String, TensorId, HostTensor)>,
     dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
@@ -38,6 +72,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         GpuBackend {
             pb: PlanBuilder::new(ctx),
             weights,
+            shared: GpuWeights::new(),
             uploaded: HashMap::new(),
             inputs: Vec::new(),
             dumps: BTreeMap::new(),
@@ -48,6 +83,13 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
     /// The GEMM core for operands `a` and `b` on this context.
     fn gemm_variant(&self, a: TensorId, b: TensorId) -> Variant {
         Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
+    }
+
+    /// Takes the weights' device copies from `shared` (uploading what it lacks), for
+    /// plans that share one copy. `shared` must only ever hold tensors of one file.
+    pub fn with_weights(mut self, shared: &Arc<GpuWeights>) -> Self {
+        self.shared = Arc::clone(shared);
+        self
     }
 
     /// Records the network with the f32 steps `p` instead of [`Precision::for_context`].
@@ -160,7 +202,8 @@ impl Backend for GpuBackend<'_, '_> {
         if let Some(&id) = self.uploaded.get(name) {
             return Ok(id);
         }
-        let id = self.pb.constant(name, self.weights.get(name)?, DType::F16);
+        let t = self.shared.get(self.pb.ctx(), self.weights, name)?;
+        let id = self.pb.import(name, t);
         self.uploaded.insert(name.to_string(), id);
         Ok(id)
     }
