@@ -425,3 +425,41 @@ fn bench_prints_a_complete_report() {
     assert_eq!(json["timed_frames"], 1);
     assert!(json["median_fps"].as_f64().unwrap() > 0.0);
 }
+
+#[test]
+fn the_pipeline_cache_is_written_where_asked_and_read_back() {
+    let dir = scratch("pipeline-cache");
+    let run = || {
+        Command::new(env!("CARGO_BIN_EXE_otdrive-bench"))
+            .args([
+                "--config", "tiny", "--frames", "1", "--height", "45", "--width", "80",
+            ])
+            .env("OTDRIVE_PIPELINE_CACHE", &dir)
+            .output()
+            .unwrap()
+    };
+    let info = Command::new(env!("CARGO_BIN_EXE_otdrive"))
+        .arg("info")
+        .env("OTDRIVE_PIPELINE_CACHE", &dir)
+        .output()
+        .unwrap();
+    assert_ok(&info);
+    let text = String::from_utf8_lossy(&info.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("pipeline cache: "))
+        .unwrap_or_else(|| panic!("no pipeline cache line in:\n{text}"));
+    if line.contains("off (the backend has no PIPELINE_CACHE)") {
+        eprintln!("skipped: {line}");
+        return;
+    }
+    let file = std::path::PathBuf::from(line.trim_start_matches("pipeline cache: "));
+    assert!(file.starts_with(&dir), "{line}");
+    assert_ok(&run());
+    let first = std::fs::read(&file).expect("the first run writes the cache");
+    assert!(!first.is_empty());
+    // The second run starts from it and writes it again, whole.
+    assert_ok(&run());
+    assert!(std::fs::read(&file).unwrap().len() >= first.len());
+    std::fs::remove_dir_all(&dir).unwrap();
+}

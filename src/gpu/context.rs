@@ -4,7 +4,7 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::coop::{self, CoopMode, CoopShape, COOP_ENV};
-use super::pipeline::PipelineCache;
+use super::pipeline::{DiskCache, PipelineCache, PIPELINE_CACHE_ENV};
 use crate::error::{Error, Result};
 
 /// Environment variable that picks an adapter by a substring of its name.
@@ -107,7 +107,11 @@ impl GpuContext {
                 why: "weights and activations are stored as f16",
             });
         }
-        let optional = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
+        let cache_dir = std::env::var_os(PIPELINE_CACHE_ENV).filter(|d| !d.is_empty());
+        let mut optional = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
+        if cache_dir.is_some() {
+            optional |= wgpu::Features::PIPELINE_CACHE;
+        }
         let mut features = wgpu::Features::SHADER_F16 | (offered & optional);
         let mode = CoopMode::from_env()?;
         let coop_feature = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
@@ -167,6 +171,8 @@ impl GpuContext {
             let mut l = sink.lock().unwrap_or_else(|p| p.into_inner());
             *l = Some(format!("{reason:?}: {message}"));
         });
+        let disk =
+            cache_dir.and_then(|d| DiskCache::open(&device, &info, std::path::Path::new(&d)));
         Ok(GpuContext {
             device,
             queue,
@@ -176,7 +182,7 @@ impl GpuContext {
             coop_configs,
             coop,
             coop_reason,
-            pipelines: PipelineCache::default(),
+            pipelines: PipelineCache::new(disk),
             buffers_created: AtomicUsize::new(0),
             bytes_created: AtomicU64::new(0),
             largest_buffer: AtomicU64::new(0),
@@ -316,6 +322,14 @@ impl GpuContext {
             s += &format!("           {}\n", coop::describe(p));
         }
         s += &format!("path:      {}\n", self.coop_reason);
+        let cache = match self.pipelines.disk() {
+            Some(d) => d.path.display().to_string(),
+            None if std::env::var_os(PIPELINE_CACHE_ENV).is_some() => {
+                "off (the backend has no PIPELINE_CACHE)".into()
+            }
+            None => format!("off ({PIPELINE_CACHE_ENV} unset)"),
+        };
+        s += &format!("pipeline cache: {cache}\n");
         s += "limits:\n";
         let limits = [
             (

@@ -1,6 +1,9 @@
-//! Compute pipelines, cached by (shader variant, binding signature).
+//! Compute pipelines, cached by (shader variant, binding signature) in memory and, where
+//! the backend has `Features::PIPELINE_CACHE` and `OTDRIVE_PIPELINE_CACHE` names a
+//! folder, the driver's compiled code on disk between runs.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use super::context::GpuContext;
@@ -27,13 +30,90 @@ pub struct Pipeline {
 /// A pipeline's identity: the shader variant and how each binding slot is used.
 type PipelineKey = (ShaderSource, Vec<BindKind>);
 
+/// Environment variable naming the folder of the on-disk pipeline cache (off if unset).
+pub const PIPELINE_CACHE_ENV: &str = "OTDRIVE_PIPELINE_CACHE";
+
+/// The driver's pipeline cache and the file it is kept in between runs.
+pub struct DiskCache {
+    cache: wgpu::PipelineCache,
+    pub path: std::path::PathBuf,
+    /// Pipelines compiled since the file was read or last written.
+    fresh: AtomicUsize,
+}
+
+impl DiskCache {
+    /// Opens the cache file of adapter `info` in `dir` (a missing or stale file starts
+    /// an empty cache); `None` where the device lacks `PIPELINE_CACHE` or the backend
+    /// has no cache key.
+    pub fn open(
+        device: &wgpu::Device,
+        info: &wgpu::AdapterInfo,
+        dir: &std::path::Path,
+    ) -> Option<Self> {
+        if !device.features().contains(wgpu::Features::PIPELINE_CACHE) {
+            return None;
+        }
+        let key = wgpu::util::pipeline_cache_key(info)?;
+        let path = dir.join(format!("{key}.bin"));
+        let data = std::fs::read(&path).ok();
+        // SAFETY: `data` is what `get_data` wrote for an adapter of the same cache key;
+        // with `fallback`, data the driver does not accept gives an empty cache.
+        let cache = unsafe {
+            device.create_pipeline_cache(&wgpu::PipelineCacheDescriptor {
+                label: Some("otdrive"),
+                data: data.as_deref(),
+                fallback: true,
+            })
+        };
+        Some(DiskCache {
+            cache,
+            path,
+            fresh: AtomicUsize::new(0),
+        })
+    }
+}
+
 /// Pipelines shared by every plan on one context.
 #[derive(Default)]
 pub struct PipelineCache {
     map: Mutex<HashMap<PipelineKey, Arc<Pipeline>>>,
+    disk: Option<DiskCache>,
 }
 
 impl PipelineCache {
+    pub fn new(disk: Option<DiskCache>) -> Self {
+        PipelineCache {
+            map: Mutex::default(),
+            disk,
+        }
+    }
+
+    /// The on-disk cache, where there is one.
+    pub fn disk(&self) -> Option<&DiskCache> {
+        self.disk.as_ref()
+    }
+
+    /// Writes the driver's cache to its file if pipelines were compiled since it was
+    /// read (atomically: a temporary file renamed into place); `Ok(false)` if there was
+    /// nothing to write.
+    pub fn save(&self) -> Result<bool> {
+        let Some(d) = &self.disk else {
+            return Ok(false);
+        };
+        if d.fresh.swap(0, Ordering::Relaxed) == 0 {
+            return Ok(false);
+        }
+        let Some(data) = d.cache.get_data() else {
+            return Ok(false);
+        };
+        if let Some(dir) = d.path.parent() {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| crate::Error::Io(format!("pipeline cache: {}: {e}", dir.display())))?;
+        }
+        crate::io::write_atomic(&d.path, &data)?;
+        Ok(true)
+    }
+
     /// Returns the pipeline for `src` with bindings `kinds`, compiling it on first use.
     pub fn get(
         &self,
@@ -47,9 +127,13 @@ impl PipelineCache {
             return Ok(p.clone());
         }
         src.validate()?;
+        let disk = self.disk.as_ref();
         let pipeline = Arc::new(ctx.checked(&format!("compiling `{}`", src.name), || {
-            build(ctx, src, kinds)
+            build(ctx, src, kinds, disk.map(|d| &d.cache))
         })?);
+        if let Some(d) = disk {
+            d.fresh.fetch_add(1, Ordering::Relaxed);
+        }
         self.map
             .lock()
             .expect("pipeline cache lock")
@@ -68,7 +152,12 @@ impl PipelineCache {
     }
 }
 
-fn build(ctx: &GpuContext, src: &ShaderSource, kinds: &[BindKind]) -> Pipeline {
+fn build(
+    ctx: &GpuContext,
+    src: &ShaderSource,
+    kinds: &[BindKind],
+    cache: Option<&wgpu::PipelineCache>,
+) -> Pipeline {
     let entries: Vec<wgpu::BindGroupLayoutEntry> = kinds
         .iter()
         .enumerate()
@@ -113,7 +202,7 @@ fn build(ctx: &GpuContext, src: &ShaderSource, kinds: &[BindKind]) -> Pipeline {
         module: &module,
         entry_point: Some(src.entry),
         compilation_options: Default::default(),
-        cache: None,
+        cache,
     });
     Pipeline { pipeline, layout }
 }
