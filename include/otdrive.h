@@ -10,12 +10,15 @@
 // The library's version, as `otdrive_version()` gives it.
 #define OTDRIVE_VERSION_MAJOR 0
 
+// The library's minor version.
 #define OTDRIVE_VERSION_MINOR 1
 
+// The library's patch version.
 #define OTDRIVE_VERSION_PATCH 0
 
 // What a call did.
 typedef enum OtdriveStatus {
+  // The call succeeded; `otdrive_last_error()` gives "".
   OTDRIVE_STATUS_OK = 0,
   // A null pointer, a wrong buffer length, a frame of another size than the
   // engine's, a stale ticket or handle, an option out of range.
@@ -44,14 +47,19 @@ typedef enum OtdriveNormals {
 
 // D2NT's variant for depth frames.
 typedef enum OtdriveD2nt {
+  // Central differences.
   OTDRIVE_D2NT_BASIC = 0,
+  // The discontinuity-aware gradient filter.
   OTDRIVE_D2NT_V2 = 1,
+  // V2 plus the MRF refinement.
   OTDRIVE_D2NT_V3 = 2,
 } OtdriveD2nt;
 
 // Byte order of the colour image.
 typedef enum OtdrivePixelFormat {
+  // 3 bytes per pixel: red, green, blue.
   OTDRIVE_PIXEL_FORMAT_RGB8 = 0,
+  // 3 bytes per pixel: blue, green, red (OpenCV's and many camera drivers' order).
   OTDRIVE_PIXEL_FORMAT_BGR8 = 1,
 } OtdrivePixelFormat;
 
@@ -71,14 +79,19 @@ typedef struct OtdriveEngine OtdriveEngine;
 
 // What an engine is built for. Every frame it takes has this size and normal source.
 typedef struct OtdriveOptions {
+  // Frame width, pixels (> 0).
   uint32_t width;
+  // Frame height, pixels (> 0).
   uint32_t height;
   // An `OtdriveNormals`.
   uint32_t normals;
   // Intrinsics in pixels (depth frames only): focal lengths and principal point.
   float fx;
+  // Vertical focal length, pixels (finite, > 0).
   float fy;
+  // Principal point's x (column), pixels.
   float cx;
+  // Principal point's y (row), pixels.
   float cy;
   // An `OtdriveD2nt`.
   uint32_t d2nt;
@@ -92,26 +105,40 @@ typedef struct OtdriveOptions {
 typedef struct OtdriveFrame {
   // The frame's size: the engine's, or the call fails.
   uint32_t width;
+  // Rows: the engine's height, or the call fails.
   uint32_t height;
+  // Interleaved 8-bit colour in `color_format`'s byte order: `height` rows of
+  // 3 x `width` bytes, `color_stride` bytes apart. Must not be NULL.
   const uint8_t *color;
+  // Bytes from one colour row to the next, at least 3 x `width`.
   size_t color_stride;
   // An `OtdrivePixelFormat`.
   uint32_t color_format;
+  // The depth map, `uint16_t` or `float` as `depth_format` says: `height` rows of
+  // `width` values, `depth_stride` elements apart.
   const void *depth;
+  // Elements (not bytes) from one depth row to the next, at least `width`.
   size_t depth_stride;
   // An `OtdriveDepthFormat`.
   uint32_t depth_format;
+  // The normal map, `uint16_t` x, y, z interleaved (0..65535): `height` rows of
+  // 3 x `width` values, `normals_stride` elements apart.
   const uint16_t *normals;
+  // Elements (not bytes) from one normal-map row to the next, at least 3 x `width`.
   size_t normals_stride;
 } OtdriveFrame;
 
 // What an engine runs on and produces.
 typedef struct OtdriveInfo {
+  // Frame width the engine takes, pixels.
   uint32_t width;
+  // Frame height the engine takes, pixels.
   uint32_t height;
   // Lengths of the scene marginals `otdrive_result_scene` writes.
   uint32_t weather_count;
+  // Light conditions in the weights' config (the `light` buffer's length).
   uint32_t light_count;
+  // Road types in the weights' config (the `road` buffer's length).
   uint32_t road_count;
   // Whether the GEMMs run on cooperative matrices (tensor cores).
   bool cooperative;
@@ -162,7 +189,7 @@ enum OtdriveStatus otdrive_engine_submit(struct OtdriveEngine *engine,
 
 // Waits for the frame of `ticket` (not for frames submitted after it) and makes its
 // result the one the `otdrive_result_*` calls read. A ticket waited for already is
-// `OTDRIVE_INVALID_ARGUMENT`.
+// `OTDRIVE_STATUS_INVALID_ARGUMENT`.
 enum OtdriveStatus otdrive_engine_wait(struct OtdriveEngine *engine, uint64_t ticket);
 
 // The traversable probability of the current result, row-major, into `out`

@@ -18,6 +18,8 @@
 //! # Ok::<(), otdrive::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 use crate::error::{Error, Result};
 use crate::model::frame::{Frame, NormalSource};
 use crate::ops::d2nt::{Intrinsics, Version};
@@ -26,6 +28,7 @@ use crate::tensor::HostTensor;
 /// Byte order of an interleaved 8-bit colour pixel.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PixelFormat {
+    /// Red, green, blue.
     Rgb8,
     /// OpenCV's and many camera drivers' order.
     Bgr8,
@@ -35,11 +38,16 @@ pub enum PixelFormat {
 /// it at `3 * c` from there.
 #[derive(Clone, Copy, Debug)]
 pub struct Color<'a> {
+    /// The pixels: `height` rows `stride` bytes apart, at least
+    /// `(height - 1) * stride + 3 * width` bytes.
     pub data: &'a [u8],
+    /// Pixels per row.
     pub width: usize,
+    /// Rows.
     pub height: usize,
     /// Bytes from one row to the next, at least `3 * width`.
     pub stride: usize,
+    /// Byte order of each pixel.
     pub format: PixelFormat,
 }
 
@@ -68,14 +76,23 @@ impl DepthUnit {
 /// elements, not bytes.
 #[derive(Clone, Copy, Debug)]
 pub enum Depth<'a> {
+    /// Integer depth, `unit` per step.
     U16 {
+        /// The colour image's `height` rows of `width` values, `stride` elements apart.
         data: &'a [u16],
+        /// Elements from one row to the next, at least the colour image's width.
         stride: usize,
+        /// What one step of `data` is.
         unit: DepthUnit,
     },
     /// Metres; NaN, infinities and values <= 0 are taken as no measurement (ROS's
     /// `32FC1` marks missing returns with NaN).
-    F32 { data: &'a [f32], stride: usize },
+    F32 {
+        /// The colour image's `height` rows of `width` values, `stride` elements apart.
+        data: &'a [f32],
+        /// Elements from one row to the next, at least the colour image's width.
+        stride: usize,
+    },
 }
 
 /// Where the frame's surface normals come from.
@@ -83,13 +100,22 @@ pub enum Depth<'a> {
 pub enum Normals<'a> {
     /// Depth, turned into normals by D2NT on the GPU.
     Depth {
+        /// The depth map, of the colour image's size.
         depth: Depth<'a>,
+        /// The camera's pinhole intrinsics in pixels: finite, `fx` and `fy` > 0.
         intrinsics: Intrinsics,
+        /// Which D2NT variant turns depth into normals.
         version: Version,
     },
     /// A normal map as ORFD's 16-bit PNGs hold it: interleaved x, y, z in 0..65535,
     /// `stride` elements from one row to the next.
-    Map { data: &'a [u16], stride: usize },
+    Map {
+        /// x, y, z per pixel: the colour image's `height` rows of `3 * width` values,
+        /// `stride` elements apart.
+        data: &'a [u16],
+        /// Elements from one row to the next, at least `3 * width`.
+        stride: usize,
+    },
 }
 
 fn bad(what: String) -> Error {

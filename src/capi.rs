@@ -1,17 +1,19 @@
 //! The C ABI (`include/otdrive.h`, generated from this file by cbindgen): the Rust
 //! [`Engine`] behind opaque handles, status codes, and a per-thread error message.
 //!
-//! - Every function returns an [`OtdriveStatus`]; on anything but `OTDRIVE_OK`,
+//! - Every function returns an [`OtdriveStatus`]; on anything but `OTDRIVE_STATUS_OK`,
 //!   `otdrive_last_error()` gives the message for the calling thread. No panic crosses
-//!   the boundary (it becomes `OTDRIVE_PANIC`).
+//!   the boundary (it becomes `OTDRIVE_STATUS_PANIC`).
 //! - A handle is a number, never a pointer the library dereferences: a destroyed or
-//!   made-up handle is `OTDRIVE_INVALID_ARGUMENT`, not a crash. Engines are locked per
+//!   made-up handle is `OTDRIVE_STATUS_INVALID_ARGUMENT`, not a crash. Engines are locked per
 //!   call, so a handle may be used from any thread, one call at a time per engine
 //!   (calls on one engine from several threads are serialised).
 //! - Engines created with the same adapter name share one GPU device, and those of the
 //!   same weight file on it one copy of the weights.
 //! - Buffers are the caller's: frames are read during the call, outputs are written
 //!   into buffers whose lengths the caller states and the library checks.
+
+#![warn(missing_docs)]
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -31,13 +33,16 @@ use crate::tensor::HostTensor;
 
 /// The library's version, as `otdrive_version()` gives it.
 pub const OTDRIVE_VERSION_MAJOR: u32 = 0;
+/// The library's minor version.
 pub const OTDRIVE_VERSION_MINOR: u32 = 1;
+/// The library's patch version.
 pub const OTDRIVE_VERSION_PATCH: u32 = 0;
 
 /// What a call did.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OtdriveStatus {
+    /// The call succeeded; `otdrive_last_error()` gives "".
     Ok = 0,
     /// A null pointer, a wrong buffer length, a frame of another size than the
     /// engine's, a stale ticket or handle, an option out of range.
@@ -60,7 +65,9 @@ pub enum OtdriveStatus {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OtdrivePixelFormat {
+    /// 3 bytes per pixel: red, green, blue.
     Rgb8 = 0,
+    /// 3 bytes per pixel: blue, green, red (OpenCV's and many camera drivers' order).
     Bgr8 = 1,
 }
 
@@ -90,8 +97,11 @@ pub enum OtdriveNormals {
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum OtdriveD2nt {
+    /// Central differences.
     Basic = 0,
+    /// The discontinuity-aware gradient filter.
     V2 = 1,
+    /// V2 plus the MRF refinement.
     V3 = 2,
 }
 
@@ -99,14 +109,19 @@ pub enum OtdriveD2nt {
 #[repr(C)]
 #[derive(Clone, Copy, Debug)]
 pub struct OtdriveOptions {
+    /// Frame width, pixels (> 0).
     pub width: u32,
+    /// Frame height, pixels (> 0).
     pub height: u32,
     /// An `OtdriveNormals`.
     pub normals: u32,
     /// Intrinsics in pixels (depth frames only): focal lengths and principal point.
     pub fx: f32,
+    /// Vertical focal length, pixels (finite, > 0).
     pub fy: f32,
+    /// Principal point's x (column), pixels.
     pub cx: f32,
+    /// Principal point's y (row), pixels.
     pub cy: f32,
     /// An `OtdriveD2nt`.
     pub d2nt: u32,
@@ -122,16 +137,26 @@ pub struct OtdriveOptions {
 pub struct OtdriveFrame {
     /// The frame's size: the engine's, or the call fails.
     pub width: u32,
+    /// Rows: the engine's height, or the call fails.
     pub height: u32,
+    /// Interleaved 8-bit colour in `color_format`'s byte order: `height` rows of
+    /// 3 x `width` bytes, `color_stride` bytes apart. Must not be NULL.
     pub color: *const u8,
+    /// Bytes from one colour row to the next, at least 3 x `width`.
     pub color_stride: usize,
     /// An `OtdrivePixelFormat`.
     pub color_format: u32,
+    /// The depth map, `uint16_t` or `float` as `depth_format` says: `height` rows of
+    /// `width` values, `depth_stride` elements apart.
     pub depth: *const std::ffi::c_void,
+    /// Elements (not bytes) from one depth row to the next, at least `width`.
     pub depth_stride: usize,
     /// An `OtdriveDepthFormat`.
     pub depth_format: u32,
+    /// The normal map, `uint16_t` x, y, z interleaved (0..65535): `height` rows of
+    /// 3 x `width` values, `normals_stride` elements apart.
     pub normals: *const u16,
+    /// Elements (not bytes) from one normal-map row to the next, at least 3 x `width`.
     pub normals_stride: usize,
 }
 
@@ -139,11 +164,15 @@ pub struct OtdriveFrame {
 #[repr(C)]
 #[derive(Clone, Copy, Debug)]
 pub struct OtdriveInfo {
+    /// Frame width the engine takes, pixels.
     pub width: u32,
+    /// Frame height the engine takes, pixels.
     pub height: u32,
     /// Lengths of the scene marginals `otdrive_result_scene` writes.
     pub weather_count: u32,
+    /// Light conditions in the weights' config (the `light` buffer's length).
     pub light_count: u32,
+    /// Road types in the weights' config (the `road` buffer's length).
     pub road_count: u32,
     /// Whether the GEMMs run on cooperative matrices (tensor cores).
     pub cooperative: bool,
@@ -570,7 +599,7 @@ pub unsafe extern "C" fn otdrive_engine_submit(
 
 /// Waits for the frame of `ticket` (not for frames submitted after it) and makes its
 /// result the one the `otdrive_result_*` calls read. A ticket waited for already is
-/// `OTDRIVE_INVALID_ARGUMENT`.
+/// `OTDRIVE_STATUS_INVALID_ARGUMENT`.
 #[no_mangle]
 pub extern "C" fn otdrive_engine_wait(engine: *mut OtdriveEngine, ticket: u64) -> OtdriveStatus {
     guard("otdrive_engine_wait", || {

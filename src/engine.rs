@@ -12,6 +12,8 @@
 //! # Ok::<(), otdrive::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 use std::sync::Arc;
 
 use crate::config::Config;
@@ -31,7 +33,11 @@ pub struct Output {
     pub prob: HostTensor,
     /// Scene marginals in the config's attribute order.
     pub weather: Vec<f32>,
+    /// Light marginal: one probability per entry of the config's `scene.light`,
+    /// summing to 1.
     pub light: Vec<f32>,
+    /// Road marginal: one probability per entry of the config's `scene.road`,
+    /// summing to 1.
     pub road: Vec<f32>,
 }
 
@@ -136,7 +142,10 @@ fn template(f: &Frame) -> Template {
 /// and queue are thread-safe.
 pub struct Engine {
     ctx: Arc<GpuContext>,
+    /// The model's config, from the weight file's `otdrive.config`.
     pub config: Config,
+    /// The built network: the plan recorded for this engine's frame size and normal
+    /// source, with its input slots and dumped tensors.
     pub model: GpuModel,
     template: Template,
     /// The outputs' read-backs, made once ([`OUTPUTS`] in order), one per frame in
