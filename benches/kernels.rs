@@ -20,11 +20,12 @@ use otdrive::ops::conv_transpose::conv_transpose;
 use otdrive::ops::elementwise::{binary, Binary};
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
-use otdrive::ops::layer_norm::layer_norm;
+use otdrive::ops::layer_norm::{layer_norm, layer_norm_with};
 use otdrive::ops::layout::slice_rows;
 use otdrive::ops::matmul::{matmul, Matmul};
 use otdrive::ops::resize::{resize, Mode};
-use otdrive::ops::softmax::softmax;
+use otdrive::ops::softmax::{softmax, softmax_with};
+use otdrive::ops::RowKernel;
 use otdrive::testing::Rng;
 use otdrive::DType::F16;
 
@@ -239,14 +240,35 @@ fn cases() -> Vec<Case> {
                 .unwrap()
             },
         },
+        // Auto: the subgroup kernel where the adapter has subgroups.
         Case {
-            name: "layer_norm",
+            name: "layer_norm auto",
             shape: "5376x256",
             flops: 0.0,
             bytes: 2.0 * 2.0 * 5376.0 * 256.0,
             build: |pb, r| {
                 let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
                 layer_norm(pb, x, g, g, 1e-5, None).unwrap()
+            },
+        },
+        Case {
+            name: "layer_norm workgroup",
+            shape: "5376x256",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 5376.0 * 256.0,
+            build: |pb, r| {
+                let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
+                layer_norm_with(pb, x, g, g, 1e-5, None, RowKernel::Workgroup).unwrap()
+            },
+        },
+        Case {
+            name: "layer_norm auto",
+            shape: "1025x768",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 1025.0 * 768.0,
+            build: |pb, r| {
+                let (x, g) = (input(pb, &[1025, 768]), weight(pb, r, &[768]));
+                layer_norm(pb, x, g, g, 1e-6, None).unwrap()
             },
         },
         Case {
@@ -260,13 +282,23 @@ fn cases() -> Vec<Case> {
             },
         },
         Case {
-            name: "softmax",
+            name: "softmax auto",
             shape: "12300x1025",
             flops: 0.0,
             bytes: 2.0 * 2.0 * 12300.0 * 1025.0,
             build: |pb, _| {
                 let x = input(pb, &[12300, 1025]);
                 softmax(pb, x, 0.125, F16).unwrap()
+            },
+        },
+        Case {
+            name: "softmax workgroup",
+            shape: "12300x1025",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 12300.0 * 1025.0,
+            build: |pb, _| {
+                let x = input(pb, &[12300, 1025]);
+                softmax_with(pb, x, 0.125, F16, RowKernel::Workgroup).unwrap()
             },
         },
         Case {

@@ -2,16 +2,24 @@
 //! - `x`: [..., dim], f16 or f32. `gamma`, `beta`: [dim]. Output: `x`'s shape, f16 or
 //!   f32 (`out`, default `x`'s dtype).
 //! - Statistics in f32; eps from the config (EVA02 uses 1e-6, PyTorch's default 1e-5).
+//! - Two kernels ([`RowKernel`]): `Workgroup` (`shaders/layer_norm.wgsl`, the fallback)
+//!   and `Subgroup` (`shaders/layer_norm_subgroup.wgsl`), which `Auto` picks where the
+//!   adapter has subgroups.
 
+use super::RowKernel;
 use crate::error::{shape_err, Result};
-use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
+const SUBGROUP_SHADER: &str = include_str!("../../shaders/layer_norm_subgroup.wgsl");
 
-fn source(t: DType, tw: DType, ty: DType) -> ShaderSource {
-    ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER])
-        .alias("T", t.wgsl())
+fn source(kernel: RowKernel, t: DType, tw: DType, ty: DType) -> ShaderSource {
+    let src = match kernel {
+        RowKernel::Subgroup => ShaderSource::new("layer_norm", "main_sg", &[SUBGROUP_SHADER]),
+        _ => ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER]),
+    };
+    src.alias("T", t.wgsl())
         .alias("TW", tw.wgsl())
         .alias("TY", ty.wgsl())
 }
@@ -20,10 +28,12 @@ fn source(t: DType, tw: DType, ty: DType) -> ShaderSource {
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
     let mut v = Vec::new();
-    for t in ts {
-        for w in ts {
-            for y in ts {
-                v.push(source(t, w, y));
+    for kernel in [RowKernel::Workgroup, RowKernel::Subgroup] {
+        for t in ts {
+            for w in ts {
+                for y in ts {
+                    v.push(source(kernel, t, w, y));
+                }
             }
         }
     }
@@ -38,6 +48,19 @@ pub fn layer_norm(
     beta: TensorId,
     eps: f32,
     out: Option<DType>,
+) -> Result<TensorId> {
+    layer_norm_with(pb, x, gamma, beta, eps, out, RowKernel::Auto)
+}
+
+/// [`layer_norm`] on `kernel` (`Subgroup` without subgroups is an error).
+pub fn layer_norm_with(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    gamma: TensorId,
+    beta: TensorId,
+    eps: f32,
+    out: Option<DType>,
+    kernel: RowKernel,
 ) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let dim = *sx
@@ -56,13 +79,10 @@ pub fn layer_norm(
         Bind::Read(beta),
         Bind::Write(y),
     ];
-    let groups = grid_1d(pb.ctx(), rows as u32);
-    pb.dispatch(
-        &label,
-        source(pb.dtype(x), pb.dtype(gamma), ty),
-        binds,
-        groups,
-    )?;
+    let kernel = kernel.resolve(pb.ctx(), "layer_norm")?;
+    let groups = kernel.groups(pb.ctx(), rows);
+    let src = source(kernel, pb.dtype(x), pb.dtype(gamma), ty);
+    pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
 }
 
@@ -97,8 +117,15 @@ mod tests {
         check_types(shape, eps, DType::F16, DType::F16, rng)
     }
 
-    /// x of dtype `tx` (values f16-exact where f16), output `ty`, against the reference.
+    /// x of dtype `tx` (values f16-exact where f16), output `ty`, against the reference,
+    /// on every kernel.
     fn check_types(shape: &[usize], eps: f32, tx: DType, ty: DType, rng: &mut Rng) {
+        for k in RowKernel::available(gpu()) {
+            check_kernel(shape, eps, tx, ty, k, rng);
+        }
+    }
+
+    fn check_kernel(shape: &[usize], eps: f32, tx: DType, ty: DType, k: RowKernel, rng: &mut Rng) {
         let dim = *shape.last().unwrap();
         // An offset mean checks that the variance is taken about the mean.
         let mut x = rng.tensor(shape, 2.0, tx);
@@ -114,11 +141,11 @@ mod tests {
             pb.constant("g", &g, DType::F16),
             pb.constant("b", &b, DType::F16),
         );
-        let y = layer_norm(&mut pb, xi, gi, bi, eps, Some(ty)).unwrap();
+        let y = layer_norm_with(&mut pb, xi, gi, bi, eps, Some(ty), k).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
-        let what = format!("layer_norm {shape:?} {tx:?} -> {ty:?}");
+        let what = format!("layer_norm {k:?} {shape:?} {tx:?} -> {ty:?}");
         let want = layer_norm_ref(&x, &g, &b, eps);
         if ty == DType::F16 {
             // f16 output rounding of O(3) values; f32 statistics.
@@ -148,6 +175,8 @@ mod tests {
         let mut rng = Rng::new(seed());
         check(&[3, 7, 37], 1e-5, &mut rng);
         check(&[5, 300], 1e-6, &mut rng);
+        check(&[1, 5], 1e-5, &mut rng); // fewer elements than a subgroup has lanes
+        check(&[9, 8], 1e-5, &mut rng); // rows past a workgroup's subgroups
         check(&[1025, 768], 1e-6, &mut rng); // EVA02 block norms
         check(&[5376, 256], 1e-5, &mut rng); // pixel decoder
     }

@@ -54,6 +54,62 @@ pub(crate) fn check_affine(
     Ok(())
 }
 
+/// How a row-wise reduction kernel (layer norm, softmax) spreads its rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum RowKernel {
+    /// `Subgroup` where the adapter has subgroups, else `Workgroup`.
+    #[default]
+    Auto,
+    /// One workgroup of 256 per row, reductions through workgroup memory (`reduce.wgsl`,
+    /// ten barriers each): the fallback.
+    Workgroup,
+    /// One row per subgroup in workgroups of [`SUBGROUP_ROWS_WG`], `subgroupAdd` and
+    /// `subgroupMax`, no barriers.
+    Subgroup,
+}
+
+/// Invocations per workgroup of the subgroup row kernels.
+pub const SUBGROUP_ROWS_WG: u32 = 64;
+
+impl RowKernel {
+    /// The kernel `op` runs on this adapter: `Auto` resolved, `Subgroup` without
+    /// subgroups an error.
+    pub(crate) fn resolve(self, ctx: &crate::gpu::GpuContext, op: &'static str) -> Result<Self> {
+        match self {
+            RowKernel::Auto if ctx.has_subgroups() => Ok(RowKernel::Subgroup),
+            RowKernel::Auto => Ok(RowKernel::Workgroup),
+            RowKernel::Subgroup if !ctx.has_subgroups() => Err(shape_err(
+                op,
+                "the subgroup kernel needs SUBGROUP, which this adapter lacks",
+            )),
+            k => Ok(k),
+        }
+    }
+
+    /// The grid for `rows` rows: one workgroup each, or, for `Subgroup`, enough for one
+    /// row per subgroup at the largest subgroup size the adapter may pick (surplus
+    /// subgroups write nothing).
+    pub(crate) fn groups(self, ctx: &crate::gpu::GpuContext, rows: usize) -> [u32; 3] {
+        match self {
+            RowKernel::Subgroup => {
+                let sg = ctx.info.subgroup_max_size.clamp(1, SUBGROUP_ROWS_WG);
+                crate::gpu::grid_1d(ctx, (rows as u32).div_ceil(SUBGROUP_ROWS_WG / sg))
+            }
+            _ => crate::gpu::grid_1d(ctx, rows as u32),
+        }
+    }
+
+    /// The kernels this adapter runs, for tests that check each.
+    #[cfg(test)]
+    pub(crate) fn available(ctx: &crate::gpu::GpuContext) -> Vec<Self> {
+        let mut k = vec![RowKernel::Workgroup];
+        if ctx.has_subgroups() {
+            k.push(RowKernel::Subgroup);
+        }
+        k
+    }
+}
+
 /// Workgroup sum and max over 256 invocations (`shaders/reduce.wgsl`), a part that
 /// reduction kernels put before their own file.
 pub(crate) fn reduce_shader() -> &'static str {

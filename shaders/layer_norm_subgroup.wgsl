@@ -1,0 +1,46 @@
+// LayerNorm over the last axis, one row per subgroup: the subgroup's invocations take
+// every SG-th element of the row and reduce with subgroupAdd, so there is no workgroup
+// barrier at all (layer_norm.wgsl's kernel takes 20 per row). Statistics in f32, two
+// passes over the row as the CPU reference. Needs SUBGROUP.
+// Defines: T (x), TW (gamma, beta), TY (y). Grid: enough workgroups of 64 for one row
+// per subgroup at the adapter's largest subgroup size; surplus subgroups write nothing.
+
+struct Params {
+    rows: u32,
+    dim: u32,
+    eps: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<T>;         // [rows, dim]
+@group(0) @binding(2) var<storage, read> gamma: array<TW>;    // [dim]
+@group(0) @binding(3) var<storage, read> beta: array<TW>;     // [dim]
+@group(0) @binding(4) var<storage, read_write> y: array<TY>;  // [rows, dim]
+
+@compute @workgroup_size(64)
+fn main_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+           @builtin(subgroup_id) sid: u32, @builtin(num_subgroups) nsg: u32,
+           @builtin(subgroup_invocation_id) lane: u32, @builtin(subgroup_size) sg: u32) {
+    let row = flat_group(wid, nwg) * nsg + sid;
+    // A surplus subgroup runs on row 0 and writes nothing: every invocation of a
+    // subgroup stays in the same control flow for its subgroupAdds.
+    let live = row < p.rows;
+    let base = select(0u, row, live) * p.dim;
+    var s = 0.0;
+    for (var i = lane; i < p.dim; i += sg) {
+        s += f32(x[base + i]);
+    }
+    let mean = subgroupAdd(s) / f32(p.dim);
+    var q = 0.0;
+    for (var i = lane; i < p.dim; i += sg) {
+        let d = f32(x[base + i]) - mean;
+        q += d * d;
+    }
+    let inv = inverseSqrt(subgroupAdd(q) / f32(p.dim) + p.eps);
+    if (live) {
+        for (var i = lane; i < p.dim; i += sg) {
+            let v = (f32(x[base + i]) - mean) * inv;
+            y[base + i] = TY(v * f32(gamma[i]) + f32(beta[i]));
+        }
+    }
+}
