@@ -12,7 +12,7 @@ use super::shader::ShaderSource;
 use super::tensor::{padded_bytes, GpuTensor, TENSOR_USAGE};
 use super::timing::Timer;
 use crate::error::{Error, Result};
-use crate::tensor::{DType, HostTensor};
+use crate::tensor::{numel, DType, HostTensor};
 
 /// Names a tensor of a plan under construction, and of the plan built from it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -31,7 +31,7 @@ pub enum Bind {
     Unused,
 }
 
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 enum Kind {
     /// Written by the host before each run; lives for the whole plan.
     Input,
@@ -49,6 +49,9 @@ struct Desc {
     /// Kept to the end of the run so the host can read it.
     keep: bool,
     constant: Option<GpuTensor>,
+    /// The tensor whose memory this one views under its own shape (never a view
+    /// itself); `None` for a tensor with memory of its own.
+    view_of: Option<usize>,
 }
 
 struct Pending {
@@ -114,8 +117,30 @@ impl<'c> PlanBuilder<'c> {
             kind,
             keep: false,
             constant,
+            view_of: None,
         });
         TensorId(self.tensors.len() - 1)
+    }
+
+    /// The tensor with memory of its own behind `id` (`id` itself unless a view).
+    fn root(&self, id: TensorId) -> usize {
+        self.tensors[id.0].view_of.unwrap_or(id.0)
+    }
+
+    /// `x`'s memory under another shape of as many elements: no dispatch, no copy. It is
+    /// an input, constant or intermediate as `x` is, and reading it reads `x`.
+    pub fn view(&mut self, label: &str, x: TensorId, shape: &[usize]) -> TensorId {
+        let root = self.root(x);
+        let d = &self.tensors[root];
+        debug_assert_eq!(
+            numel(shape),
+            numel(&d.shape),
+            "a view has x's element count"
+        );
+        let (kind, dtype, constant) = (d.kind, d.dtype, d.constant.clone());
+        let id = self.add(label, shape, dtype, kind, constant);
+        self.tensors[id.0].view_of = Some(root);
+        id
     }
 
     /// A tensor the host writes before each run (an image, a token batch).
@@ -206,7 +231,10 @@ impl<'c> PlanBuilder<'c> {
                     self.tensors[w.0].label
                 )));
             }
-            if binds.iter().any(|r| matches!(r, Bind::Read(x) if x == w)) {
+            if binds
+                .iter()
+                .any(|r| matches!(r, Bind::Read(x) if self.root(*x) == self.root(*w)))
+            {
                 return Err(Error::Plan(format!(
                     "dispatch `{label}` binds `{}` both read-only and read-write",
                     self.tensors[w.0].label
@@ -248,14 +276,15 @@ impl<'c> PlanBuilder<'c> {
                     Bind::Write(id) => (id, true),
                     _ => continue,
                 };
-                let d = &self.tensors[id.0];
+                let root = self.root(*id);
+                let d = &self.tensors[root];
                 if d.kind != Kind::Temp {
                     continue;
                 }
-                match &mut life[id.0] {
+                match &mut life[root] {
                     Some(l) => l.last = i,
                     None if writes => {
-                        life[id.0] = Some(Lifetime {
+                        life[root] = Some(Lifetime {
                             bytes: padded_bytes(&d.shape, d.dtype),
                             first: i,
                             last: i,
@@ -270,9 +299,9 @@ impl<'c> PlanBuilder<'c> {
                 }
             }
         }
-        for (d, l) in self.tensors.iter().zip(life.iter_mut()) {
+        for (i, d) in self.tensors.iter().enumerate() {
             if d.keep && d.kind == Kind::Temp {
-                let l = l.as_mut().ok_or_else(|| {
+                let l = life[d.view_of.unwrap_or(i)].as_mut().ok_or_else(|| {
                     Error::Plan(format!("`{}` is kept but no dispatch writes it", d.label))
                 })?;
                 l.last = n;
@@ -321,11 +350,21 @@ impl<'c> PlanBuilder<'c> {
         }
         for (i, d) in self.tensors.iter().enumerate() {
             match d.kind {
+                _ if d.view_of.is_some() => {}
                 Kind::Input => {
                     tensors[i] = Some(GpuTensor::empty(ctx, &d.label, &d.shape, d.dtype))
                 }
                 Kind::Constant => tensors[i] = d.constant.clone(),
                 Kind::Temp => {}
+            }
+        }
+        for (i, d) in self.tensors.iter().enumerate() {
+            if let Some(root) = d.view_of {
+                tensors[i] = tensors[root].as_ref().map(|t| GpuTensor {
+                    buffer: t.buffer.clone(),
+                    shape: d.shape.clone(),
+                    dtype: d.dtype,
+                });
             }
         }
         let needs_placeholder = self
@@ -485,7 +524,8 @@ impl Plan {
     /// Reads an input, a constant or a kept tensor after a run.
     pub fn read(&self, ctx: &GpuContext, id: TensorId) -> Result<HostTensor> {
         let d = &self.descs[id.0];
-        if d.kind == Kind::Temp && !d.keep {
+        let root_kept = d.view_of.is_some_and(|r| self.descs[r].keep);
+        if d.kind == Kind::Temp && !d.keep && !root_kept {
             return Err(Error::Plan(format!(
                 "`{}` was not kept, so its memory may hold another tensor",
                 d.label
@@ -586,7 +626,7 @@ impl Plan {
     pub fn tensor_bytes(&self) -> impl Iterator<Item = (&str, u64)> {
         self.descs
             .iter()
-            .filter(|d| d.kind != Kind::Constant)
+            .filter(|d| d.kind != Kind::Constant && d.view_of.is_none())
             .map(|d| (d.label.as_str(), padded_bytes(&d.shape, d.dtype)))
     }
 
@@ -595,7 +635,7 @@ impl Plan {
         let own: u64 = self
             .descs
             .iter()
-            .filter(|d| d.kind != Kind::Temp)
+            .filter(|d| d.kind != Kind::Temp && d.view_of.is_none())
             .map(|d| padded_bytes(&d.shape, d.dtype))
             .sum();
         own + self.arena_bytes()

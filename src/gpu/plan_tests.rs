@@ -96,3 +96,42 @@ fn unkept_temporaries_cannot_be_read() {
     let e = plan.read(gpu(), h).unwrap_err().to_string();
     assert!(e.contains("was not kept"), "{e}");
 }
+
+#[test]
+fn a_view_reads_its_root_keeps_it_alive_and_conflicts_with_it() {
+    use crate::ops::layout::reshape;
+    let mut rng = Rng::new(9);
+    let mut pb = PlanBuilder::new(gpu());
+    let x = pb.input("x", &[6, 4], DType::F32);
+    let h = unary(&mut pb, x, Unary::Scale(2.0), DType::F32).unwrap();
+    let before = pb.len();
+    let v = reshape(&mut pb, h, &[3, 8]).unwrap();
+    assert_eq!(pb.len(), before, "a reshape records no dispatch");
+    assert_eq!(pb.shape(v), [3, 8]);
+    // More temporaries after the view: the arena must not hand h's memory to them
+    // while v is still to be read.
+    let mut t = unary(&mut pb, x, Unary::Scale(3.0), DType::F32).unwrap();
+    for _ in 0..3 {
+        t = unary(&mut pb, t, Unary::Scale(1.0), DType::F32).unwrap();
+    }
+    let y = unary(&mut pb, v, Unary::Scale(0.5), DType::F32).unwrap();
+    pb.keep(y);
+    pb.keep(t);
+    // Reading the view while writing its root in one dispatch is refused.
+    let src = ShaderSource::new("any", "main", &[]);
+    let e = pb
+        .dispatch("bad", src, vec![Bind::Read(v), Bind::Write(h)], [1, 1, 1])
+        .unwrap_err();
+    assert!(
+        e.to_string().contains("both read-only and read-write"),
+        "{e}"
+    );
+    let plan = pb.finish().unwrap();
+    let input = rng.tensor(&[6, 4], 1.0, DType::F32);
+    plan.write(gpu(), x, &input.data).unwrap();
+    plan.poison(gpu());
+    plan.run(gpu()).unwrap();
+    let got = plan.read(gpu(), y).unwrap();
+    assert_eq!(got.shape, [3, 8]);
+    assert_eq!(got.data, input.data, "2x then 0.5x of the same elements");
+}

@@ -156,7 +156,7 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
     Ok(y)
 }
 
-/// The same elements under another shape (a copy: plans have no views).
+/// The same elements under another shape: a view of `x`'s memory (no dispatch).
 pub fn reshape(pb: &mut PlanBuilder, x: TensorId, shape: &[usize]) -> Result<TensorId> {
     let n: usize = pb.shape(x).iter().product();
     if shape.iter().product::<usize>() != n || n == 0 {
@@ -166,9 +166,7 @@ pub fn reshape(pb: &mut PlanBuilder, x: TensorId, shape: &[usize]) -> Result<Ten
         ));
     }
     let label = format!("reshape({})", pb.short(x));
-    let y = pb.temp(&label, shape, pb.dtype(x));
-    copy(pb, &label, x, y, 1, n, (n, 0), (n, 0), false)?;
-    Ok(y)
+    Ok(pb.view(&label, x, shape))
 }
 
 /// CPU reference of [`transpose`].
