@@ -147,6 +147,8 @@ pub struct Engine {
     /// The built network: the plan recorded for this engine's frame size and normal
     /// source, with its input slots and dumped tensors.
     pub model: GpuModel,
+    /// The weights' device copies, shared with the engines built with the same.
+    weights: Arc<GpuWeights>,
     template: Template,
     /// The outputs' read-backs, made once ([`OUTPUTS`] in order), one per frame in
     /// flight, and the ticket each one holds.
@@ -239,6 +241,7 @@ impl Engine {
             ctx: Arc::clone(ctx),
             config,
             model,
+            weights: Arc::clone(shared),
             template: template(frame),
             slots,
             next_ticket: 1,
@@ -249,6 +252,12 @@ impl Engine {
     /// was built for ([`Engine::run`] refuses any other).
     pub fn fits(&self, frame: &Frame) -> bool {
         template(frame) == self.template
+    }
+
+    /// The weights' device copies this engine reads (shared with the engines built with
+    /// the same [`GpuWeights`]).
+    pub fn gpu_weights(&self) -> &Arc<GpuWeights> {
+        &self.weights
     }
 
     /// The context the engine runs on.

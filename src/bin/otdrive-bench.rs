@@ -248,6 +248,7 @@ fn run(a: &Args) -> Result<()> {
         "coop_dispatches_per_frame": coop_total,
         "gemm_path": ctx.coop_reason,
         "gpu_memory_bytes": memory,
+        "gpu_weight_bytes": engine.gpu_weights().bytes(),
         "warmup_frames": warmup,
         "timed_frames": frames,
         "median_fps": 1.0 / median,
@@ -276,9 +277,10 @@ fn run(a: &Args) -> Result<()> {
         println!("note: {n}");
     }
     println!(
-        "weights: {load_s:.1} s to load or make; plan: built in {build_s:.1} s (uploads and pipelines), {} dispatches per frame ({coop_total} on cooperative matrices), {:.1} MiB of GPU memory",
+        "weights: {load_s:.1} s to load or make; plan: built in {build_s:.1} s (uploads and pipelines), {} dispatches per frame ({coop_total} on cooperative matrices), {:.1} MiB of GPU memory ({:.1} MiB of it weights, which a second engine of the same file shares)",
         dispatches,
-        memory as f64 / (1 << 20) as f64
+        memory as f64 / (1 << 20) as f64,
+        engine.gpu_weights().bytes() as f64 / (1 << 20) as f64
     );
     println!("GEMM path: {}", ctx.coop_reason);
     println!(
