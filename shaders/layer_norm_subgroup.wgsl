@@ -2,20 +2,9 @@
 // every SG-th element of the row and reduce with subgroupAdd, so there is no workgroup
 // barrier at all (layer_norm.wgsl's kernel takes 20 per row). Statistics in f32, two
 // passes over the row as the CPU reference. Needs SUBGROUP.
+// Follows layer_norm.wgsl (its Params and bindings; its own kernel stays unused here).
 // Defines: T (x), TW (gamma, beta), TY (y). Grid: enough workgroups of 64 for one row
 // per subgroup at the adapter's largest subgroup size; surplus subgroups write nothing.
-
-struct Params {
-    rows: u32,
-    dim: u32,
-    eps: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<T>;         // [rows, dim]
-@group(0) @binding(2) var<storage, read> gamma: array<TW>;    // [dim]
-@group(0) @binding(3) var<storage, read> beta: array<TW>;     // [dim]
-@group(0) @binding(4) var<storage, read_write> y: array<TY>;  // [rows, dim]
 
 @compute @workgroup_size(64)
 fn main_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,

@@ -1,17 +1,8 @@
 // Softmax over the last axis of softmax(x * scale), one row per subgroup: the
 // subgroup's invocations take every SG-th element and reduce with subgroupMax and
 // subgroupAdd, no workgroup barrier (softmax.wgsl's kernel takes 20 per row); f32.
-// Needs SUBGROUP. Defines: T (x), TY (y). Grid as layer_norm_subgroup.wgsl's.
-
-struct Params {
-    rows: u32,
-    cols: u32,
-    scale: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<T>;         // [rows, cols]
-@group(0) @binding(2) var<storage, read_write> y: array<TY>;  // [rows, cols]
+// Needs SUBGROUP. Follows softmax.wgsl (its Params and bindings). Defines: T (x), TY (y).
+// Grid as layer_norm_subgroup.wgsl's.
 
 @compute @workgroup_size(64)
 fn main_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,

@@ -16,7 +16,11 @@ const SUBGROUP_SHADER: &str = include_str!("../../shaders/layer_norm_subgroup.wg
 
 fn source(kernel: RowKernel, t: DType, tw: DType, ty: DType) -> ShaderSource {
     let src = match kernel {
-        RowKernel::Subgroup => ShaderSource::new("layer_norm", "main_sg", &[SUBGROUP_SHADER]),
+        RowKernel::Subgroup => ShaderSource::new(
+            "layer_norm",
+            "main_sg",
+            &[super::reduce_shader(), SHADER, SUBGROUP_SHADER],
+        ),
         _ => ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER]),
     };
     src.alias("T", t.wgsl())

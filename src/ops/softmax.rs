@@ -14,7 +14,11 @@ const SUBGROUP_SHADER: &str = include_str!("../../shaders/softmax_subgroup.wgsl"
 
 fn source(kernel: RowKernel, t: DType, ty: DType) -> ShaderSource {
     let src = match kernel {
-        RowKernel::Subgroup => ShaderSource::new("softmax", "main_sg", &[SUBGROUP_SHADER]),
+        RowKernel::Subgroup => ShaderSource::new(
+            "softmax",
+            "main_sg",
+            &[super::reduce_shader(), SHADER, SUBGROUP_SHADER],
+        ),
         _ => ShaderSource::new("softmax", "main", &[super::reduce_shader(), SHADER]),
     };
     src.alias("T", t.wgsl()).alias("TY", ty.wgsl())
