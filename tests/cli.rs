@@ -355,6 +355,7 @@ fn bench_prints_a_complete_report() {
             "effective rate:",
             "GFLOPS of the GEMM probe",
             "GPU ms per op kind",
+            "GPU ms per counted op and work",
             "matmul",
             "layer_norm",
         ],
@@ -377,11 +378,11 @@ fn bench_prints_a_complete_report() {
         .sum();
     assert_eq!(json["dispatches_per_frame"].as_u64(), Some(dispatches));
     assert!(json["coop_dispatches_per_frame"].as_u64().unwrap() <= dispatches);
-    // The FLOPs per stage and per op kind add up to the frame's (the count itself is
+    // The FLOPs per stage, per op kind and per op and work add up to the frame's (the count itself is
     // checked against the config in the library's network tests).
     let gflop = json["gflop_per_frame"].as_f64().unwrap();
     assert!(gflop > 0.0);
-    for groups in ["stages", "ops"] {
+    for groups in ["stages", "ops", "work"] {
         let sum: f64 = json[groups]
             .as_array()
             .unwrap()

@@ -70,17 +70,35 @@ struct Group {
     flops: u64,
 }
 
-/// `plan`'s dispatches grouped by `key` of their labels, in the order each group first
-/// runs.
-fn group(plan: &Plan, key: fn(&str) -> &str) -> Vec<Group> {
+/// A dispatch's stage.
+fn by_stage(label: &str, _: u64) -> String {
+    stage_of(label).to_string()
+}
+
+/// A dispatch's op kind.
+fn by_op(label: &str, _: u64) -> String {
+    op_of(label).to_string()
+}
+
+/// A counted dispatch's op and work, which tells GEMM shapes apart (`matmul 3220
+/// MFLOP`); other dispatches are left out (`None`).
+fn by_work(label: &str, flops: u64) -> Option<String> {
+    (flops > 0).then(|| format!("{} {} MFLOP", op_of(label), sig3(flops as f64 / 1e6)))
+}
+
+/// `plan`'s dispatches grouped by `key` of their labels and FLOPs, in the order each
+/// group first runs; a dispatch whose key is `None` is left out.
+fn group<K: Into<Option<String>>>(plan: &Plan, key: fn(&str, u64) -> K) -> Vec<Group> {
     let mut groups: Vec<Group> = Vec::new();
     for ((label, coop), (_, flops)) in plan.paths().zip(plan.dispatch_flops()) {
-        let name = key(label);
+        let Some(name) = key(label, flops).into() else {
+            continue;
+        };
         let i = match groups.iter().position(|g| g.name == name) {
             Some(i) => i,
             None => {
                 groups.push(Group {
-                    name: name.to_string(),
+                    name,
                     ..Default::default()
                 });
                 groups.len() - 1
@@ -175,13 +193,22 @@ fn run(a: &Args) -> Result<()> {
     }
     // Stages and op kinds in the order the frame first runs them, with their dispatches,
     // how many of those ran on cooperative matrices, and their FLOPs.
-    let mut stages = group(&engine.model.plan, stage_of);
-    let mut ops = group(&engine.model.plan, op_of);
+    let mut stages = group(&engine.model.plan, by_stage);
+    let mut ops = group(&engine.model.plan, by_op);
+    let mut works = group(&engine.model.plan, by_work);
     let mut profiled = |engine: &mut Engine| -> Result<()> {
         engine.model.write_inputs(&ctx)?;
-        for (label, ms) in engine.model.plan.run_profiled(&ctx)? {
-            for (groups, key) in [(&mut stages, stage_of(&label)), (&mut ops, op_of(&label))] {
-                if let Some(g) = groups.iter_mut().find(|g| g.name == key) {
+        let times = engine.model.plan.run_profiled(&ctx)?;
+        let flops: Vec<u64> = engine.model.plan.dispatch_flops().map(|(_, f)| f).collect();
+        for ((label, ms), f) in times.iter().zip(flops) {
+            let keys = [by_stage(label, f), by_op(label, f)];
+            for (groups, key) in [(&mut stages, Some(&keys[0])), (&mut ops, Some(&keys[1]))] {
+                if let Some(g) = groups.iter_mut().find(|g| Some(&g.name) == key) {
+                    g.ms += ms;
+                }
+            }
+            if let Some(key) = by_work(label, f) {
+                if let Some(g) = works.iter_mut().find(|g| g.name == key) {
                     g.ms += ms;
                 }
             }
@@ -260,6 +287,7 @@ fn run(a: &Args) -> Result<()> {
         "host_encode_ms": percentile(&encode_ms, 0.5),
         "stages": groups_json("stage", &stages, profile, dispatches),
         "ops": groups_json("op", &ops, profile, dispatches),
+        "work": groups_json("work", &works, profile, dispatches),
         "notes": notes,
     });
     if a.json {
@@ -324,6 +352,11 @@ fn run(a: &Args) -> Result<()> {
         let mut by_time: Vec<&Group> = ops.iter().collect();
         by_time.sort_by(|a, b| b.ms.total_cmp(&a.ms));
         print_groups("op", &by_time, profile, dispatches);
+        println!("GPU ms per counted op and work per dispatch (tells GEMM shapes apart), the 15 longest:");
+        let mut by_time: Vec<&Group> = works.iter().collect();
+        by_time.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        by_time.truncate(15);
+        print_groups("op, work", &by_time, profile, dispatches);
     }
     Ok(())
 }
@@ -368,7 +401,7 @@ fn gflops(flops: u64, ms: f64) -> f64 {
     flops as f64 / (ms / 1e3) / 1e9
 }
 
-/// A table of `groups` with a total row: GPU ms and share where `profile`, GFLOP,
+/// A table of `groups` with a row of their sums: GPU ms and share where `profile`, GFLOP,
 /// effective GFLOPS, dispatches and their share of `dispatches`, cooperative ones.
 fn print_groups<G: std::borrow::Borrow<Group>>(
     what: &str,
@@ -377,7 +410,7 @@ fn print_groups<G: std::borrow::Borrow<Group>>(
     dispatches: usize,
 ) {
     println!(
-        "  {what:<16} {:>10}  {:>6}  {:>8}  {:>8}  {:>10}  {:>6}  {:>5}",
+        "  {what:<22} {:>10}  {:>6}  {:>8}  {:>8}  {:>10}  {:>6}  {:>5}",
         "ms", "share", "GFLOP", "GFLOPS", "dispatches", "share", "coop"
     );
     let gpu_total: f64 = groups.iter().map(|g| g.borrow().ms).sum();
@@ -401,7 +434,7 @@ fn print_groups<G: std::borrow::Borrow<Group>>(
             false => ("-".into(), "-".into()),
         };
         println!(
-            "  {name:<16} {ms:>10}  {share:>6}  {:>8.2}  {:>8}  {:>10}  {:>5.1}%  {:>5}",
+            "  {name:<22} {ms:>10}  {share:>6}  {:>8.2}  {:>8}  {:>10}  {:>5.1}%  {:>5}",
             g.flops as f64 / 1e9,
             rate(g.flops, g.ms),
             g.dispatches,
@@ -413,9 +446,10 @@ fn print_groups<G: std::borrow::Borrow<Group>>(
         true => format!("{gpu_total:.2}"),
         false => "-".into(),
     };
+    let rows: usize = groups.iter().map(|g| g.borrow().dispatches).sum();
     println!(
-        "  {:<16} {ms:>10}  {:>6}  {:>8.2}  {:>8}  {dispatches:>10}",
-        "total",
+        "  {:<22} {ms:>10}  {:>6}  {:>8.2}  {:>8}  {rows:>10}",
+        "sum",
         "",
         flops as f64 / 1e9,
         rate(flops, gpu_total)
