@@ -75,6 +75,22 @@ fn gemm_cases() -> Vec<GemmCase> {
                 matmul(pb, x, w, &mm(v)).unwrap()
             },
         },
+        // The frame's situation: 24 GEMMs of one shape in a row, each with its own
+        // weights (72 MiB of them), so no weight matrix is warm in cache when it runs.
+        GemmCase {
+            name: "matmul cold",
+            shape: "24x (1025x768 @ 768x2048)",
+            flops: 24.0 * 2.0 * 1025.0 * 768.0 * 2048.0,
+            build: |pb, r, v| {
+                let x = input(pb, &[1025, 768]);
+                let mut last = x;
+                for _ in 0..24 {
+                    let w = weight(pb, r, &[2048, 768]);
+                    last = matmul(pb, x, w, &mm(v)).unwrap();
+                }
+                last
+            },
+        },
         GemmCase {
             name: "matmul",
             shape: "5376x256 @ 256x1536",
