@@ -122,18 +122,25 @@ fn bad(what: String) -> Error {
     Error::Input(what)
 }
 
-/// Checks that a buffer of `len` elements holds `rows` rows of `row` elements `stride`
-/// apart.
-fn check_rows(what: &str, len: usize, rows: usize, row: usize, stride: usize) -> Result<()> {
+/// The elements that `rows` (> 0) rows of `row` elements `stride` apart span:
+/// `(rows - 1) * stride + row`; an error if the stride is shorter than a row or the
+/// span overflows.
+pub fn row_span(what: &str, rows: usize, row: usize, stride: usize) -> Result<usize> {
     if stride < row {
         return Err(bad(format!(
             "{what}: stride {stride} is shorter than a row of {row}"
         )));
     }
-    let need = (rows - 1)
+    (rows - 1)
         .checked_mul(stride)
         .and_then(|n| n.checked_add(row))
-        .ok_or_else(|| bad(format!("{what}: {rows} rows of stride {stride} overflow")))?;
+        .ok_or_else(|| bad(format!("{what}: {rows} rows of stride {stride} overflow")))
+}
+
+/// Checks that a buffer of `len` elements holds `rows` rows of `row` elements `stride`
+/// apart.
+fn check_rows(what: &str, len: usize, rows: usize, row: usize, stride: usize) -> Result<()> {
+    let need = row_span(what, rows, row, stride)?;
     if len < need {
         return Err(bad(format!(
             "{what}: {len} elements, but {rows} rows of {row} at stride {stride} need {need}"

@@ -21,15 +21,17 @@ fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// The header cbindgen makes from src/capi.rs with cbindgen.toml.
+/// The header cbindgen makes from src/capi/ (the types and the entry points; the other
+/// files there declare nothing for C) with cbindgen.toml.
 fn generated_header() -> String {
     let config = cbindgen::Config::from_file(root().join("cbindgen.toml")).unwrap();
     let mut out = Vec::new();
     cbindgen::Builder::new()
         .with_config(config)
-        .with_src(root().join("src/capi.rs"))
+        .with_src(root().join("src/capi/types.rs"))
+        .with_src(root().join("src/capi/mod.rs"))
         .generate()
-        .expect("cbindgen reads src/capi.rs")
+        .expect("cbindgen reads src/capi/")
         .write(&mut out);
     String::from_utf8(out).unwrap()
 }
@@ -352,33 +354,28 @@ fn every_function_returns_a_status_and_a_message_on_bad_calls() {
             "/nonexistent/w.safetensors",
         );
         assert!(e.is_null(), "no handle on failure");
-        let zero = OtdriveOptions { width: 0, ..opts };
-        expect(
-            otdrive_engine_create(path.as_ptr(), &zero, &mut e),
-            InvalidArgument,
-            "a frame of 0x30",
-        );
-        let bad_k = OtdriveOptions {
-            fx: f32::NAN,
-            ..opts
-        };
-        expect(
-            otdrive_engine_create(path.as_ptr(), &bad_k, &mut e),
-            InvalidArgument,
-            "fx, fy > 0",
-        );
-        let odd = OtdriveOptions { normals: 7, ..opts };
-        expect(
-            otdrive_engine_create(path.as_ptr(), &odd, &mut e),
-            InvalidArgument,
-            "options.normals is 7; it takes 0..1",
-        );
-        let odd = OtdriveOptions { d2nt: 3, ..opts };
-        expect(
-            otdrive_engine_create(path.as_ptr(), &odd, &mut e),
-            InvalidArgument,
-            "options.d2nt is 3",
-        );
+        let bad_options = [
+            (OtdriveOptions { width: 0, ..opts }, "a frame of 0x30"),
+            (
+                OtdriveOptions {
+                    fx: f32::NAN,
+                    ..opts
+                },
+                "fx, fy > 0",
+            ),
+            (
+                OtdriveOptions { normals: 7, ..opts },
+                "options.normals is 7; it takes 0..1",
+            ),
+            (OtdriveOptions { d2nt: 3, ..opts }, "options.d2nt is 3"),
+        ];
+        for (bad, needle) in bad_options {
+            expect(
+                otdrive_engine_create(path.as_ptr(), &bad, &mut e),
+                InvalidArgument,
+                needle,
+            );
+        }
         let nowhere = CString::new("no adapter is called this").unwrap();
         let elsewhere = OtdriveOptions {
             adapter: nowhere.as_ptr(),
@@ -406,63 +403,64 @@ fn every_function_returns_a_status_and_a_message_on_bad_calls() {
             InvalidArgument,
             "no frame has finished",
         );
-        // Frames: NULL, another size, a NULL buffer, a stride shorter than a row.
+        // Frames: NULL, another size, NULL buffers, bad enums, strides too short or so
+        // long the span overflows.
         expect(
             otdrive_engine_segment(e, std::ptr::null()),
             InvalidArgument,
             "frame is NULL",
         );
-        let other = OtdriveFrame { width: 41, ..frame };
-        expect(
-            otdrive_engine_segment(e, &other),
-            InvalidArgument,
-            "a frame of 41x30 for an engine built for 40x30",
-        );
-        let no_color = OtdriveFrame {
-            color: std::ptr::null(),
-            ..frame
-        };
-        expect(
-            otdrive_engine_segment(e, &no_color),
-            InvalidArgument,
-            "frame.color is NULL",
-        );
-        let no_depth = OtdriveFrame {
-            depth: std::ptr::null(),
-            ..frame
-        };
-        expect(
-            otdrive_engine_segment(e, &no_depth),
-            InvalidArgument,
-            "frame.depth is NULL",
-        );
-        let odd = OtdriveFrame {
-            color_format: 2,
-            ..frame
-        };
-        expect(
-            otdrive_engine_segment(e, &odd),
-            InvalidArgument,
-            "frame.color_format is 2",
-        );
-        let odd = OtdriveFrame {
-            depth_format: 9,
-            ..frame
-        };
-        expect(
-            otdrive_engine_segment(e, &odd),
-            InvalidArgument,
-            "frame.depth_format is 9",
-        );
-        let short = OtdriveFrame {
-            color_stride: 100,
-            ..frame
-        };
-        expect(
-            otdrive_engine_segment(e, &short),
-            InvalidArgument,
-            "stride 100 is shorter than a row of 120",
-        );
+        let bad_frames = [
+            (
+                OtdriveFrame { width: 41, ..frame },
+                "a frame of 41x30 for an engine built for 40x30",
+            ),
+            (
+                OtdriveFrame {
+                    color: std::ptr::null(),
+                    ..frame
+                },
+                "frame.color is NULL",
+            ),
+            (
+                OtdriveFrame {
+                    depth: std::ptr::null(),
+                    ..frame
+                },
+                "frame.depth is NULL",
+            ),
+            (
+                OtdriveFrame {
+                    color_format: 2,
+                    ..frame
+                },
+                "frame.color_format is 2",
+            ),
+            (
+                OtdriveFrame {
+                    depth_format: 9,
+                    ..frame
+                },
+                "frame.depth_format is 9",
+            ),
+            (
+                OtdriveFrame {
+                    color_stride: 100,
+                    ..frame
+                },
+                "stride 100 is shorter than a row of 120",
+            ),
+            (
+                OtdriveFrame {
+                    color_stride: usize::MAX,
+                    ..frame
+                },
+                "30 rows of stride 18446744073709551615 overflow",
+            ),
+        ];
+        for (bad, needle) in bad_frames {
+            expect(otdrive_engine_segment(e, &bad), InvalidArgument, needle);
+        }
 
         assert_eq!(otdrive_engine_segment(e, &frame), Ok, "{}", last_error());
         // Outputs: NULL and wrong lengths.
