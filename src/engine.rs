@@ -232,8 +232,6 @@ impl Engine {
         let mut g = GpuBackend::new(ctx, weights).with_weights(shared);
         frame::forward(&mut g, &config, frame)?;
         let model = g.finish()?;
-        // Best effort: a cache that cannot be written costs the next start time only.
-        let _ = ctx.pipelines.save();
         let slots = (0..IN_FLIGHT)
             .map(|_| Ok((model.read_back(ctx, &OUTPUTS)?, None)))
             .collect::<Result<_>>()?;

@@ -1,6 +1,6 @@
 //! Compute pipelines, cached by (shader variant, binding signature) in memory and, where
 //! the backend has `Features::PIPELINE_CACHE` and `OTDRIVE_PIPELINE_CACHE` names a
-//! folder, the driver's compiled code on disk between runs.
+//! folder, the driver's compiled code on disk between runs (written when a plan is built).
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering};

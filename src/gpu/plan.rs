@@ -377,6 +377,9 @@ impl<'c> PlanBuilder<'c> {
         for p in &self.pending {
             steps.push(self.build_step(p, &tensors, placeholder.as_ref())?);
         }
+        // The pipelines are compiled now; keep any new ones in the on-disk cache. Best
+        // effort: a cache that cannot be written costs the next start time only.
+        let _ = ctx.pipelines.save();
         let timer = ctx.has_timestamps().then(|| Timer::new(ctx, steps.len()));
         Ok(Plan {
             descs: self.tensors,

@@ -9,7 +9,7 @@ use crate::gpu::timing::{measure, Clock};
 use crate::gpu::{GpuContext, PlanBuilder};
 use crate::model::precision::Precision;
 use crate::tensor::DType;
-use crate::testing::Rng;
+use crate::rng::Rng;
 
 /// The shape the probe runs: the backbones' MLP GEMM at real size (tokens, K, N), the
 /// frame's largest and most frequent one.
