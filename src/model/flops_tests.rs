@@ -343,15 +343,19 @@ pub(crate) fn flops_from_config(c: &Config) -> u64 {
     flops_terms(c).iter().map(|&(_, f)| f).sum()
 }
 
-/// [`flops_terms`] summed per stage (the part of each name before `/`), in run order.
-pub(crate) fn flops_by_stage(c: &Config) -> Vec<(&'static str, u64)> {
-    let mut out: Vec<(&'static str, u64)> = Vec::new();
-    for (name, f) in flops_terms(c) {
-        let stage = name.split_once('/').map_or(name, |(s, _)| s);
-        match out.iter_mut().find(|(s, _)| *s == stage) {
-            Some(e) => e.1 += f,
-            None => out.push((stage, f)),
-        }
+/// FLOPs of `(stage/what, flops)` items summed per stage (`gpu::stage_of`): the terms
+/// here and the plan's dispatches alike.
+pub(crate) fn per_stage<'a>(
+    items: impl IntoIterator<Item = (&'a str, u64)>,
+) -> std::collections::BTreeMap<&'a str, u64> {
+    let mut out = std::collections::BTreeMap::new();
+    for (name, f) in items {
+        *out.entry(crate::gpu::stage_of(name)).or_default() += f;
     }
     out
+}
+
+/// [`flops_terms`] summed per stage.
+pub(crate) fn flops_by_stage(c: &Config) -> std::collections::BTreeMap<&'static str, u64> {
+    per_stage(flops_terms(c))
 }

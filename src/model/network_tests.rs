@@ -105,18 +105,12 @@ pub(crate) fn gpu_frame_with(
 /// The plan's FLOP counter (what `otdrive-bench` reports) against the closed-form count
 /// from the config, stage by stage.
 fn check_flops(c: &Config, plan: &crate::gpu::Plan) {
-    let mut counted: Vec<(&str, u64)> = Vec::new();
-    for (label, f) in plan.dispatch_flops().filter(|&(_, f)| f > 0) {
-        let stage = crate::gpu::stage_of(label);
-        match counted.iter_mut().find(|(s, _)| *s == stage) {
-            Some(e) => e.1 += f,
-            None => counted.push((stage, f)),
-        }
-    }
-    let mut want = flops_tests::flops_by_stage(c);
-    counted.sort();
-    want.sort();
-    assert_eq!(counted, want, "FLOPs per stage: plan, config");
+    let counted = flops_tests::per_stage(plan.dispatch_flops().filter(|&(_, f)| f > 0));
+    assert_eq!(
+        counted,
+        flops_tests::flops_by_stage(c),
+        "FLOPs per stage: plan, config"
+    );
     assert_eq!(plan.flops(), flops_tests::flops_from_config(c));
 }
 

@@ -8,8 +8,8 @@ use crate::error::Result;
 use crate::gpu::timing::{measure, Clock};
 use crate::gpu::{GpuContext, PlanBuilder};
 use crate::model::precision::Precision;
-use crate::tensor::DType;
 use crate::rng::Rng;
+use crate::tensor::DType;
 
 /// The shape the probe runs: the backbones' MLP GEMM at real size (tokens, K, N), the
 /// frame's largest and most frequent one.
