@@ -70,14 +70,18 @@ struct Group {
     flops: u64,
 }
 
+/// What a table groups a dispatch under, from its label and FLOPs; `None` leaves it
+/// out of that table.
+type Key = fn(&str, u64) -> Option<String>;
+
 /// A dispatch's stage.
-fn by_stage(label: &str, _: u64) -> String {
-    stage_of(label).to_string()
+fn by_stage(label: &str, _: u64) -> Option<String> {
+    Some(stage_of(label).to_string())
 }
 
 /// A dispatch's op kind.
-fn by_op(label: &str, _: u64) -> String {
-    op_of(label).to_string()
+fn by_op(label: &str, _: u64) -> Option<String> {
+    Some(op_of(label).to_string())
 }
 
 /// A counted dispatch's op and work, which tells GEMM shapes apart (`matmul 3220
@@ -88,10 +92,10 @@ fn by_work(label: &str, flops: u64) -> Option<String> {
 
 /// `plan`'s dispatches grouped by `key` of their labels and FLOPs, in the order each
 /// group first runs; a dispatch whose key is `None` is left out.
-fn group<K: Into<Option<String>>>(plan: &Plan, key: fn(&str, u64) -> K) -> Vec<Group> {
+fn group(plan: &Plan, key: Key) -> Vec<Group> {
     let mut groups: Vec<Group> = Vec::new();
     for ((label, coop), (_, flops)) in plan.paths().zip(plan.dispatch_flops()) {
-        let Some(name) = key(label, flops).into() else {
+        let Some(name) = key(label, flops) else {
             continue;
         };
         let i = match groups.iter().position(|g| g.name == name) {
@@ -193,22 +197,16 @@ fn run(a: &Args) -> Result<()> {
     }
     // Stages and op kinds in the order the frame first runs them, with their dispatches,
     // how many of those ran on cooperative matrices, and their FLOPs.
-    let mut stages = group(&engine.model.plan, by_stage);
-    let mut ops = group(&engine.model.plan, by_op);
-    let mut works = group(&engine.model.plan, by_work);
+    let keys: [Key; 3] = [by_stage, by_op, by_work];
+    let mut tables = keys.map(|k| (k, group(&engine.model.plan, k)));
     let mut profiled = |engine: &mut Engine| -> Result<()> {
         engine.model.write_inputs(&ctx)?;
         let times = engine.model.plan.run_profiled(&ctx)?;
-        let flops: Vec<u64> = engine.model.plan.dispatch_flops().map(|(_, f)| f).collect();
+        let flops = engine.model.plan.dispatch_flops().map(|(_, f)| f);
         for ((label, ms), f) in times.iter().zip(flops) {
-            let keys = [by_stage(label, f), by_op(label, f)];
-            for (groups, key) in [(&mut stages, Some(&keys[0])), (&mut ops, Some(&keys[1]))] {
-                if let Some(g) = groups.iter_mut().find(|g| Some(&g.name) == key) {
-                    g.ms += ms;
-                }
-            }
-            if let Some(key) = by_work(label, f) {
-                if let Some(g) = works.iter_mut().find(|g| g.name == key) {
+            for (key, groups) in tables.iter_mut() {
+                let Some(name) = key(label, f) else { continue };
+                if let Some(g) = groups.iter_mut().find(|g| g.name == name) {
                     g.ms += ms;
                 }
             }
@@ -233,6 +231,7 @@ fn run(a: &Args) -> Result<()> {
             profiled(&mut engine)?;
         }
     }
+    let [stages, ops, works] = tables.map(|(_, groups)| groups);
     // The same count of frames one at a time and two in flight, each timed whole.
     let pipelined = match a.pipelined {
         true => Some((
