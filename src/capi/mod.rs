@@ -82,7 +82,7 @@ pub unsafe extern "C" fn otdrive_engine_create(
         let path = std::path::Path::new(path);
         let weights = Weights::load(path)?;
         let ctx = context(adapter)?;
-        let shared = shared_weights(&ctx, path);
+        let shared = shared_weights(&ctx, path)?;
         let built = Engine::with_weights(&ctx, &weights, &shared, &template)?;
         let state = State {
             engine: built,

@@ -32,16 +32,38 @@ pub(super) fn handles() -> &'static Handles {
     H.get_or_init(|| Mutex::new((0, HashMap::new())))
 }
 
+/// Things engines share while any holds them: the live one under `key`, else one made
+/// by `make` and registered (entries whose holders are all gone are dropped first).
+type Shared<K, V> = OnceLock<Mutex<HashMap<K, Weak<V>>>>;
+
+fn shared<K: std::hash::Hash + Eq, V>(
+    registry: &Shared<K, V>,
+    key: K,
+    make: impl FnOnce() -> crate::Result<Arc<V>>,
+) -> crate::Result<Arc<V>> {
+    let mut map = registry.get_or_init(Default::default).lock().unwrap();
+    map.retain(|_, w| w.strong_count() > 0);
+    if let Some(v) = map.get(&key).and_then(Weak::upgrade) {
+        return Ok(v);
+    }
+    let v = make()?;
+    map.insert(key, Arc::downgrade(&v));
+    Ok(v)
+}
+
 /// The device copies of weight files, shared by the engines of one file on one device:
 /// keyed by the device, the file's canonical path, length and modification time.
-pub(super) fn shared_weights(ctx: &Arc<GpuContext>, path: &std::path::Path) -> Arc<GpuWeights> {
+pub(super) fn shared_weights(
+    ctx: &Arc<GpuContext>,
+    path: &std::path::Path,
+) -> crate::Result<Arc<GpuWeights>> {
     type Key = (
         usize,
         std::path::PathBuf,
         u64,
         Option<std::time::SystemTime>,
     );
-    static W: OnceLock<Mutex<HashMap<Key, Weak<GpuWeights>>>> = OnceLock::new();
+    static W: Shared<Key, GpuWeights> = OnceLock::new();
     let meta = std::fs::metadata(path).ok();
     let key = (
         Arc::as_ptr(ctx) as usize,
@@ -49,26 +71,14 @@ pub(super) fn shared_weights(ctx: &Arc<GpuContext>, path: &std::path::Path) -> A
         meta.as_ref().map_or(0, |m| m.len()),
         meta.and_then(|m| m.modified().ok()),
     );
-    let mut map = W.get_or_init(Default::default).lock().unwrap();
-    map.retain(|_, w| w.strong_count() > 0);
-    if let Some(w) = map.get(&key).and_then(Weak::upgrade) {
-        return w;
-    }
-    let w = GpuWeights::new();
-    map.insert(key, Arc::downgrade(&w));
-    w
+    shared(&W, key, || Ok(GpuWeights::new()))
 }
 
 /// The devices engines share, by adapter name filter.
 pub(super) fn context(filter: Option<String>) -> crate::Result<Arc<GpuContext>> {
-    static CTX: OnceLock<Mutex<HashMap<Option<String>, Weak<GpuContext>>>> = OnceLock::new();
-    let mut map = CTX.get_or_init(Default::default).lock().unwrap();
-    if let Some(ctx) = map.get(&filter).and_then(Weak::upgrade) {
-        return Ok(ctx);
-    }
-    let ctx = Arc::new(GpuContext::with_adapter(filter.as_deref())?);
-    map.insert(filter, Arc::downgrade(&ctx));
-    Ok(ctx)
+    static CTX: Shared<Option<String>, GpuContext> = OnceLock::new();
+    let make = || Ok(Arc::new(GpuContext::with_adapter(filter.as_deref())?));
+    shared(&CTX, filter.clone(), make)
 }
 
 pub(super) fn handle_id(engine: *const OtdriveEngine) -> u64 {
