@@ -8,7 +8,7 @@
 //!
 //! The best GEMM rate printed last is this adapter's roofline for the model's figures;
 //! the memory-bound kernels' GB/s are also given as a share of the copy kernel's
-//! (`layout::slice_rows`, run first in every invocation), and the adapter's own buffer
+//! (`layout::copy_of`, run first in every invocation), and the adapter's own buffer
 //! copy is printed above them.
 
 use otdrive::gpu::timing::{measure, Clock};
@@ -21,7 +21,7 @@ use otdrive::ops::elementwise::{binary, Binary};
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
 use otdrive::ops::layer_norm::{layer_norm, layer_norm_with};
-use otdrive::ops::layout::slice_rows;
+use otdrive::ops::layout::copy_of;
 use otdrive::ops::matmul::{matmul, Matmul};
 use otdrive::ops::resize::{resize, Mode};
 use otdrive::ops::softmax::{softmax, softmax_with};
@@ -174,7 +174,7 @@ fn cases() -> Vec<Case> {
             bytes: 2.0 * 2.0 * 12300.0 * 1025.0,
             build: |pb, _| {
                 let x = input(pb, &[12300, 1025]);
-                slice_rows(pb, x, 0, 12300).unwrap()
+                copy_of(pb, x).unwrap()
             },
         },
         Case {

@@ -52,6 +52,8 @@ struct Desc {
     /// The tensor whose memory this one views under its own shape (never a view
     /// itself); `None` for a tensor with memory of its own.
     view_of: Option<usize>,
+    /// Where a view starts in its root's memory, in bytes (0 for a whole-tensor view).
+    view_offset: u64,
 }
 
 struct Pending {
@@ -118,6 +120,7 @@ impl<'c> PlanBuilder<'c> {
             keep: false,
             constant,
             view_of: None,
+            view_offset: 0,
         });
         TensorId(self.tensors.len() - 1)
     }
@@ -130,16 +133,89 @@ impl<'c> PlanBuilder<'c> {
     /// `x`'s memory under another shape of as many elements: no dispatch, no copy. It is
     /// an input, constant or intermediate as `x` is, and reading it reads `x`.
     pub fn view(&mut self, label: &str, x: TensorId, shape: &[usize]) -> TensorId {
-        let root = self.root(x);
-        let d = &self.tensors[root];
         debug_assert_eq!(
             numel(shape),
-            numel(&d.shape),
+            numel(self.shape(x)),
             "a view has x's element count"
         );
+        let offset = self.tensors[x.0].view_offset;
+        self.view_at(label, x, shape, offset)
+    }
+
+    /// Rows `start..start + count` of `x` (split along its first dim) as a tensor of
+    /// their own over `x`'s memory, where the adapter can bind them there: `None` unless
+    /// their start is a multiple of its storage-offset alignment and their binding
+    /// (rounded up to 4 bytes) ends inside the root (then the caller copies).
+    pub fn view_rows(
+        &mut self,
+        label: &str,
+        x: TensorId,
+        start: usize,
+        count: usize,
+    ) -> Option<TensorId> {
+        let mut rows = self.shape(x).to_vec();
+        let dtype = self.dtype(x);
+        let row_bytes = (numel(&rows[1..]) * dtype.size()) as u64;
+        let offset = self.tensors[x.0].view_offset + start as u64 * row_bytes;
+        let align = u64::from(self.ctx.limits.min_storage_buffer_offset_alignment);
+        let root = &self.tensors[self.root(x)];
+        let root_end = padded_bytes(&root.shape, root.dtype);
+        if count == 0 || start + count > rows.first().copied().unwrap_or(0) {
+            return None;
+        }
+        rows[0] = count;
+        if !offset.is_multiple_of(align) || offset + padded_bytes(&rows, dtype) > root_end {
+            return None;
+        }
+        Some(self.view_at(label, x, &rows, offset))
+    }
+
+    /// Whether `parts` (one shape and dtype, at least one) are row views of one root at
+    /// one stride, part i starting `i * stride` rows after the first: then a view of the
+    /// rows from the first part's start to the last one's end, and `stride`.
+    pub fn row_planes(&mut self, label: &str, parts: &[TensorId]) -> Option<(TensorId, usize)> {
+        let first = *parts.first()?;
+        let shape = self.shape(first).to_vec();
+        let row_bytes = (numel(&shape[1..]) * self.dtype(first).size()) as u64;
+        let root = self.tensors[first.0].view_of?;
+        let offset = |id: TensorId| self.tensors[id.0].view_offset;
+        let stride_bytes = parts
+            .get(1)
+            .map_or(0, |&p| offset(p).wrapping_sub(offset(first)));
+        let same = parts.iter().enumerate().all(|(i, &p)| {
+            let d = &self.tensors[p.0];
+            d.view_of == Some(root)
+                && d.shape == shape
+                && d.dtype == self.tensors[first.0].dtype
+                && d.view_offset == offset(first) + i as u64 * stride_bytes
+        });
+        if !same || row_bytes == 0 || !stride_bytes.is_multiple_of(row_bytes) {
+            return None;
+        }
+        // One part is its own plane; more must not overlap.
+        let stride = match parts.len() {
+            1 => shape[0],
+            _ => (stride_bytes / row_bytes) as usize,
+        };
+        if stride < shape[0] {
+            return None;
+        }
+        let mut rows = shape;
+        rows[0] += (parts.len() - 1) * stride;
+        let r = &self.tensors[root];
+        if offset(first) + padded_bytes(&rows, r.dtype) > padded_bytes(&r.shape, r.dtype) {
+            return None;
+        }
+        Some((self.view_at(label, first, &rows, offset(first)), stride))
+    }
+
+    fn view_at(&mut self, label: &str, x: TensorId, shape: &[usize], offset: u64) -> TensorId {
+        let root = self.root(x);
+        let d = &self.tensors[root];
         let (kind, dtype, constant) = (d.kind, d.dtype, d.constant.clone());
         let id = self.add(label, shape, dtype, kind, constant);
         self.tensors[id.0].view_of = Some(root);
+        self.tensors[id.0].view_offset = offset;
         id
     }
 
@@ -344,6 +420,7 @@ impl<'c> PlanBuilder<'c> {
             let d = &self.tensors[i];
             tensors[i] = Some(GpuTensor {
                 buffer: slots[arena.slot_of[k]].clone(),
+                offset: 0,
                 shape: d.shape.clone(),
                 dtype: d.dtype,
             });
@@ -362,6 +439,7 @@ impl<'c> PlanBuilder<'c> {
             if let Some(root) = d.view_of {
                 tensors[i] = tensors[root].as_ref().map(|t| GpuTensor {
                     buffer: t.buffer.clone(),
+                    offset: t.offset + d.view_offset,
                     shape: d.shape.clone(),
                     dtype: d.dtype,
                 });
@@ -435,7 +513,7 @@ impl<'c> PlanBuilder<'c> {
                     })?;
                     wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                         buffer: &t.buffer,
-                        offset: 0,
+                        offset: t.offset,
                         size: NonZeroU64::new(t.bytes()),
                     })
                 }
@@ -512,10 +590,11 @@ impl Plan {
         })
     }
 
-    /// Writes an input for the next run.
+    /// Writes an input for the next run (an input itself, not a view of one: a view's
+    /// last 4-byte word may hold its root's next element).
     pub fn write(&self, ctx: &GpuContext, id: TensorId, values: &[f32]) -> Result<()> {
         let d = &self.descs[id.0];
-        if d.kind != Kind::Input {
+        if d.kind != Kind::Input || d.view_of.is_some() {
             return Err(Error::Plan(format!(
                 "`{}` is not an input of the plan",
                 d.label

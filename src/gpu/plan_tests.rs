@@ -135,3 +135,43 @@ fn a_view_reads_its_root_keeps_it_alive_and_conflicts_with_it() {
     assert_eq!(got.shape, [3, 8]);
     assert_eq!(got.data, input.data, "2x then 0.5x of the same elements");
 }
+
+#[test]
+fn row_views_bind_inside_their_root_where_aligned() {
+    let mut rng = Rng::new(10);
+    let align = gpu().limits.min_storage_buffer_offset_alignment as usize;
+    // Rows of exactly one alignment unit of f32, so every row start is aligned; and a
+    // row of 3 f32, whose odd starts are not.
+    let cols = align / 4;
+    let mut pb = PlanBuilder::new(gpu());
+    let x = pb.input("x", &[7, cols], DType::F32);
+    let h = unary(&mut pb, x, Unary::Scale(2.0), DType::F32).unwrap();
+    let v = pb.view_rows("rows 2..5", h, 2, 3).expect("aligned rows");
+    let vv = pb
+        .view_rows("row 1 of those", v, 1, 1)
+        .expect("a view of a view");
+    let before = pb.len();
+    assert_eq!(pb.shape(v), [3, cols]);
+    assert_eq!(pb.len(), before, "a view records no dispatch");
+    let y = unary(&mut pb, v, Unary::Scale(0.5), DType::F32).unwrap();
+    let z = unary(&mut pb, vv, Unary::Scale(1.0), DType::F32).unwrap();
+    pb.keep(y);
+    pb.keep(z);
+    let odd = pb.input("odd", &[8, 3], DType::F32);
+    assert!(pb.view_rows("unaligned", odd, 1, 2).is_none());
+    assert!(pb.view_rows("past the end", h, 5, 3).is_none());
+    let plan = pb.finish().unwrap();
+    let input = rng.tensor(&[7, cols], 1.0, DType::F32);
+    plan.write(gpu(), x, &input.data).unwrap();
+    plan.poison(gpu());
+    plan.run(gpu()).unwrap();
+    assert_eq!(
+        plan.read(gpu(), y).unwrap().data,
+        input.data[2 * cols..5 * cols]
+    );
+    let doubled: Vec<f32> = input.data[3 * cols..4 * cols]
+        .iter()
+        .map(|v| 2.0 * v)
+        .collect();
+    assert_eq!(plan.read(gpu(), z).unwrap().data, doubled);
+}

@@ -11,11 +11,14 @@ pub const TENSOR_USAGE: wgpu::BufferUsages = wgpu::BufferUsages::STORAGE
     .union(wgpu::BufferUsages::COPY_SRC)
     .union(wgpu::BufferUsages::COPY_DST);
 
-/// A dense row-major tensor in a GPU buffer. Several tensors may view one buffer (the
-/// arena reuses memory); each starts at offset 0.
+/// A dense row-major tensor in a GPU buffer. Several tensors may share one buffer (the
+/// arena reuses memory, and a plan's row views sit inside their root's buffer).
 #[derive(Clone, Debug)]
 pub struct GpuTensor {
     pub buffer: Arc<wgpu::Buffer>,
+    /// Where the tensor starts in `buffer`, in bytes: 0, or a multiple of the adapter's
+    /// storage-binding offset alignment for a view of rows.
+    pub offset: u64,
     pub shape: Vec<usize>,
     pub dtype: DType,
 }
@@ -31,6 +34,7 @@ impl GpuTensor {
         let buffer = ctx.create_buffer(label, padded_bytes(shape, dtype), TENSOR_USAGE);
         GpuTensor {
             buffer: Arc::new(buffer),
+            offset: 0,
             shape: shape.to_vec(),
             dtype,
         }
@@ -60,7 +64,7 @@ impl GpuTensor {
     pub fn write(&self, ctx: &GpuContext, values: &[f32]) -> Result<()> {
         let bytes = self.encoded(values)?;
         ctx.checked("uploading an input", || {
-            ctx.queue.write_buffer(&self.buffer, 0, &bytes)
+            ctx.queue.write_buffer(&self.buffer, self.offset, &bytes)
         })
     }
 
@@ -145,7 +149,7 @@ impl ReadBack {
         let submission = ctx.checked("reading back the outputs", || {
             let mut enc = ctx.device.create_command_encoder(&Default::default());
             for (t, at) in &self.parts {
-                enc.copy_buffer_to_buffer(&t.buffer, 0, &self.staging, *at, t.bytes());
+                enc.copy_buffer_to_buffer(&t.buffer, t.offset, &self.staging, *at, t.bytes());
             }
             ctx.queue.submit([enc.finish()])
         })?;

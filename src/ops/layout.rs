@@ -80,7 +80,8 @@ pub fn transpose(pb: &mut PlanBuilder, x: TensorId, out_shape: &[usize]) -> Resu
     Ok(y)
 }
 
-/// Rows `start..start + count` of `x` [rows, C].
+/// Rows `start..start + count` of `x` [rows, C]: a view of `x`'s memory where the
+/// adapter can bind it there ([`PlanBuilder::view_rows`]), else a copy.
 pub fn slice_rows(
     pb: &mut PlanBuilder,
     x: TensorId,
@@ -95,6 +96,9 @@ pub fn slice_rows(
         ));
     }
     let label = format!("rows({}, {start}..{})", pb.short(x), start + count);
+    if let Some(v) = pb.view_rows(&label, x, start, count) {
+        return Ok(pb.view(&label, v, &[count, cols]));
+    }
     let y = pb.temp(&label, &[count, cols], pb.dtype(x));
     copy(
         pb,
@@ -107,6 +111,17 @@ pub fn slice_rows(
         (cols, 0),
         false,
     )?;
+    Ok(y)
+}
+
+/// A copy of `x` in memory of its own, by the copy kernel (what [`slice_rows`] runs
+/// where it cannot view): the memory-bound reference of the kernel benchmarks.
+pub fn copy_of(pb: &mut PlanBuilder, x: TensorId) -> Result<TensorId> {
+    let (rows, cols) = as_matrix(pb, x, "copy")?;
+    let label = format!("copy({})", pb.short(x));
+    let shape = pb.shape(x).to_vec();
+    let y = pb.temp(&label, &shape, pb.dtype(x));
+    copy(pb, &label, x, y, rows, cols, (cols, 0), (cols, 0), false)?;
     Ok(y)
 }
 
