@@ -1,5 +1,7 @@
 // LayerNorm over the last axis; one workgroup of 256 per row; statistics in f32.
-// Defines: T (x), TW (gamma, beta), TY (y).
+// With GATED, the row normalised is SwiGLU's silu(x) * gate, computed as it is read (the
+// EVA02 MLP's ffn_ln on its w1 and w2 outputs), so that product never goes to memory.
+// Defines: T (x, gate), TW (gamma, beta), TY (y), GATED: bool.
 
 struct Params {
     rows: u32,
@@ -12,6 +14,15 @@ struct Params {
 @group(0) @binding(2) var<storage, read> gamma: array<TW>;    // [dim]
 @group(0) @binding(3) var<storage, read> beta: array<TW>;     // [dim]
 @group(0) @binding(4) var<storage, read_write> y: array<TY>;  // [rows, dim]
+@group(0) @binding(5) var<storage, read> gate: array<T>;      // [rows, dim] (GATED)
+
+// Element i of the row being normalised.
+fn load_x(i: u32) -> f32 {
+    if (GATED) {
+        return silu(f32(x[i])) * f32(gate[i]);
+    }
+    return f32(x[i]);
+}
 
 @compute @workgroup_size(256)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -23,17 +34,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let base = row * p.dim;
     var s = 0.0;
     for (var i = lid; i < p.dim; i += 256u) {
-        s += f32(x[base + i]);
+        s += load_x(base + i);
     }
     let mean = wg_sum(s, lid) / f32(p.dim);
     var q = 0.0;
     for (var i = lid; i < p.dim; i += 256u) {
-        let d = f32(x[base + i]) - mean;
+        let d = load_x(base + i) - mean;
         q += d * d;
     }
     let inv = inverseSqrt(wg_sum(q, lid) / f32(p.dim) + p.eps);
     for (var i = lid; i < p.dim; i += 256u) {
-        let v = (f32(x[base + i]) - mean) * inv;
+        let v = (load_x(base + i) - mean) * inv;
         y[base + i] = TY(v * f32(gamma[i]) + f32(beta[i]));
     }
 }

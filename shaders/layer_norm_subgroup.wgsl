@@ -2,7 +2,8 @@
 // every SG-th element of the row and reduce with subgroupAdd, so there is no workgroup
 // barrier at all (layer_norm.wgsl's kernel takes 20 per row). Statistics in f32, two
 // passes over the row as the CPU reference. Needs SUBGROUP.
-// Follows layer_norm.wgsl (its Params and bindings; its own kernel stays unused here).
+// Follows layer_norm.wgsl (its Params, bindings and load_x; its own kernel stays unused
+// here).
 // Defines: T (x), TW (gamma, beta), TY (y). Grid: enough workgroups of 64 for one row
 // per subgroup at the adapter's largest subgroup size; surplus subgroups write nothing.
 
@@ -17,18 +18,18 @@ fn main_sg(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
     let base = select(0u, row, live) * p.dim;
     var s = 0.0;
     for (var i = lane; i < p.dim; i += sg) {
-        s += f32(x[base + i]);
+        s += load_x(base + i);
     }
     let mean = subgroupAdd(s) / f32(p.dim);
     var q = 0.0;
     for (var i = lane; i < p.dim; i += sg) {
-        let d = f32(x[base + i]) - mean;
+        let d = load_x(base + i) - mean;
         q += d * d;
     }
     let inv = inverseSqrt(subgroupAdd(q) / f32(p.dim) + p.eps);
     if (live) {
         for (var i = lane; i < p.dim; i += sg) {
-            let v = (f32(x[base + i]) - mean) * inv;
+            let v = (load_x(base + i) - mean) * inv;
             y[base + i] = TY(v * f32(gamma[i]) + f32(beta[i]));
         }
     }

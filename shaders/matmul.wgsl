@@ -1,5 +1,6 @@
-// Matmul on the GEMM core: C = act(A @ B + bias) + R, f32 accumulation.
-// Defines: TRANS_B, HAS_BIAS, HAS_RES: bool; ACT: u32 (ACT_*); TA, TB, TY: element types.
+// Matmul on the GEMM core: C = act((A + A2) @ B + bias) + R, f32 accumulation. With
+// HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32.
+// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD: bool; ACT: u32 (ACT_*); TA, TB, TY, TADD.
 
 struct Params {
     m: u32,
@@ -8,14 +9,16 @@ struct Params {
     a_bs: u32,  // batch stride of A in elements
     b_bs: u32,  // batch stride of B (0: one B for every batch)
     c_bs: u32,  // batch stride of C and R
+    bias_bs: u32,  // batch stride of the bias (0: one bias for every batch)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<TA>;        // [batch, M, K]
 @group(0) @binding(2) var<storage, read> b: array<TB>;        // [batch?, K, N], or [batch?, N, K] if TRANS_B
-@group(0) @binding(3) var<storage, read> bias: array<TB>;     // [N]
+@group(0) @binding(3) var<storage, read> bias: array<TB>;     // [batch?, N]
 @group(0) @binding(4) var<storage, read> res: array<TY>;      // [batch, M, N]
 @group(0) @binding(5) var<storage, read_write> c: array<TY>;  // [batch, M, N]
+@group(0) @binding(6) var<storage, read> a_add: array<TADD>;  // a's shape (HAS_ADD)
 
 const B_ALONG_K: bool = TRANS_B;
 
@@ -24,7 +27,11 @@ fn dims() -> vec3<u32> {
 }
 
 fn load_a(batch: u32, m: u32, k: u32) -> f32 {
-    return f32(a[batch * p.a_bs + m * p.k + k]);
+    let i = batch * p.a_bs + m * p.k + k;
+    if (HAS_ADD) {
+        return f32(a[i]) + f32(a_add[i]);
+    }
+    return f32(a[i]);
 }
 
 fn load_b(batch: u32, k: u32, n: u32) -> f32 {
@@ -38,7 +45,7 @@ fn store_c(batch: u32, m: u32, n: u32, acc: f32) {
     let i = batch * p.c_bs + m * p.n + n;
     var v = acc;
     if (HAS_BIAS) {
-        v += f32(bias[n]);
+        v += f32(bias[batch * p.bias_bs + n]);
     }
     v = activate(v, ACT);
     if (HAS_RES) {

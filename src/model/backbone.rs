@@ -7,7 +7,7 @@
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{linear, linear_to, norm_to, Bias};
+use super::layers::{linear, linears_to, norm_to, Bias};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -71,6 +71,12 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
+/// The N outputs of a call that makes one per input given (linears, ropes).
+fn array<T, const N: usize>(v: Vec<T>) -> [T; N] {
+    v.try_into()
+        .unwrap_or_else(|_| unreachable!("one output per input"))
+}
+
 /// One pre-norm block: x + proj(inner_ln(attn(rope(q), rope(k), v))), then
 /// x + w3(ffn_ln(silu(w1 h) * w2 h)).
 fn block<B: Backend>(
@@ -90,22 +96,22 @@ fn block<B: Backend>(
         DType::F16
     });
     let h = norm_to(be, x, &format!("{blk}.norm1"), eps, gin)?;
-    let proj = |be: &mut B, p: &str, bias: Bias| {
-        linear_to(
-            be,
-            &h,
-            &format!("{blk}.attn.{p}"),
-            bias,
-            Activation::None,
-            None,
-            inner,
-        )
-    };
-    let q = proj(be, "q_proj", Bias::Named(&format!("{blk}.attn.q_bias")))?;
-    let k = proj(be, "k_proj", Bias::None)?;
-    let v = proj(be, "v_proj", Bias::Named(&format!("{blk}.attn.v_bias")))?;
-    let q = be.rope(&q, &rope.0, &rope.1, b.heads, 1)?;
-    let k = be.rope(&k, &rope.0, &rope.1, b.heads, 1)?;
+    let attn = |p: &str| format!("{blk}.attn.{p}");
+    let (qb, vb) = (attn("q_bias"), attn("v_bias"));
+    let qkv = linears_to(
+        be,
+        &h,
+        None,
+        &[
+            (&attn("q_proj"), Bias::Named(&qb)),
+            (&attn("k_proj"), Bias::None),
+            (&attn("v_proj"), Bias::Named(&vb)),
+        ],
+        inner,
+    )?;
+    let [q, k, v] = array(qkv);
+    let qk = be.ropes(&[&q, &k], &rope.0, &rope.1, b.heads, 1)?;
+    let [q, k] = array(qk);
     let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5), None)?;
     let a = norm_to(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps, gin)?;
     let x = linear(
@@ -117,21 +123,15 @@ fn block<B: Backend>(
         Some(x),
     )?;
     let h = norm_to(be, &x, &format!("{blk}.norm2"), eps, gin)?;
-    let mlp = |be: &mut B, p: &str| {
-        linear_to(
-            be,
-            &h,
-            &format!("{blk}.mlp.{p}"),
-            Bias::Own,
-            Activation::None,
-            None,
-            inner,
-        )
-    };
-    let g1 = mlp(be, "w1")?;
-    let g2 = mlp(be, "w2")?;
-    let g = be.binary(&g1, &g2, Binary::SwiGlu)?;
-    let g = norm_to(be, &g, &format!("{blk}.mlp.ffn_ln"), eps, gin)?;
+    let (w1, w2) = (format!("{blk}.mlp.w1"), format!("{blk}.mlp.w2"));
+    let gates = linears_to(be, &h, None, &[(&w1, Bias::Own), (&w2, Bias::Own)], inner)?;
+    let [g1, g2] = array(gates);
+    let ffn_ln = format!("{blk}.mlp.ffn_ln");
+    let (lg, lb) = (
+        be.weight(&format!("{ffn_ln}.weight"))?,
+        be.weight(&format!("{ffn_ln}.bias"))?,
+    );
+    let g = be.swiglu_layer_norm(&g1, &g2, &lg, &lb, eps, gin)?;
     linear(
         be,
         &g,

@@ -73,6 +73,31 @@ pub trait Backend {
         residual: Option<&Self::T>,
         out: Option<DType>,
     ) -> Result<Self::T>;
+    /// Linear layers of one input, `(x + add) @ w^T + b` for each pair of weight and
+    /// optional bias names, no activation or residual (`add`: a position embedding of
+    /// `x`'s shape, or none); on the GPU the outputs are `out`, else `x`'s dtype. The GPU
+    /// plan adds `add` as the GEMM reads `x` and runs layers of one shape as one GEMM
+    /// ([`crate::ops::matmul::linear_planes`]); by default they run one by one.
+    fn linears(
+        &mut self,
+        x: &Self::T,
+        add: Option<&Self::T>,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+    ) -> Result<Vec<Self::T>> {
+        let x = match add {
+            Some(a) => self.binary(x, a, Binary::Add)?,
+            None => x.clone(),
+        };
+        layers
+            .iter()
+            .map(|(w, b)| {
+                let w = self.weight(w)?;
+                let b = b.as_ref().map(|b| self.weight(b)).transpose()?;
+                self.linear(&x, &w, b.as_ref(), Activation::None, None, out)
+            })
+            .collect()
+    }
     /// `a @ b`, `b` [K, N].
     fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;
     /// LayerNorm over the last axis; the output is `out` (on the GPU), or `x`'s dtype.
@@ -84,6 +109,20 @@ pub trait Backend {
         eps: f32,
         out: Option<DType>,
     ) -> Result<Self::T>;
+    /// [`Backend::layer_norm`] of `silu(x) * gate` (SwiGLU), which the GPU plan computes
+    /// as the norm reads its rows.
+    fn swiglu_layer_norm(
+        &mut self,
+        x: &Self::T,
+        gate: &Self::T,
+        gamma: &Self::T,
+        beta: &Self::T,
+        eps: f32,
+        out: Option<DType>,
+    ) -> Result<Self::T> {
+        let g = self.binary(x, gate, Binary::SwiGlu)?;
+        self.layer_norm(&g, gamma, beta, eps, out)
+    }
     /// Fused multi-head attention; `scale` multiplies q . k. `mask` [Nq, Nk]: 1 hides a
     /// key (a query with every key hidden attends to all), shared by the heads.
     fn attention(
@@ -142,6 +181,20 @@ pub trait Backend {
         heads: usize,
         start: usize,
     ) -> Result<Self::T>;
+    /// [`Backend::rope`] of several tensors of one shape (q and k) with the same tables;
+    /// the GPU plan rotates the planes of one [`Backend::linears`] in one dispatch.
+    fn ropes(
+        &mut self,
+        xs: &[&Self::T],
+        cos: &Self::T,
+        sin: &Self::T,
+        heads: usize,
+        start: usize,
+    ) -> Result<Vec<Self::T>> {
+        xs.iter()
+            .map(|x| self.rope(x, cos, sin, heads, start))
+            .collect()
+    }
     fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
     fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;
     fn binary(&mut self, a: &Self::T, b: &Self::T, op: Binary) -> Result<Self::T>;

@@ -13,7 +13,7 @@
 //! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
 
 use super::backend::Backend;
-use super::layers::{linear, norm, Bias};
+use super::layers::{linear, linears_to, norm, Bias};
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -49,40 +49,48 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
-/// `x + proj(attention(q_proj(q), k_proj(kv), v_proj(kv)))`.
+/// `x + proj(attention(q_proj(q), k_proj(kv), v_proj(kv)))`; `kv`: `None` where it is
+/// `q` itself (self-attention). Projections of one input run as one [`linears_to`].
 fn attend<B: Backend>(
     be: &mut B,
     c: &Config,
     name: &str,
     q: &B::T,
-    kv: &B::T,
+    kv: Option<&B::T>,
     x: &B::T,
 ) -> Result<B::T> {
     let cd = &c.context;
-    let qp = linear(
-        be,
-        q,
-        &format!("{name}.q_proj"),
-        Bias::None,
-        Activation::None,
-        None,
-    )?;
-    let kp = linear(
-        be,
-        kv,
-        &format!("{name}.k_proj"),
-        Bias::None,
-        Activation::None,
-        None,
-    )?;
-    let vp = linear(
-        be,
-        kv,
-        &format!("{name}.v_proj"),
-        Bias::None,
-        Activation::None,
-        None,
-    )?;
+    let (q_proj, k_proj, v_proj) = (
+        format!("{name}.q_proj"),
+        format!("{name}.k_proj"),
+        format!("{name}.v_proj"),
+    );
+    let (k, v) = (&k_proj[..], &v_proj[..]);
+    let mut p = match kv {
+        None => linears_to(
+            be,
+            q,
+            None,
+            &[(&q_proj, Bias::None), (k, Bias::None), (v, Bias::None)],
+            None,
+        )?,
+        Some(kv) => {
+            let mut p = linears_to(be, q, None, &[(&q_proj, Bias::None)], None)?;
+            p.extend(linears_to(
+                be,
+                kv,
+                None,
+                &[(k, Bias::None), (v, Bias::None)],
+                None,
+            )?);
+            p
+        }
+    };
+    let (vp, kp, qp) = (
+        p.pop().expect("three projections"),
+        p.pop().expect("three projections"),
+        p.pop().expect("three projections"),
+    );
     let a = be.attention(
         &qp,
         &kp,
@@ -133,9 +141,9 @@ pub fn forward<B: Backend>(
     for i in 0..c.context.layers {
         let l = format!("{prefix}.decoder.{i}");
         let h = norm(be, &x, &format!("{l}.norm1"), eps)?;
-        x = attend(be, c, &format!("{l}.self_attn"), &h, &h, &x)?;
+        x = attend(be, c, &format!("{l}.self_attn"), &h, None, &x)?;
         let h = norm(be, &x, &format!("{l}.norm2"), eps)?;
-        x = attend(be, c, &format!("{l}.cross_attn"), &h, &mem, &x)?;
+        x = attend(be, c, &format!("{l}.cross_attn"), &h, Some(&mem), &x)?;
         let h = norm(be, &x, &format!("{l}.norm3"), eps)?;
         let h = linear(
             be,

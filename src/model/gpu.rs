@@ -48,11 +48,62 @@ impl GpuWeights {
         Ok(t)
     }
 
+    /// The tensors `names` of one shape stacked along a new first dim ([P, ...]), made
+    /// and uploaded the first time a plan asks; `None` stands for zeros of that shape
+    /// (a layer without a bias beside ones with). The parts are not uploaded alone.
+    fn stacked(
+        &self,
+        ctx: &GpuContext,
+        weights: &Weights,
+        names: &[Option<&str>],
+    ) -> Result<GpuTensor> {
+        let key = stack_key(names);
+        let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(t) = map.get(&key) {
+            return Ok(t.clone());
+        }
+        let parts: Vec<Option<&HostTensor>> = names
+            .iter()
+            .map(|n| n.map(|n| weights.get(n)).transpose())
+            .collect::<Result<_>>()?;
+        let shape = parts
+            .iter()
+            .flatten()
+            .next()
+            .map(|t| t.shape.clone())
+            .ok_or_else(|| Error::Plan(format!("{key}: nothing to stack")))?;
+        let numel: usize = shape.iter().product();
+        let mut data = Vec::with_capacity(names.len() * numel);
+        for p in &parts {
+            match p {
+                Some(t) if t.shape == shape => data.extend_from_slice(&t.data),
+                Some(t) => {
+                    return Err(Error::Plan(format!(
+                        "{key}: {:?} does not stack with {shape:?}",
+                        t.shape
+                    )))
+                }
+                None => data.resize(data.len() + numel, 0.0),
+            }
+        }
+        let mut full = vec![names.len()];
+        full.extend_from_slice(&shape);
+        let t = GpuTensor::upload(ctx, &key, &HostTensor::new(&full, data), DType::F16);
+        map.insert(key, t.clone());
+        Ok(t)
+    }
+
     /// Bytes of the tensors uploaded so far.
     pub fn bytes(&self) -> u64 {
         let map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
         map.values().map(|t| t.bytes()).sum()
     }
+}
+
+/// The name of a stack of weights: `stack(a, b, 0)`, `0` for a part of zeros.
+fn stack_key(names: &[Option<&str>]) -> String {
+    let parts: Vec<&str> = names.iter().map(|n| n.unwrap_or("0")).collect();
+    format!("stack({})", parts.join(", "))
 }
 
 /// Records the network into a [`PlanBuilder`]; weights are uploaded once, as f16,
@@ -78,6 +129,19 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             dumps: BTreeMap::new(),
             precision: Precision::for_context(ctx),
         }
+    }
+
+    /// The weights `names` stacked ([`GpuWeights::stacked`]) as a constant of the plan
+    /// [P, ...]; one weight is its own upload, viewed as [1, ...].
+    fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
+        if let [Some(name)] = names[..] {
+            let w = self.weight(name)?;
+            let mut shape = vec![1];
+            shape.extend_from_slice(self.pb.shape(w));
+            return Ok(self.pb.view(&stack_key(&names), w, &shape));
+        }
+        let t = self.shared.stacked(self.pb.ctx(), self.weights, &names)?;
+        Ok(self.pb.import(&stack_key(&names), t))
     }
 
     /// The GEMM core for operands `a` and `b` on this context.
@@ -269,8 +333,51 @@ impl Backend for GpuBackend<'_, '_> {
                 epilogue,
                 out,
                 variant,
+                a_add: None,
             },
         )
+    }
+
+    fn linears(
+        &mut self,
+        x: &TensorId,
+        add: Option<&TensorId>,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+    ) -> Result<Vec<TensorId>> {
+        let out = out.unwrap_or(self.pb.dtype(*x));
+        let shapes = layers
+            .iter()
+            .map(|(w, _)| Ok(self.weights.get(w)?.shape.clone()))
+            .collect::<Result<Vec<_>>>()?;
+        // Layers of one shape stack into one GEMM; others run one GEMM each.
+        let groups: Vec<&[(String, Option<String>)]> = if shapes.iter().all(|s| s == &shapes[0]) {
+            vec![layers]
+        } else {
+            layers.chunks(1).collect()
+        };
+        let mut outs = Vec::with_capacity(layers.len());
+        for group in groups {
+            let ws: Vec<Option<&str>> = group.iter().map(|(w, _)| Some(w.as_str())).collect();
+            let bs: Vec<Option<&str>> = group.iter().map(|(_, b)| b.as_deref()).collect();
+            let w = self.stacked_import(ws)?;
+            let b = match bs.iter().any(|b| b.is_some()) {
+                true => Some(self.stacked_import(bs)?),
+                false => None,
+            };
+            let variant = self.gemm_variant(*x, w);
+            let add = add.copied();
+            outs.extend(matmul::linear_planes(
+                &mut self.pb,
+                *x,
+                add,
+                w,
+                b,
+                out,
+                variant,
+            )?);
+        }
+        Ok(outs)
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {
@@ -291,6 +398,20 @@ impl Backend for GpuBackend<'_, '_> {
         out: Option<DType>,
     ) -> Result<TensorId> {
         layer_norm::layer_norm(&mut self.pb, *x, *gamma, *beta, eps, out)
+    }
+
+    fn swiglu_layer_norm(
+        &mut self,
+        x: &TensorId,
+        gate: &TensorId,
+        gamma: &TensorId,
+        beta: &TensorId,
+        eps: f32,
+        out: Option<DType>,
+    ) -> Result<TensorId> {
+        let kernel = crate::ops::RowKernel::Auto;
+        let gb = (*gamma, *beta);
+        layer_norm::swiglu_layer_norm(&mut self.pb, *x, *gate, gb, eps, out, kernel)
     }
 
     fn attention(
@@ -370,6 +491,18 @@ impl Backend for GpuBackend<'_, '_> {
         start: usize,
     ) -> Result<TensorId> {
         rope::rope(&mut self.pb, *x, *cos, *sin, heads, start)
+    }
+
+    fn ropes(
+        &mut self,
+        xs: &[&TensorId],
+        cos: &TensorId,
+        sin: &TensorId,
+        heads: usize,
+        start: usize,
+    ) -> Result<Vec<TensorId>> {
+        let ids: Vec<TensorId> = xs.iter().map(|&&x| x).collect();
+        rope::rope_many(&mut self.pb, &ids, *cos, *sin, heads, start)
     }
 
     fn unary(&mut self, x: &TensorId, op: Unary) -> Result<TensorId> {

@@ -33,6 +33,17 @@ pub enum Bias<'a> {
     Named(&'a str),
 }
 
+impl Bias<'_> {
+    /// The bias weight's name for the layer `name`, if it has one.
+    fn of(self, name: &str) -> Option<String> {
+        match self {
+            Bias::None => None,
+            Bias::Own => Some(format!("{name}.bias")),
+            Bias::Named(n) => Some(n.to_string()),
+        }
+    }
+}
+
 /// `act(x @ {name}.weight^T + bias) + residual`.
 pub fn linear<B: Backend>(
     be: &mut B,
@@ -56,43 +67,59 @@ pub fn linear_to<B: Backend>(
     out: Option<DType>,
 ) -> Result<B::T> {
     let w = be.weight(&format!("{name}.weight"))?;
-    let b = match bias {
-        Bias::None => None,
-        Bias::Own => Some(be.weight(&format!("{name}.bias"))?),
-        Bias::Named(n) => Some(be.weight(n)?),
-    };
+    let b = bias.of(name).map(|b| be.weight(&b)).transpose()?;
     be.linear(x, &w, b.as_ref(), act, residual, out)
 }
 
-/// `residual + out_proj(attention(q_proj(q), k_proj(k), v_proj(v)))`, PyTorch's
+/// Linear layers `{name}` of one input `x + add`, each with its bias, no activation or
+/// residual: [`Backend::linears`], which the GPU plan runs as one GEMM.
+pub fn linears_to<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    add: Option<&B::T>,
+    layers: &[(&str, Bias)],
+    out: Option<DType>,
+) -> Result<Vec<B::T>> {
+    let named: Vec<(String, Option<String>)> = layers
+        .iter()
+        .map(|&(name, bias)| (format!("{name}.weight"), bias.of(name)))
+        .collect();
+    be.linears(x, add, &named, out)
+}
+
+/// `residual + out_proj(attention(q_proj(q + q_add), k_proj(k), v_proj(v)))`, PyTorch's
 /// `nn.MultiheadAttention` (its packed `in_proj` stored as `{name}.{q,k,v}_proj`, all
-/// with biases), scale head_dim^-0.5. `mask`: see [`Backend::attention`].
+/// with biases), scale head_dim^-0.5. `q_add`: the queries' position embedding, added
+/// as q_proj reads them. `k`: `None` where the keys' input is the queries' (`q + q_add`,
+/// self-attention), so q_proj and k_proj run as one [`Backend::linears`]. `mask`: see
+/// [`Backend::attention`].
 #[allow(clippy::too_many_arguments)]
 pub fn mha<B: Backend>(
     be: &mut B,
     name: &str,
-    q: &B::T,
-    k: &B::T,
+    (q, q_add): (&B::T, Option<&B::T>),
+    k: Option<&B::T>,
     v: &B::T,
     heads: usize,
     mask: Option<&B::T>,
     residual: &B::T,
 ) -> Result<B::T> {
-    let proj = |be: &mut B, x: &B::T, p: &str| {
-        linear(
-            be,
-            x,
-            &format!("{name}.{p}"),
-            Bias::Own,
-            Activation::None,
-            None,
-        )
-    };
-    let (qp, kp, vp) = (
-        proj(be, q, "q_proj")?,
-        proj(be, k, "k_proj")?,
-        proj(be, v, "v_proj")?,
+    let (qn, kn, vn) = (
+        format!("{name}.q_proj"),
+        format!("{name}.k_proj"),
+        format!("{name}.v_proj"),
     );
+    let mut qk = match k {
+        Some(k) => {
+            let mut p = linears_to(be, q, q_add, &[(&qn, Bias::Own)], None)?;
+            p.extend(linears_to(be, k, None, &[(&kn, Bias::Own)], None)?);
+            p
+        }
+        None => linears_to(be, q, q_add, &[(&qn, Bias::Own), (&kn, Bias::Own)], None)?,
+    };
+    let kp = qk.pop().expect("two projections");
+    let qp = qk.pop().expect("two projections");
+    let vp = linear(be, v, &vn, Bias::Own, Activation::None, None)?;
     let width = be.shape(&qp)[1];
     let scale = ((width / heads) as f32).powf(-0.5);
     let a = be.attention(&qp, &kp, &vp, heads, scale, mask)?;

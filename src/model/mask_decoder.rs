@@ -191,25 +191,23 @@ pub fn forward<B: Backend>(
     for i in 0..d.decoder_layers {
         let l = i % levels;
         let ln = format!("{PREFIX}.transformer_decoder.layers.{i}");
-        let qp = be.binary(&query, &qpos, Binary::Add)?;
         let hide = pred.hide.as_ref();
         query = mha(
             be,
             &format!("{ln}.attentions.0"),
-            &qp,
-            &key[l],
+            (&query, Some(&qpos)),
+            Some(&key[l]),
             &src[l],
             d.heads,
             hide,
             &query,
         )?;
         query = norm(be, &query, &format!("{ln}.norms.0"), d.ln_eps)?;
-        let qp = be.binary(&query, &qpos, Binary::Add)?;
         query = mha(
             be,
             &format!("{ln}.attentions.1"),
-            &qp,
-            &qp,
+            (&query, Some(&qpos)),
+            None,
             &query,
             d.heads,
             None,

@@ -16,7 +16,7 @@
 //! Maps are [C, H, W]; reference points are the tokens' own pixel centres on every level.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{ffn, linear, mha, norm, norm_to, Bias};
+use super::layers::{ffn, linear, linears_to, mha, norm, norm_to, Bias};
 use super::position::sine_position;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -265,22 +265,32 @@ pub fn forward<B: Backend>(
     for l in 0..d.pixel_layers {
         let ln = format!("{PREFIX}.encoder.layers.{l}");
         let a0 = format!("{ln}.attentions.0");
-        let qp = be.binary(&query, &pos, Binary::Add)?;
         let lin = |be: &mut B, x: &B::T, n: &str, r: Option<&B::T>| {
             linear(be, x, &format!("{a0}.{n}"), Bias::Own, Activation::None, r)
         };
         let value = lin(be, &query, "value_proj", None)?;
-        let offsets = lin(be, &qp, "sampling_offsets", None)?;
-        let logits = lin(be, &qp, "attention_weights", None)?;
+        // Offsets and weights from query + pos, the sum taken as their GEMMs read it.
+        let (on, wn) = (
+            format!("{a0}.sampling_offsets"),
+            format!("{a0}.attention_weights"),
+        );
+        let mut ow = linears_to(
+            be,
+            &query,
+            Some(&pos),
+            &[(&on, Bias::Own), (&wn, Bias::Own)],
+            None,
+        )?;
+        let logits = ow.pop().expect("two layers");
+        let offsets = ow.pop().expect("two layers");
         let sampled = be.deform_attn(&value, &offsets, &logits, &refs, &geometry)?;
         query = lin(be, &sampled, "output_proj", Some(&query))?;
         query = norm(be, &query, &format!("{ln}.norms.0"), eps)?;
-        let qp = be.binary(&query, &pos, Binary::Add)?;
         query = mha(
             be,
             &format!("{ln}.attentions.1"),
-            &qp,
-            &key,
+            (&query, Some(&pos)),
+            Some(&key),
             &text_k,
             d.heads,
             None,

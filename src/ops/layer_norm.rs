@@ -2,6 +2,8 @@
 //! - `x`: [..., dim], f16 or f32. `gamma`, `beta`: [dim]. Output: `x`'s shape, f16 or
 //!   f32 (`out`, default `x`'s dtype).
 //! - Statistics in f32; eps from the config (EVA02 uses 1e-6, PyTorch's default 1e-5).
+//! - [`swiglu_layer_norm`] normalises `silu(x) * gate` (x and gate of one shape and
+//!   dtype), computed as the rows are read: EVA02's MLP norm without its input in memory.
 //! - Two kernels ([`RowKernel`]): `Workgroup` (`shaders/layer_norm.wgsl`, the fallback)
 //!   and `Subgroup` (`shaders/layer_norm_subgroup.wgsl`), which `Auto` picks where the
 //!   adapter has subgroups.
@@ -14,7 +16,7 @@ use crate::tensor::{DType, HostTensor};
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
 const SUBGROUP_SHADER: &str = include_str!("../../shaders/layer_norm_subgroup.wgsl");
 
-fn source(kernel: RowKernel, t: DType, tw: DType, ty: DType) -> ShaderSource {
+fn source(kernel: RowKernel, gated: bool, t: DType, tw: DType, ty: DType) -> ShaderSource {
     let src = match kernel {
         RowKernel::Subgroup => ShaderSource::new(
             "layer_norm",
@@ -26,6 +28,7 @@ fn source(kernel: RowKernel, t: DType, tw: DType, ty: DType) -> ShaderSource {
     src.alias("T", t.wgsl())
         .alias("TW", tw.wgsl())
         .alias("TY", ty.wgsl())
+        .bool("GATED", gated)
 }
 
 /// Every variant [`layer_norm`] can create, for shader validation.
@@ -36,7 +39,9 @@ pub fn shader_variants() -> Vec<ShaderSource> {
         for t in ts {
             for w in ts {
                 for y in ts {
-                    v.push(source(kernel, t, w, y));
+                    for gated in [false, true] {
+                        v.push(source(kernel, gated, t, w, y));
+                    }
                 }
             }
         }
@@ -66,13 +71,53 @@ pub fn layer_norm_with(
     out: Option<DType>,
     kernel: RowKernel,
 ) -> Result<TensorId> {
+    record(pb, x, None, (gamma, beta), eps, out, kernel)
+}
+
+/// [`layer_norm`] of `silu(x) * gate` on `kernel`; `gate` of `x`'s shape and dtype.
+pub fn swiglu_layer_norm(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    gate: TensorId,
+    (gamma, beta): (TensorId, TensorId),
+    eps: f32,
+    out: Option<DType>,
+    kernel: RowKernel,
+) -> Result<TensorId> {
+    if pb.shape(gate) != pb.shape(x) || pb.dtype(gate) != pb.dtype(x) {
+        return Err(shape_err(
+            "layer_norm",
+            format!(
+                "gate {:?} {:?} must be x's {:?} {:?}",
+                pb.shape(gate),
+                pb.dtype(gate),
+                pb.shape(x),
+                pb.dtype(x)
+            ),
+        ));
+    }
+    record(pb, x, Some(gate), (gamma, beta), eps, out, kernel)
+}
+
+fn record(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    gate: Option<TensorId>,
+    (gamma, beta): (TensorId, TensorId),
+    eps: f32,
+    out: Option<DType>,
+    kernel: RowKernel,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let dim = *sx
         .last()
         .ok_or_else(|| shape_err("layer_norm", "x is a scalar"))?;
     super::check_affine(pb, "layer_norm", gamma, beta, dim, &sx)?;
     let rows = sx.iter().product::<usize>() / dim.max(1);
-    let label = format!("layer_norm({})", pb.short(x));
+    let label = match gate {
+        Some(g) => format!("layer_norm(swiglu({}, {}))", pb.short(x), pb.short(g)),
+        None => format!("layer_norm({})", pb.short(x)),
+    };
     let ty = out.unwrap_or(pb.dtype(x));
     let y = pb.temp(&label, &sx, ty);
     let params = Bind::Params(vec![rows as u32, dim as u32, eps.to_bits()]);
@@ -82,10 +127,11 @@ pub fn layer_norm_with(
         Bind::Read(gamma),
         Bind::Read(beta),
         Bind::Write(y),
+        gate.map_or(Bind::Unused, Bind::Read),
     ];
     let kernel = kernel.resolve(pb.ctx(), "layer_norm")?;
     let groups = kernel.groups(pb.ctx(), rows);
-    let src = source(kernel, pb.dtype(x), pb.dtype(gamma), ty);
+    let src = source(kernel, gate.is_some(), pb.dtype(x), pb.dtype(gamma), ty);
     pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
 }
@@ -183,6 +229,49 @@ mod tests {
         check(&[9, 8], 1e-5, &mut rng); // rows past a workgroup's subgroups
         check(&[1025, 768], 1e-6, &mut rng); // EVA02 block norms
         check(&[5376, 256], 1e-5, &mut rng); // pixel decoder
+    }
+
+    #[test]
+    fn gated_norm_matches_swiglu_then_norm() {
+        // EVA02's ffn_ln on w1 and w2 outputs: 1025 tokens x 2048, f16 and f32 (the
+        // branches' f32 precision); and an odd shape, on every kernel.
+        use crate::ops::elementwise::Binary;
+        let mut rng = Rng::new(seed());
+        for k in RowKernel::available(gpu()) {
+            for (shape, t) in [
+                (&[3usize, 7, 37][..], DType::F16),
+                (&[1025, 2048], DType::F16),
+                (&[1025, 2048], DType::F32),
+            ] {
+                let dim = *shape.last().unwrap();
+                let (x, gate) = (rng.tensor(shape, 2.0, t), rng.tensor(shape, 2.0, t));
+                let (g, b) = (
+                    rng.tensor(&[dim], 1.0, DType::F16),
+                    rng.tensor(&[dim], 1.0, DType::F16),
+                );
+                let mut pb = PlanBuilder::new(gpu());
+                let (xi, gi) = (pb.input("x", shape, t), pb.input("gate", shape, t));
+                let gb = (
+                    pb.constant("g", &g, DType::F16),
+                    pb.constant("b", &b, DType::F16),
+                );
+                let y = swiglu_layer_norm(&mut pb, xi, gi, gb, 1e-6, Some(DType::F16), k).unwrap();
+                pb.keep(y);
+                let plan = pb.finish().unwrap();
+                let got = run_plan(&plan, &[(xi, &x), (gi, &gate)], y);
+                let swiglu: Vec<f32> = x
+                    .data
+                    .iter()
+                    .zip(&gate.data)
+                    .map(|(&a, &b)| Binary::SwiGlu.apply(a, b))
+                    .collect();
+                let want = layer_norm_ref(&HostTensor::new(shape, swiglu), &g, &b, 1e-6);
+                // As the plain norm into f16: f16 output rounding of O(3) values; the
+                // product is f32 on both sides (exp's last bits aside).
+                let what = format!("swiglu_layer_norm {k:?} {shape:?} {t:?}");
+                assert_close(&what, &got, &want, 2e-3, 2e-2);
+            }
+        }
     }
 
     #[test]

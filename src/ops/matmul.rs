@@ -1,4 +1,5 @@
-//! Matmul: `C = act(A @ B + bias) + R`, f16 (or f32) in and out, f32 accumulation.
+//! Matmul: `C = act((A + A2) @ B + bias) + R`, f16 (or f32) in and out, f32
+//! accumulation; A2 (optional, A's shape, f16 or f32) is added as the GEMM reads A.
 //!
 //! - `a`: [..., M, K]; the leading dims are the batch.
 //! - `b`: [K, N] shared by every batch, or [batch, K, N]; with `trans_b`, [N, K] or
@@ -9,7 +10,7 @@ use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};
 use super::rows::{dot, for_each_row};
 use crate::error::{shape_err, Result};
-use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/matmul.wgsl");
@@ -23,11 +24,23 @@ pub struct Matmul {
     /// Output dtype; `None` keeps `a`'s.
     pub out: Option<DType>,
     pub variant: Variant,
+    /// Added to `a` as it is read (a position embedding on the queries): `a`'s shape.
+    pub a_add: Option<TensorId>,
 }
 
-fn source(v: Variant, trans_b: bool, ta: DType, tb: DType, ty: DType) -> ShaderSource {
+/// `add`: the dtype of the tensor added to A, if any.
+fn source(
+    v: Variant,
+    trans_b: bool,
+    add: Option<DType>,
+    ta: DType,
+    tb: DType,
+    ty: DType,
+) -> ShaderSource {
     v.source("matmul", SHADER)
         .bool("TRANS_B", trans_b)
+        .bool("HAS_ADD", add.is_some())
+        .alias("TADD", add.unwrap_or(ta).wgsl())
         .alias("TA", ta.wgsl())
         .alias("TB", tb.wgsl())
         .alias("TY", ty.wgsl())
@@ -51,7 +64,18 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                 if matches!(v, Variant::Coop(_)) && (ta, tb) != (DType::F16, DType::F16) {
                     continue; // f32 operands take the tiled core
                 }
-                out.extend(gemm::with_every_epilogue(source(v, t, ta, tb, ty)));
+                out.extend(gemm::with_every_epilogue(source(v, t, None, ta, tb, ty)));
+                // An added A (either dtype) only in Linear layout, where the model uses it.
+                for add in [DType::F16, DType::F32].into_iter().filter(|_| t) {
+                    out.extend(gemm::with_every_epilogue(source(
+                        v,
+                        t,
+                        Some(add),
+                        ta,
+                        tb,
+                        ty,
+                    )));
+                }
             }
         }
     }
@@ -99,20 +123,99 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let ep = &opt.epilogue;
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
+    check_add(pb, "matmul", a, opt.a_add)?;
     let label = format!("matmul({}, {})", pb.short(a), pb.short(b));
     let c = pb.temp(&label, &out_shape, ty);
     let src = ep.define(source(
         opt.variant,
         opt.trans_b,
+        opt.a_add.map(|t| pb.dtype(t)),
         pb.dtype(a),
         pb.dtype(b),
         ty,
     ));
-    let params = [m, n, k, m * k, if batched { k * n } else { 0 }, m * n];
-    let binds = ep.binds(&params, a, b, c);
+    let params = [m, n, k, m * k, if batched { k * n } else { 0 }, m * n, 0];
+    let mut binds = ep.binds(&params, a, b, c);
+    binds.push(opt.a_add.map_or(Bind::Unused, Bind::Read));
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
     pb.count_flops(2 * batch * m * n * k);
     Ok(c)
+}
+
+/// `(a + a_add) @ w[p]^T + bias[p]` for every plane p of `w` [P, N, K] (Linear layout,
+/// as one weight file's P layers of one input stacked), in one dispatch: P outputs
+/// [M, N] of dtype `out`. They are views of one [P * Mp, N] tensor, Mp >= M the least
+/// row count at which every plane starts at an offset the adapter binds; `bias` is
+/// [P, N]; `a_add` (optional) `a`'s shape.
+#[allow(clippy::too_many_arguments)]
+pub fn linear_planes(
+    pb: &mut PlanBuilder,
+    a: TensorId,
+    a_add: Option<TensorId>,
+    w: TensorId,
+    bias: Option<TensorId>,
+    out: DType,
+    variant: Variant,
+) -> Result<Vec<TensorId>> {
+    let (sa, sw) = (pb.shape(a).to_vec(), pb.shape(w).to_vec());
+    let bad = |d: &str| shape_err("linear_planes", format!("a {sa:?}, w {sw:?}: {d}"));
+    if sa.len() != 2 || sw.len() != 3 || sw[2] != sa[1] || sw[0] == 0 {
+        return Err(bad("need a [M, K] and w [P, N, K]"));
+    }
+    let (m, k, planes, n) = (sa[0], sa[1], sw[0], sw[1]);
+    if let Some(b) = bias {
+        if pb.shape(b) != [planes, n] || pb.dtype(b) != pb.dtype(w) {
+            return Err(bad(&format!(
+                "bias {:?} {:?} must be [{planes}, {n}] {:?}",
+                pb.shape(b),
+                pb.dtype(b),
+                pb.dtype(w)
+            )));
+        }
+    }
+    check_add(pb, "linear_planes", a, a_add)?;
+    // Rows per plane: a multiple of `step` rows is a multiple of the offset alignment.
+    let row_bytes = n * out.size();
+    let align = pb.ctx().limits.min_storage_buffer_offset_alignment as usize;
+    let step = align / gcd(row_bytes, align);
+    let mp = m.div_ceil(step) * step;
+    let label = format!("matmul({}, {})", pb.short(a), pb.short(w));
+    let c = pb.temp(&label, &[planes * mp, n], out);
+    let ep = Epilogue {
+        bias,
+        ..Default::default()
+    };
+    let add = a_add.map(|t| pb.dtype(t));
+    let src = ep.define(source(variant, true, add, pb.dtype(a), pb.dtype(w), out));
+    // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
+    let params = [m, n, k, 0, n * k, mp * n, n];
+    let mut binds = ep.binds(&params, a, w, c);
+    binds.push(a_add.map_or(Bind::Unused, Bind::Read));
+    pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
+    pb.count_flops(2 * planes * m * n * k);
+    (0..planes)
+        .map(|p| super::layout::slice_rows(pb, c, p * mp, m))
+        .collect()
+}
+
+/// Checks that `add`, if any, has `a`'s shape.
+fn check_add(pb: &PlanBuilder, op: &'static str, a: TensorId, add: Option<TensorId>) -> Result<()> {
+    match add {
+        Some(t) if pb.shape(t) != pb.shape(a) => Err(shape_err(
+            op,
+            format!("added {:?} must be a's {:?}", pb.shape(t), pb.shape(a)),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// Greatest common divisor.
+pub(crate) fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
 }
 
 /// CPU reference of [`matmul`], plain loops in f32 (rows shared out over the cores).
@@ -203,6 +306,7 @@ mod tests {
                 epilogue,
                 out: None,
                 variant: v,
+                a_add: None,
             },
         )
         .unwrap();
@@ -338,6 +442,77 @@ mod tests {
                     assert_close(&what, &got, &want, 1e-5, 1e-5);
                 }
             }
+        }
+    }
+
+    /// One [`linear_planes`] of `planes` layers [N, K] against the reference per plane,
+    /// with a tensor of dtype `add` added to `a` where given.
+    #[allow(clippy::too_many_arguments)]
+    fn check_planes(
+        v: Variant,
+        m: usize,
+        k: usize,
+        n: usize,
+        planes: usize,
+        add: Option<DType>,
+        rng: &mut Rng,
+    ) {
+        let a = rng.tensor(&[m, k], 1.0, DType::F16);
+        let pos = add.map(|t| rng.tensor(&[m, k], 1.0, t));
+        let w = rng.tensor(&[planes, n, k], 1.0 / (k as f32).sqrt(), DType::F16);
+        let bias = rng.tensor(&[planes, n], 0.5, DType::F16);
+        let mut pb = PlanBuilder::new(gpu());
+        let ai = pb.input("a", &[m, k], DType::F16);
+        let pi = add.map(|t| pb.input("pos", &[m, k], t));
+        let wi = pb.constant("w", &w, DType::F16);
+        let bi = pb.constant("bias", &bias, DType::F16);
+        let outs = linear_planes(&mut pb, ai, pi, wi, Some(bi), DType::F16, v).unwrap();
+        assert_eq!(
+            pb.len(),
+            1,
+            "one dispatch for every plane (outputs are views)"
+        );
+        outs.iter().for_each(|&o| pb.keep(o));
+        let plan = pb.finish().unwrap();
+        plan.write(gpu(), ai, &a.data).unwrap();
+        if let (Some(pi), Some(pos)) = (pi, &pos) {
+            plan.write(gpu(), pi, &pos.data).unwrap();
+        }
+        plan.poison(gpu());
+        plan.run(gpu()).unwrap();
+        let sum = match &pos {
+            Some(p) => HostTensor::new(
+                &a.shape,
+                a.data.iter().zip(&p.data).map(|(x, y)| x + y).collect(),
+            ),
+            None => a.clone(),
+        };
+        for (p, &o) in outs.iter().enumerate() {
+            let wp = HostTensor::new(&[n, k], w.data[p * n * k..][..n * k].to_vec());
+            let bp = HostTensor::new(&[n], bias.data[p * n..][..n].to_vec());
+            let want = matmul_ref(&sum, &wp, true, Some(&bp), Activation::None, None);
+            let got = plan.read(gpu(), o).unwrap();
+            // As the single matmul: f16 output rounding dominates (the sum is f32 on
+            // both sides).
+            let what =
+                format!("{v:?} plane {p} of {planes}: [{m}, {k}] (+ {add:?}) @ [{n}, {k}]^T");
+            assert_close(&what, &got, &want, REL, 2e-2);
+        }
+    }
+
+    #[test]
+    fn linear_planes_match_one_matmul_per_plane() {
+        // Odd M, N, K (off every tile and, at N = 45, off the binding alignment, so the
+        // planes get padding rows), a position embedding of either dtype added, and
+        // EVA02's q, k, v: 1025 tokens, 3 x 768 x 768.
+        let mut rng = Rng::new(seed());
+        for v in std::iter::once(Variant::Plain).chain(fast_gemm_variants()) {
+            check_planes(v, 67, 29, 45, 3, None, &mut rng);
+            check_planes(v, 5, 64, 8, 2, Some(DType::F16), &mut rng);
+            check_planes(v, 37, 40, 24, 1, Some(DType::F32), &mut rng);
+        }
+        for v in fast_gemm_variants() {
+            check_planes(v, 1025, 768, 768, 3, None, &mut rng);
         }
     }
 

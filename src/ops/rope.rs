@@ -67,6 +67,51 @@ pub fn rope(
     heads: usize,
     start: usize,
 ) -> Result<TensorId> {
+    let tokens = pb.shape(x).first().copied().unwrap_or(0);
+    rope_periodic(pb, x, tokens, cos, sin, heads, start)
+}
+
+/// [`rope`] of tensors of one shape (q and k) with the same tables: one dispatch where
+/// they are row views `stride` rows apart in one buffer ([`PlanBuilder::row_planes`],
+/// as [`crate::ops::matmul::linear_planes`] writes them), else one each.
+pub fn rope_many(
+    pb: &mut PlanBuilder,
+    xs: &[TensorId],
+    cos: TensorId,
+    sin: TensorId,
+    heads: usize,
+    start: usize,
+) -> Result<Vec<TensorId>> {
+    let label = format!(
+        "planes({})",
+        xs.iter()
+            .map(|&x| pb.short(x))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let Some((span, stride)) = pb.row_planes(&label, xs) else {
+        return xs
+            .iter()
+            .map(|&x| rope(pb, x, cos, sin, heads, start))
+            .collect();
+    };
+    let y = rope_periodic(pb, span, stride, cos, sin, heads, start)?;
+    let tokens = pb.shape(xs[0])[0];
+    (0..xs.len())
+        .map(|i| super::layout::slice_rows(pb, y, i * stride, tokens))
+        .collect()
+}
+
+/// [`rope`] of `x` as planes of `period` rows: row r is token r % period.
+fn rope_periodic(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    period: usize,
+    cos: TensorId,
+    sin: TensorId,
+    heads: usize,
+    start: usize,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let sc = pb.shape(cos).to_vec();
     let ok = sx.len() == 2
@@ -74,7 +119,7 @@ pub fn rope(
         && heads > 0
         && sc[1].is_multiple_of(2)
         && sx[1] == heads * sc[1]
-        && start + sc[0] <= sx[0]
+        && start + sc[0] <= period.min(sx[0])
         && pb.shape(sin) == sc
         && pb.dtype(cos) == DType::F32
         && pb.dtype(sin) == DType::F32;
@@ -89,7 +134,7 @@ pub fn rope(
     }
     let label = format!("rope({})", pb.short(x));
     let y = pb.temp(&label, &sx, pb.dtype(x));
-    let params = [sx[0], heads, sc[1], start, sc[0]]
+    let params = [sx[0], heads, sc[1], start, sc[0], period]
         .iter()
         .map(|&v| v as u32)
         .collect();
@@ -170,6 +215,70 @@ mod tests {
         let mut rng = Rng::new(seed());
         check(32, 12, 64, &mut rng); // EVA02-B/16 at 512: 1025 tokens, 12 heads x 64
         check(5, 3, 12, &mut rng);
+    }
+
+    #[test]
+    fn planes_of_one_buffer_rotate_in_one_dispatch() {
+        // q and k as linear_planes leaves them: row views `stride` rows apart (padding
+        // rows between); and two separate tensors, which take a dispatch each.
+        let mut rng = Rng::new(seed());
+        let (grid, heads, hd) = (5, 3, 12);
+        let tokens = 1 + grid * grid;
+        let width = heads * hd;
+        let (c, s) = eva02_tables(grid, hd, 16.0, 10000.0).unwrap();
+        let align = gpu().limits.min_storage_buffer_offset_alignment as usize;
+        let step = align / crate::ops::matmul::gcd(width * 2, align);
+        let stride = tokens.div_ceil(step) * step;
+        let x = rng.tensor(&[2 * stride, width], 1.0, DType::F16);
+        let mut pb = PlanBuilder::new(gpu());
+        let xi = pb.input("x", &x.shape, DType::F16);
+        let (ci, si) = (
+            pb.constant("cos", &c, DType::F32),
+            pb.constant("sin", &s, DType::F32),
+        );
+        let h = crate::ops::elementwise::unary(
+            &mut pb,
+            xi,
+            crate::ops::elementwise::Unary::Scale(1.0),
+            DType::F16,
+        )
+        .unwrap();
+        let parts: Vec<TensorId> = [0, stride]
+            .iter()
+            .map(|&r| pb.view_rows("part", h, r, tokens).expect("aligned planes"))
+            .collect();
+        let before = pb.len();
+        let ys = rope_many(&mut pb, &parts, ci, si, heads, 1).unwrap();
+        assert_eq!(pb.len(), before + 1, "one dispatch for both planes");
+        let (a, b) = (
+            pb.input("a", &[tokens, width], DType::F16),
+            pb.input("b", &[tokens, width], DType::F16),
+        );
+        let before = pb.len();
+        let zs = rope_many(&mut pb, &[a, b], ci, si, heads, 1).unwrap();
+        assert_eq!(pb.len(), before + 2, "separate tensors: one dispatch each");
+        ys.iter().chain(&zs).for_each(|&y| pb.keep(y));
+        let plan = pb.finish().unwrap();
+        let part = |r: usize| {
+            HostTensor::new(
+                &[tokens, width],
+                x.data[r * width..(r + tokens) * width].to_vec(),
+            )
+        };
+        let inputs = [part(0), part(stride)];
+        for (id, t) in [(xi, &x), (a, &inputs[0]), (b, &inputs[1])] {
+            plan.write(gpu(), id, &t.data).unwrap();
+        }
+        plan.poison(gpu());
+        plan.run(gpu()).unwrap();
+        for (i, want_in) in inputs.iter().enumerate() {
+            let want = rope_ref(want_in, &c, &s, heads, 1);
+            for (what, id) in [("planes", ys[i]), ("separate", zs[i])] {
+                let got = plan.read(gpu(), id).unwrap();
+                // f16 output rounding of O(1) values, as above.
+                assert_close(&format!("{what} {i}"), &got, &want, 1e-3, 4e-3);
+            }
+        }
     }
 
     #[test]
