@@ -17,17 +17,18 @@ use otdrive::ops::activation::Activation;
 use otdrive::ops::attention::{attention, Attention, Kernel};
 use otdrive::ops::conv2d::{conv2d, Conv2d};
 use otdrive::ops::conv_transpose::conv_transpose;
+use otdrive::ops::deform_attn::{deform_attn, reference_points, DeformAttn};
 use otdrive::ops::elementwise::{binary, Binary};
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
-use otdrive::ops::layer_norm::{layer_norm, layer_norm_with};
+use otdrive::ops::layer_norm::{layer_norm, layer_norm_with, swiglu_layer_norm};
 use otdrive::ops::layout::copy_of;
-use otdrive::ops::matmul::{matmul, Matmul};
+use otdrive::ops::matmul::{linear_planes, matmul, Matmul};
 use otdrive::ops::resize::{resize, Mode};
 use otdrive::ops::softmax::{softmax, softmax_with};
 use otdrive::ops::RowKernel;
 use otdrive::testing::Rng;
-use otdrive::DType::F16;
+use otdrive::DType::{self, F16};
 
 /// One benchmark: a name, a shape description, work counts, and how to record it.
 struct Case {
@@ -89,6 +90,16 @@ fn gemm_cases() -> Vec<GemmCase> {
                     last = matmul(pb, x, w, &mm(v)).unwrap();
                 }
                 last
+            },
+        },
+        // EVA02's q, k and v as the frame runs them: one GEMM over the stacked weights.
+        GemmCase {
+            name: "linear_planes",
+            shape: "1025x768 @ 3x (768x768)",
+            flops: 2.0 * 1025.0 * 768.0 * 3.0 * 768.0,
+            build: |pb, r, v| {
+                let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[3, 768, 768]));
+                linear_planes(pb, x, None, w, None, F16, v).unwrap()[2]
             },
         },
         GemmCase {
@@ -265,6 +276,42 @@ fn cases() -> Vec<Case> {
             build: |pb, r| {
                 let (x, g) = (input(pb, &[5376, 256]), weight(pb, r, &[256]));
                 layer_norm(pb, x, g, g, 1e-5, None).unwrap()
+            },
+        },
+        // EVA02's ffn_ln on w1 and w2: reads two tensors, writes one.
+        Case {
+            name: "swiglu layer_norm",
+            shape: "1025x2048",
+            flops: 0.0,
+            bytes: 3.0 * 2.0 * 1025.0 * 2048.0,
+            build: |pb, r| {
+                let (x, gate) = (input(pb, &[1025, 2048]), input(pb, &[1025, 2048]));
+                let g = weight(pb, r, &[2048]);
+                swiglu_layer_norm(pb, x, gate, (g, g), 1e-6, None, RowKernel::Auto).unwrap()
+            },
+        },
+        // The pixel decoder's: 5376 queries on 3 levels, 8 heads x 32, 4 points, offsets
+        // of a few pixels around each query's own pixel. Bytes: every input and the
+        // output once (the bilinear reads of value hit each row several times).
+        Case {
+            name: "deform_attn",
+            shape: "5376q, 8x32, 3 levels x 4",
+            flops: 0.0,
+            bytes: 5376.0 * (2.0 * (256.0 + 192.0 + 96.0 + 256.0) + 4.0 * 2.0),
+            build: |pb, r| {
+                let levels = vec![(16, 16), (32, 32), (64, 64)];
+                let geometry = DeformAttn {
+                    heads: 8,
+                    points: 4,
+                    levels: levels.clone(),
+                };
+                let value = input(pb, &[5376, 256]);
+                let offsets = r.tensor(&[5376, 192], 2.0, F16);
+                let offsets = pb.constant("offsets", &offsets, F16);
+                let logits = r.tensor(&[5376, 96], 1.0, F16);
+                let logits = pb.constant("logits", &logits, F16);
+                let refs = pb.constant("refs", &reference_points(&levels), DType::F32);
+                deform_attn(pb, value, offsets, logits, refs, &geometry).unwrap()
             },
         },
         Case {
