@@ -5,14 +5,23 @@
 use std::num::NonZeroU64;
 use std::sync::Arc;
 
-use super::arena::{self, Assignment, Lifetime};
+use super::arena::{self, Lifetime};
 use super::context::GpuContext;
-use super::pipeline::{BindKind, Pipeline};
+use super::pipeline::BindKind;
 use super::shader::ShaderSource;
 use super::tensor::{padded_bytes, GpuTensor, TENSOR_USAGE};
 use super::timing::Timer;
 use crate::error::{Error, Result};
-use crate::tensor::{numel, DType, HostTensor};
+use crate::tensor::{DType, HostTensor};
+
+// Views of a root's memory: `PlanBuilder::view`, `view_rows`, `row_planes`.
+#[path = "plan_views.rs"]
+mod views;
+// The built plan: running, reading and profiling it.
+#[path = "plan_run.rs"]
+mod run;
+pub use run::Plan;
+pub(crate) use run::Step;
 
 /// Names a tensor of a plan under construction, and of the plan built from it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -128,95 +137,6 @@ impl<'c> PlanBuilder<'c> {
     /// The tensor with memory of its own behind `id` (`id` itself unless a view).
     fn root(&self, id: TensorId) -> usize {
         self.tensors[id.0].view_of.unwrap_or(id.0)
-    }
-
-    /// `x`'s memory under another shape of as many elements: no dispatch, no copy. It is
-    /// an input, constant or intermediate as `x` is, and reading it reads `x`.
-    pub fn view(&mut self, label: &str, x: TensorId, shape: &[usize]) -> TensorId {
-        debug_assert_eq!(
-            numel(shape),
-            numel(self.shape(x)),
-            "a view has x's element count"
-        );
-        let offset = self.tensors[x.0].view_offset;
-        self.view_at(label, x, shape, offset)
-    }
-
-    /// Rows `start..start + count` of `x` (split along its first dim) as a tensor of
-    /// their own over `x`'s memory, where the adapter can bind them there: `None` unless
-    /// their start is a multiple of its storage-offset alignment and their binding
-    /// (rounded up to 4 bytes) ends inside the root (then the caller copies).
-    pub fn view_rows(
-        &mut self,
-        label: &str,
-        x: TensorId,
-        start: usize,
-        count: usize,
-    ) -> Option<TensorId> {
-        let mut rows = self.shape(x).to_vec();
-        let dtype = self.dtype(x);
-        let row_bytes = (numel(&rows[1..]) * dtype.size()) as u64;
-        let offset = self.tensors[x.0].view_offset + start as u64 * row_bytes;
-        let align = u64::from(self.ctx.limits.min_storage_buffer_offset_alignment);
-        let root = &self.tensors[self.root(x)];
-        let root_end = padded_bytes(&root.shape, root.dtype);
-        if count == 0 || start + count > rows.first().copied().unwrap_or(0) {
-            return None;
-        }
-        rows[0] = count;
-        if !offset.is_multiple_of(align) || offset + padded_bytes(&rows, dtype) > root_end {
-            return None;
-        }
-        Some(self.view_at(label, x, &rows, offset))
-    }
-
-    /// Whether `parts` (one shape and dtype, at least one) are row views of one root at
-    /// one stride, part i starting `i * stride` rows after the first: then a view of the
-    /// rows from the first part's start to the last one's end, and `stride`.
-    pub fn row_planes(&mut self, label: &str, parts: &[TensorId]) -> Option<(TensorId, usize)> {
-        let first = *parts.first()?;
-        let shape = self.shape(first).to_vec();
-        let row_bytes = (numel(&shape[1..]) * self.dtype(first).size()) as u64;
-        let root = self.tensors[first.0].view_of?;
-        let offset = |id: TensorId| self.tensors[id.0].view_offset;
-        let stride_bytes = parts
-            .get(1)
-            .map_or(0, |&p| offset(p).wrapping_sub(offset(first)));
-        let same = parts.iter().enumerate().all(|(i, &p)| {
-            let d = &self.tensors[p.0];
-            d.view_of == Some(root)
-                && d.shape == shape
-                && d.dtype == self.tensors[first.0].dtype
-                && d.view_offset == offset(first) + i as u64 * stride_bytes
-        });
-        if !same || row_bytes == 0 || !stride_bytes.is_multiple_of(row_bytes) {
-            return None;
-        }
-        // One part is its own plane; more must not overlap.
-        let stride = match parts.len() {
-            1 => shape[0],
-            _ => (stride_bytes / row_bytes) as usize,
-        };
-        if stride < shape[0] {
-            return None;
-        }
-        let mut rows = shape;
-        rows[0] += (parts.len() - 1) * stride;
-        let r = &self.tensors[root];
-        if offset(first) + padded_bytes(&rows, r.dtype) > padded_bytes(&r.shape, r.dtype) {
-            return None;
-        }
-        Some((self.view_at(label, first, &rows, offset(first)), stride))
-    }
-
-    fn view_at(&mut self, label: &str, x: TensorId, shape: &[usize], offset: u64) -> TensorId {
-        let root = self.root(x);
-        let d = &self.tensors[root];
-        let (kind, dtype, constant) = (d.kind, d.dtype, d.constant.clone());
-        let id = self.add(label, shape, dtype, kind, constant);
-        self.tensors[id.0].view_of = Some(root);
-        self.tensors[id.0].view_offset = offset;
-        id
     }
 
     /// A tensor the host writes before each run (an image, a token batch).
@@ -546,181 +466,6 @@ impl<'c> PlanBuilder<'c> {
             bind_group,
             groups: p.groups,
         })
-    }
-}
-
-/// One recorded dispatch.
-pub(crate) struct Step {
-    pub label: String,
-    /// Whether the kernel runs on cooperative matrices.
-    pub coop: bool,
-    /// Credited by [`PlanBuilder::count_flops`].
-    pub flops: u64,
-    pipeline: Arc<Pipeline>,
-    bind_group: wgpu::BindGroup,
-    groups: [u32; 3],
-}
-
-impl Step {
-    pub(crate) fn encode(&self, pass: &mut wgpu::ComputePass<'_>) {
-        pass.set_pipeline(&self.pipeline.pipeline);
-        pass.set_bind_group(0, &self.bind_group, &[]);
-        pass.dispatch_workgroups(self.groups[0], self.groups[1], self.groups[2]);
-    }
-}
-
-/// A built plan: run it as often as needed; nothing is allocated per run.
-pub struct Plan {
-    descs: Vec<Desc>,
-    tensors: Vec<Option<GpuTensor>>,
-    steps: Vec<Step>,
-    arena: Assignment,
-    slots: Vec<Arc<wgpu::Buffer>>,
-    timer: Option<Timer>,
-}
-
-impl Plan {
-    /// The GPU tensor behind `id`, for binding it elsewhere.
-    pub fn tensor(&self, id: TensorId) -> Result<&GpuTensor> {
-        self.tensors[id.0].as_ref().ok_or_else(|| {
-            Error::Plan(format!(
-                "`{}` is never used, so it has no buffer",
-                self.descs[id.0].label
-            ))
-        })
-    }
-
-    /// Writes an input for the next run (an input itself, not a view of one: a view's
-    /// last 4-byte word may hold its root's next element).
-    pub fn write(&self, ctx: &GpuContext, id: TensorId, values: &[f32]) -> Result<()> {
-        let d = &self.descs[id.0];
-        if d.kind != Kind::Input || d.view_of.is_some() {
-            return Err(Error::Plan(format!(
-                "`{}` is not an input of the plan",
-                d.label
-            )));
-        }
-        self.tensor(id)?.write(ctx, values)
-    }
-
-    /// Reads an input, a constant or a kept tensor after a run.
-    pub fn read(&self, ctx: &GpuContext, id: TensorId) -> Result<HostTensor> {
-        let d = &self.descs[id.0];
-        let root_kept = d.view_of.is_some_and(|r| self.descs[r].keep);
-        if d.kind == Kind::Temp && !d.keep && !root_kept {
-            return Err(Error::Plan(format!(
-                "`{}` was not kept, so its memory may hold another tensor",
-                d.label
-            )));
-        }
-        self.tensor(id)?.download(ctx)
-    }
-
-    /// Fills every arena buffer with 0xFF bytes (NaN in f16 and f32), so a kernel that
-    /// leaves an output element unwritten shows up as NaN.
-    pub fn poison(&self, ctx: &GpuContext) {
-        for s in &self.slots {
-            ctx.queue.write_buffer(s, 0, &vec![0xFF; s.size() as usize]);
-        }
-    }
-
-    /// Encodes every dispatch into one compute pass and submits once. Does not wait.
-    pub fn run(&self, ctx: &GpuContext) -> Result<()> {
-        ctx.checked("running the plan", || {
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            {
-                let mut pass = enc.begin_compute_pass(&Default::default());
-                for s in &self.steps {
-                    s.encode(&mut pass);
-                }
-            }
-            ctx.queue.submit([enc.finish()]);
-        })
-    }
-
-    /// Encodes every dispatch as [`Plan::run`] does and drops the commands unsubmitted:
-    /// the host's encoding cost of a frame, for benchmarks.
-    pub fn encode_only(&self, ctx: &GpuContext) -> Result<()> {
-        ctx.checked("encoding the plan", || {
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            {
-                let mut pass = enc.begin_compute_pass(&Default::default());
-                for s in &self.steps {
-                    s.encode(&mut pass);
-                }
-            }
-            drop(enc.finish());
-        })
-    }
-
-    /// Runs once with a timestamp around every dispatch and returns (label, milliseconds)
-    /// per dispatch. Fails when the adapter has no timestamp queries.
-    pub fn run_profiled(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
-        let timer = self.timer.as_ref().ok_or_else(|| {
-            Error::Plan("the adapter has no TIMESTAMP_QUERY; cannot profile".into())
-        })?;
-        let ms = timer.run(ctx, &self.steps)?;
-        Ok(self.steps.iter().map(|s| s.label.clone()).zip(ms).collect())
-    }
-
-    /// [`Plan::run_profiled`] summed per stage ([`stage_of`] each label), in the order the
-    /// stages first run.
-    pub fn run_profiled_stages(&self, ctx: &GpuContext) -> Result<Vec<(String, f64)>> {
-        let mut stages: Vec<(String, f64)> = Vec::new();
-        for (label, ms) in self.run_profiled(ctx)? {
-            let stage = stage_of(&label);
-            match stages.iter_mut().find(|(s, _)| s == stage) {
-                Some((_, sum)) => *sum += ms,
-                None => stages.push((stage.to_string(), ms)),
-            }
-        }
-        Ok(stages)
-    }
-
-    /// Each dispatch's label and whether it took the cooperative-matrix path, in run
-    /// order (the order of [`Plan::run_profiled`]'s times).
-    pub fn paths(&self) -> impl Iterator<Item = (&str, bool)> {
-        self.steps.iter().map(|s| (s.label.as_str(), s.coop))
-    }
-
-    /// Each dispatch's label and FLOPs (2 per multiply-add of the matrix products,
-    /// convolutions and attention; 0 for every other op), in run order.
-    pub fn dispatch_flops(&self) -> impl Iterator<Item = (&str, u64)> {
-        self.steps.iter().map(|s| (s.label.as_str(), s.flops))
-    }
-
-    /// FLOPs of one run: the sum of [`Plan::dispatch_flops`].
-    pub fn flops(&self) -> u64 {
-        self.steps.iter().map(|s| s.flops).sum()
-    }
-
-    /// Number of dispatches per run.
-    pub fn dispatches(&self) -> usize {
-        self.steps.len()
-    }
-
-    /// Bytes of the arena's buffers (intermediates only).
-    pub fn arena_bytes(&self) -> u64 {
-        self.arena.total_bytes()
-    }
-
-    /// Each input's and intermediate's label and bytes, in recording order.
-    pub fn tensor_bytes(&self) -> impl Iterator<Item = (&str, u64)> {
-        self.descs
-            .iter()
-            .filter(|d| d.kind != Kind::Constant && d.view_of.is_none())
-            .map(|d| (d.label.as_str(), padded_bytes(&d.shape, d.dtype)))
-    }
-
-    /// Bytes of every buffer the plan holds: arena, inputs and constants.
-    pub fn total_bytes(&self) -> u64 {
-        let own: u64 = self
-            .descs
-            .iter()
-            .filter(|d| d.kind != Kind::Temp && d.view_of.is_none())
-            .map(|d| padded_bytes(&d.shape, d.dtype))
-            .sum();
-        own + self.arena_bytes()
     }
 }
 

@@ -174,11 +174,7 @@ pub fn linear_planes(
         }
     }
     check_add(pb, "linear_planes", a, a_add)?;
-    // Rows per plane: a multiple of `step` rows is a multiple of the offset alignment.
-    let row_bytes = n * out.size();
-    let align = pb.ctx().limits.min_storage_buffer_offset_alignment as usize;
-    let step = align / gcd(row_bytes, align);
-    let mp = m.div_ceil(step) * step;
+    let mp = pb.bindable_rows(m, n * out.size());
     let label = format!("matmul({}, {})", pb.short(a), pb.short(w));
     let c = pb.temp(&label, &[planes * mp, n], out);
     let ep = Epilogue {
@@ -206,15 +202,6 @@ fn check_add(pb: &PlanBuilder, op: &'static str, a: TensorId, add: Option<Tensor
             format!("added {:?} must be a's {:?}", pb.shape(t), pb.shape(a)),
         )),
         _ => Ok(()),
-    }
-}
-
-/// Greatest common divisor.
-pub(crate) fn gcd(a: usize, b: usize) -> usize {
-    if b == 0 {
-        a
-    } else {
-        gcd(b, a % b)
     }
 }
 

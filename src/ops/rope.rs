@@ -226,11 +226,9 @@ mod tests {
         let tokens = 1 + grid * grid;
         let width = heads * hd;
         let (c, s) = eva02_tables(grid, hd, 16.0, 10000.0).unwrap();
-        let align = gpu().limits.min_storage_buffer_offset_alignment as usize;
-        let step = align / crate::ops::matmul::gcd(width * 2, align);
-        let stride = tokens.div_ceil(step) * step;
-        let x = rng.tensor(&[2 * stride, width], 1.0, DType::F16);
         let mut pb = PlanBuilder::new(gpu());
+        let stride = pb.bindable_rows(tokens, width * DType::F16.size());
+        let x = rng.tensor(&[2 * stride, width], 1.0, DType::F16);
         let xi = pb.input("x", &x.shape, DType::F16);
         let (ci, si) = (
             pb.constant("cos", &c, DType::F32),
