@@ -1,6 +1,7 @@
 //! The GPU executor: the same network recorded into a plan, built once per config and
 //! input size; a frame writes the inputs, encodes the dispatches and submits once.
 
+use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
@@ -39,13 +40,7 @@ impl GpuWeights {
 
     /// The device copy of `weights`' tensor `name`, uploaded now if it is not yet.
     fn get(&self, ctx: &GpuContext, weights: &Weights, name: &str) -> Result<GpuTensor> {
-        let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(t) = map.get(name) {
-            return Ok(t.clone());
-        }
-        let t = GpuTensor::upload(ctx, name, weights.get(name)?, DType::F16);
-        map.insert(name.to_string(), t.clone());
-        Ok(t)
+        self.get_or_upload(ctx, name, || Ok(Cow::Borrowed(weights.get(name)?)))
     }
 
     /// The tensors `names` of one shape stacked along a new first dim ([P, ...]), made
@@ -58,38 +53,51 @@ impl GpuWeights {
         names: &[Option<&str>],
     ) -> Result<GpuTensor> {
         let key = stack_key(names);
+        self.get_or_upload(ctx, &key, || {
+            let parts: Vec<Option<&HostTensor>> = names
+                .iter()
+                .map(|n| n.map(|n| weights.get(n)).transpose())
+                .collect::<Result<_>>()?;
+            let shape = parts
+                .iter()
+                .flatten()
+                .next()
+                .map(|t| t.shape.clone())
+                .ok_or_else(|| Error::Plan(format!("{key}: nothing to stack")))?;
+            let numel: usize = shape.iter().product();
+            let mut data = Vec::with_capacity(names.len() * numel);
+            for p in &parts {
+                match p {
+                    Some(t) if t.shape == shape => data.extend_from_slice(&t.data),
+                    Some(t) => {
+                        return Err(Error::Plan(format!(
+                            "{key}: {:?} does not stack with {shape:?}",
+                            t.shape
+                        )))
+                    }
+                    None => data.resize(data.len() + numel, 0.0),
+                }
+            }
+            let mut full = vec![names.len()];
+            full.extend_from_slice(&shape);
+            Ok(Cow::Owned(HostTensor::new(&full, data)))
+        })
+    }
+
+    /// The device copy under `key`, uploaded (as f16) from `make` if there is none yet:
+    /// a file's tensor as it is, or one made from several.
+    fn get_or_upload<'a>(
+        &self,
+        ctx: &GpuContext,
+        key: &str,
+        make: impl FnOnce() -> Result<Cow<'a, HostTensor>>,
+    ) -> Result<GpuTensor> {
         let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(t) = map.get(&key) {
+        if let Some(t) = map.get(key) {
             return Ok(t.clone());
         }
-        let parts: Vec<Option<&HostTensor>> = names
-            .iter()
-            .map(|n| n.map(|n| weights.get(n)).transpose())
-            .collect::<Result<_>>()?;
-        let shape = parts
-            .iter()
-            .flatten()
-            .next()
-            .map(|t| t.shape.clone())
-            .ok_or_else(|| Error::Plan(format!("{key}: nothing to stack")))?;
-        let numel: usize = shape.iter().product();
-        let mut data = Vec::with_capacity(names.len() * numel);
-        for p in &parts {
-            match p {
-                Some(t) if t.shape == shape => data.extend_from_slice(&t.data),
-                Some(t) => {
-                    return Err(Error::Plan(format!(
-                        "{key}: {:?} does not stack with {shape:?}",
-                        t.shape
-                    )))
-                }
-                None => data.resize(data.len() + numel, 0.0),
-            }
-        }
-        let mut full = vec![names.len()];
-        full.extend_from_slice(&shape);
-        let t = GpuTensor::upload(ctx, &key, &HostTensor::new(&full, data), DType::F16);
-        map.insert(key, t.clone());
+        let t = GpuTensor::upload(ctx, key, &*make()?, DType::F16);
+        map.insert(key.to_string(), t.clone());
         Ok(t)
     }
 
