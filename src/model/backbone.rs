@@ -7,7 +7,7 @@
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{linear, linears_to, norm_to, Bias};
+use super::layers::{linear, linears_to, norm_to, swiglu_norm_to, Bias};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -126,12 +126,7 @@ fn block<B: Backend>(
     let (w1, w2) = (format!("{blk}.mlp.w1"), format!("{blk}.mlp.w2"));
     let gates = linears_to(be, &h, None, &[(&w1, Bias::Own), (&w2, Bias::Own)], inner)?;
     let [g1, g2] = array(gates);
-    let ffn_ln = format!("{blk}.mlp.ffn_ln");
-    let (lg, lb) = (
-        be.weight(&format!("{ffn_ln}.weight"))?,
-        be.weight(&format!("{ffn_ln}.bias"))?,
-    );
-    let g = be.swiglu_layer_norm(&g1, &g2, &lg, &lb, eps, gin)?;
+    let g = swiglu_norm_to(be, (&g1, &g2), &format!("{blk}.mlp.ffn_ln"), eps, gin)?;
     linear(
         be,
         &g,

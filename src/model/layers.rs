@@ -18,9 +18,29 @@ pub fn norm_to<B: Backend>(
     eps: f32,
     out: Option<DType>,
 ) -> Result<B::T> {
-    let g = be.weight(&format!("{name}.weight"))?;
-    let b = be.weight(&format!("{name}.bias"))?;
+    let (g, b) = norm_weights(be, name)?;
     be.layer_norm(x, &g, &b, eps, out)
+}
+
+/// The LayerNorm `name` of `silu(x) * gate` ([`Backend::swiglu_layer_norm`]), written
+/// `out` on the GPU.
+pub fn swiglu_norm_to<B: Backend>(
+    be: &mut B,
+    (x, gate): (&B::T, &B::T),
+    name: &str,
+    eps: f32,
+    out: Option<DType>,
+) -> Result<B::T> {
+    let (g, b) = norm_weights(be, name)?;
+    be.swiglu_layer_norm(x, gate, &g, &b, eps, out)
+}
+
+/// A LayerNorm's `{name}.weight` and `{name}.bias`.
+fn norm_weights<B: Backend>(be: &mut B, name: &str) -> Result<(B::T, B::T)> {
+    Ok((
+        be.weight(&format!("{name}.weight"))?,
+        be.weight(&format!("{name}.bias"))?,
+    ))
 }
 
 /// Where a Linear layer's bias is.
@@ -53,22 +73,9 @@ pub fn linear<B: Backend>(
     act: Activation,
     residual: Option<&B::T>,
 ) -> Result<B::T> {
-    linear_to(be, x, name, bias, act, residual, None)
-}
-
-/// [`linear`] writing `out` (on the GPU): f32 output of f16 operands.
-pub fn linear_to<B: Backend>(
-    be: &mut B,
-    x: &B::T,
-    name: &str,
-    bias: Bias,
-    act: Activation,
-    residual: Option<&B::T>,
-    out: Option<DType>,
-) -> Result<B::T> {
     let w = be.weight(&format!("{name}.weight"))?;
     let b = bias.of(name).map(|b| be.weight(&b)).transpose()?;
-    be.linear(x, &w, b.as_ref(), act, residual, out)
+    be.linear(x, &w, b.as_ref(), act, residual, None)
 }
 
 /// Linear layers `{name}` of one input `x + add`, each with its bias, no activation or
