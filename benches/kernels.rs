@@ -174,6 +174,22 @@ fn gemm_cases() -> Vec<GemmCase> {
     ]
 }
 
+/// EVA02's self-attention: 1025 tokens, 12 heads of 64.
+fn eva02_attention(pb: &mut PlanBuilder, kernel: Kernel) -> TensorId {
+    let (q, k, v) = (
+        input(pb, &[1025, 768]),
+        input(pb, &[1025, 768]),
+        input(pb, &[1025, 768]),
+    );
+    let opt = Attention {
+        heads: 12,
+        scale: 0.125,
+        mask: None,
+        kernel,
+    };
+    attention(pb, q, k, v, &opt).unwrap()
+}
+
 fn cases() -> Vec<Case> {
     let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
     vec![
@@ -193,53 +209,22 @@ fn cases() -> Vec<Case> {
             shape: "1025x1025, 12x64",
             flops: attn(1025, 1025, 12, 64),
             bytes: 0.0,
-            build: |pb, _| {
-                let (q, k, v) = (
-                    input(pb, &[1025, 768]),
-                    input(pb, &[1025, 768]),
-                    input(pb, &[1025, 768]),
-                );
-                attention(
-                    pb,
-                    q,
-                    k,
-                    v,
-                    &Attention {
-                        heads: 12,
-                        scale: 0.125,
-                        mask: None,
-                        kernel: Kernel::Rows,
-                    },
-                )
-                .unwrap()
-            },
+            build: |pb, _| eva02_attention(pb, Kernel::Rows),
         },
-        // Auto: the cooperative kernel where the adapter has one, else rows.
+        Case {
+            name: "attention tiled",
+            shape: "1025x1025, 12x64",
+            flops: attn(1025, 1025, 12, 64),
+            bytes: 0.0,
+            build: |pb, _| eva02_attention(pb, Kernel::Tiled),
+        },
+        // Auto: the cooperative kernel where the adapter has one, else tiled.
         Case {
             name: "attention auto",
             shape: "1025x1025, 12x64",
             flops: attn(1025, 1025, 12, 64),
             bytes: 0.0,
-            build: |pb, _| {
-                let (q, k, v) = (
-                    input(pb, &[1025, 768]),
-                    input(pb, &[1025, 768]),
-                    input(pb, &[1025, 768]),
-                );
-                attention(
-                    pb,
-                    q,
-                    k,
-                    v,
-                    &Attention {
-                        heads: 12,
-                        scale: 0.125,
-                        mask: None,
-                        kernel: Kernel::Auto,
-                    },
-                )
-                .unwrap()
-            },
+            build: |pb, _| eva02_attention(pb, Kernel::Auto),
         },
         Case {
             name: "attention split",

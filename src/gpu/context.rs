@@ -34,6 +34,15 @@ pub struct GpuContext {
     lost: Arc<Mutex<Option<String>>>,
 }
 
+/// (major, minor) after "Mesa " in a driver-info string.
+fn mesa_version(driver_info: &str) -> Option<(u32, u32)> {
+    let rest = &driver_info[driver_info.find("Mesa ")? + 5..];
+    let mut parts = rest.split(|c: char| !c.is_ascii_digit());
+    let major = parts.next()?.parse().ok()?;
+    let minor = parts.next()?.parse().ok()?;
+    Some((major, minor))
+}
+
 /// Ranks adapter types: discrete first, CPU last.
 fn performance_rank(t: wgpu::DeviceType) -> u32 {
     match t {
@@ -208,6 +217,13 @@ impl GpuContext {
         self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
     }
 
+    /// The Mesa release of the driver (major, minor), from its driver info ("Mesa 22.3.6
+    /// (LLVM 15.0.6)"); `None` for other drivers. Kernel choices keyed on a measured driver
+    /// behaviour read it, and say which.
+    pub fn mesa_version(&self) -> Option<(u32, u32)> {
+        mesa_version(&self.info.driver_info)
+    }
+
     /// Whether subgroup builtins may be used in shaders.
     pub fn has_subgroups(&self) -> bool {
         self.features.contains(wgpu::Features::SUBGROUP)
@@ -358,5 +374,18 @@ impl GpuContext {
             s += &format!("  {name:<38} {value}\n");
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mesa_version;
+
+    #[test]
+    fn mesa_version_reads_the_release_from_driver_info() {
+        assert_eq!(mesa_version("Mesa 22.3.6 (LLVM 15.0.6)"), Some((22, 3)));
+        assert_eq!(mesa_version("Mesa 26.1.0-devel"), Some((26, 1)));
+        assert_eq!(mesa_version("560.35.03"), None);
+        assert_eq!(mesa_version("Mesa "), None);
     }
 }

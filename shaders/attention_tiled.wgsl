@@ -1,0 +1,183 @@
+// ---- attn_tiled: flash attention with the GEMM core's register blocking, for the plain
+// ---- path. 64 queries of one head per workgroup of 8x8 invocations; keys in tiles of 32
+// ---- through workgroup memory. Per tile:
+//   S [64 q, 32 keys] = Q K^T * scale   invocation (lx, ly): queries 8 ly.., keys 4 lx..
+//   row max over the tile, rescale      every invocation reads its 8 rows' whole tile
+//   P = exp(S - m), O = O * corr        P replaces S in workgroup memory
+//   O [64 q, HEAD_DIM] += P V           invocation: queries 8 ly.., columns 4 DV lx..
+// Each of the 8 invocations sharing a row sums P over its own 4 keys of every tile (the
+// same running max, so the partial sums agree); they are added once at the end.
+// Hidden keys (masked, or past nk) get the score HIDDEN and weight 0.
+// Grid: (ceil(nq / 64), heads, 1). HEAD_DIM: 32 or 64 (workgroup memory is 32 KiB at 64).
+// Uses load4_k, load4_v, hidden and row_uses_mask from attention.wgsl.
+const FT_ROWS: u32 = 64u;
+const FT_KEYS: u32 = 32u;
+const DV: u32 = HEAD_DIM / 32u;      // vec4 of O columns per invocation
+const HIDDEN: f32 = -3.4e38;         // below any real score
+
+var<workgroup> ft_q: array<vec4<f32>, HEAD_DIM * 16u>;   // [d][query / 4]
+// K as [d][key / 4], then V as [key][d / 4].
+var<workgroup> ft_kv: array<vec4<f32>, HEAD_DIM * 8u>;
+var<workgroup> ft_s: array<vec4<f32>, FT_KEYS * 16u>;    // [key][query / 4]: S, then P
+
+fn q_at(i: u32, col: u32) -> f32 {
+    if (i < p.nq) {
+        return f32(q[i * p.heads * HEAD_DIM + col]);
+    }
+    return 0.0;
+}
+
+fn k_at(j: u32, col: u32) -> f32 {
+    if (j < p.nk) {
+        return f32(k[j * p.heads * HEAD_DIM + col]);
+    }
+    return 0.0;
+}
+
+@compute @workgroup_size(8, 8)
+fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
+              @builtin(workgroup_id) wid: vec3<u32>) {
+    let lx = lid.x;
+    let ly = lid.y;
+    let t = ly * 8u + lx;
+    let q0 = wid.x * FT_ROWS;
+    let col0 = wid.y * HEAD_DIM;
+    let width = p.heads * HEAD_DIM;
+
+    // Q once, dims fastest so neighbouring invocations read neighbouring columns; and
+    // whether each row applies its mask, parked in ft_kv until every row has read its own.
+    for (var e = t; e < HEAD_DIM * 16u; e += 64u) {
+        let d = e % HEAD_DIM;
+        let i = q0 + (e / HEAD_DIM) * 4u;
+        ft_q[d * 16u + e / HEAD_DIM] = vec4<f32>(q_at(i, col0 + d), q_at(i + 1u, col0 + d),
+            q_at(i + 2u, col0 + d), q_at(i + 3u, col0 + d));
+    }
+    ft_kv[t] = vec4<f32>(select(0.0, 1.0, q0 + t < p.nq && row_uses_mask(q0 + t)));
+    workgroupBarrier();
+    var masked: array<bool, 8>;
+    for (var r = 0u; r < 8u; r++) {
+        masked[r] = ft_kv[8u * ly + r].x > 0.5;
+    }
+    workgroupBarrier();
+
+    var m_lo = vec4<f32>(HIDDEN);   // running max of rows 8 ly + 0..3
+    var m_hi = vec4<f32>(HIDDEN);   // rows 8 ly + 4..7
+    var l_lo = vec4<f32>();         // this invocation's share of the row sums
+    var l_hi = vec4<f32>();
+    var acc: array<vec4<f32>, 8u * DV>; // [row r][column vec4 c] = acc[r * DV + c]
+    for (var j0 = 0u; j0 < p.nk; j0 += FT_KEYS) {
+        // K tile, dims fastest.
+        for (var e = t; e < HEAD_DIM * 8u; e += 64u) {
+            let d = e % HEAD_DIM;
+            let j = j0 + (e / HEAD_DIM) * 4u;
+            ft_kv[d * 8u + e / HEAD_DIM] = vec4<f32>(k_at(j, col0 + d), k_at(j + 1u, col0 + d),
+                k_at(j + 2u, col0 + d), k_at(j + 3u, col0 + d));
+        }
+        workgroupBarrier();
+        // S block: s[r] holds row 8 ly + r at keys 4 lx + 0..3.
+        var s: array<vec4<f32>, 8>;
+        for (var d = 0u; d < HEAD_DIM; d++) {
+            let qa = ft_q[d * 16u + 2u * ly];
+            let qb = ft_q[d * 16u + 2u * ly + 1u];
+            let kk = ft_kv[d * 8u + lx];
+            for (var r = 0u; r < 4u; r++) {
+                s[r] = fma(vec4<f32>(qa[r]), kk, s[r]);
+                s[r + 4u] = fma(vec4<f32>(qb[r]), kk, s[r + 4u]);
+            }
+        }
+        for (var r = 0u; r < 8u; r++) {
+            let i = q0 + 8u * ly + r;
+            for (var c = 0u; c < 4u; c++) {
+                let j = j0 + 4u * lx + c;
+                let off = j >= p.nk || (masked[r] && hidden(i, j));
+                s[r][c] = select(s[r][c] * p.scale, HIDDEN, off);
+            }
+        }
+        for (var c = 0u; c < 4u; c++) {
+            let at = (4u * lx + c) * 16u + 2u * ly;
+            ft_s[at] = vec4<f32>(s[0][c], s[1][c], s[2][c], s[3][c]);
+            ft_s[at + 1u] = vec4<f32>(s[4][c], s[5][c], s[6][c], s[7][c]);
+        }
+        workgroupBarrier();
+        // Row max over the whole tile; V replaces K meanwhile.
+        var mx_lo = m_lo;
+        var mx_hi = m_hi;
+        for (var j = 0u; j < FT_KEYS; j++) {
+            mx_lo = max(mx_lo, ft_s[j * 16u + 2u * ly]);
+            mx_hi = max(mx_hi, ft_s[j * 16u + 2u * ly + 1u]);
+        }
+        for (var e = t; e < FT_KEYS * HD4; e += 64u) {
+            let j = j0 + e / HD4;
+            var vv = vec4<f32>();
+            if (j < p.nk) {
+                vv = load4_v(j * width + col0 + 4u * (e % HD4));
+            }
+            ft_kv[e] = vv;
+        }
+        workgroupBarrier();
+        // Weights of this invocation's block, and the rescale of what came before.
+        let corr_lo = exp(m_lo - mx_lo);
+        let corr_hi = exp(m_hi - mx_hi);
+        m_lo = mx_lo;
+        m_hi = mx_hi;
+        l_lo *= corr_lo;
+        l_hi *= corr_hi;
+        for (var r = 0u; r < 4u; r++) {
+            let off_lo = s[r] <= vec4<f32>(HIDDEN);
+            let off_hi = s[r + 4u] <= vec4<f32>(HIDDEN);
+            let w_lo = select(exp(s[r] - vec4<f32>(m_lo[r])), vec4<f32>(), off_lo);
+            let w_hi = select(exp(s[r + 4u] - vec4<f32>(m_hi[r])), vec4<f32>(), off_hi);
+            s[r] = w_lo;
+            s[r + 4u] = w_hi;
+            l_lo[r] += dot(w_lo, vec4<f32>(1.0));
+            l_hi[r] += dot(w_hi, vec4<f32>(1.0));
+            for (var c = 0u; c < DV; c++) {
+                acc[r * DV + c] *= corr_lo[r];
+                acc[(r + 4u) * DV + c] *= corr_hi[r];
+            }
+        }
+        for (var c = 0u; c < 4u; c++) {
+            let at = (4u * lx + c) * 16u + 2u * ly;
+            ft_s[at] = vec4<f32>(s[0][c], s[1][c], s[2][c], s[3][c]);
+            ft_s[at + 1u] = vec4<f32>(s[4][c], s[5][c], s[6][c], s[7][c]);
+        }
+        workgroupBarrier();
+        // O += P V.
+        for (var j = 0u; j < FT_KEYS; j++) {
+            let pa = ft_s[j * 16u + 2u * ly];
+            let pb = ft_s[j * 16u + 2u * ly + 1u];
+            for (var c = 0u; c < DV; c++) {
+                let vv = ft_kv[j * HD4 + lx * DV + c];
+                for (var r = 0u; r < 4u; r++) {
+                    acc[r * DV + c] = fma(vec4<f32>(pa[r]), vv, acc[r * DV + c]);
+                    acc[(r + 4u) * DV + c] = fma(vec4<f32>(pb[r]), vv, acc[(r + 4u) * DV + c]);
+                }
+            }
+        }
+        workgroupBarrier();
+    }
+    // Row sums: the 8 shares of each row, through ft_s.
+    for (var r = 0u; r < 4u; r++) {
+        ft_s[lx * 64u + 8u * ly + r] = vec4<f32>(l_lo[r]);
+        ft_s[lx * 64u + 8u * ly + r + 4u] = vec4<f32>(l_hi[r]);
+    }
+    workgroupBarrier();
+    for (var r = 0u; r < 8u; r++) {
+        let i = q0 + 8u * ly + r;
+        if (i >= p.nq) {
+            break;
+        }
+        var l = 0.0;
+        for (var x = 0u; x < 8u; x++) {
+            l += ft_s[x * 64u + 8u * ly + r].x;
+        }
+        for (var c = 0u; c < DV; c++) {
+            let v4 = acc[r * DV + c] / l;
+            let b = i * width + col0 + 4u * (lx * DV + c);
+            o[b] = TQ(v4.x);
+            o[b + 1u] = TQ(v4.y);
+            o[b + 2u] = TQ(v4.z);
+            o[b + 3u] = TQ(v4.w);
+        }
+    }
+}
