@@ -92,6 +92,21 @@ fn gemm_cases() -> Vec<GemmCase> {
                 last
             },
         },
+        // The mask decoder's einsum, [queries, C] @ [C, H*W] at the 128x128 level: two
+        // rows, which a 64-row tile mostly pads.
+        GemmCase {
+            name: "matmul skinny",
+            shape: "2x256 @ 256x16384",
+            flops: 2.0 * 2.0 * 256.0 * 16384.0,
+            build: |pb, _, v| {
+                let (m, f) = (input(pb, &[2, 256]), input(pb, &[256, 16384]));
+                let opt = Matmul {
+                    variant: v,
+                    ..Default::default()
+                };
+                matmul(pb, m, f, &opt).unwrap()
+            },
+        },
         // EVA02's q, k and v as the frame runs them: one GEMM over the stacked weights.
         GemmCase {
             name: "linear_planes",

@@ -157,6 +157,14 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
     }
 
+    /// The GEMM core of a matmul or Linear layer with input `a`: [`Self::gemm_variant`]
+    /// for its rows (every axis but the last).
+    fn matmul_variant(&self, a: TensorId, b: TensorId) -> Variant {
+        let s = self.pb.shape(a);
+        let rows = s[..s.len() - 1].iter().product();
+        self.gemm_variant(a, b).for_rows(rows)
+    }
+
     /// Takes the weights' device copies from `shared` (uploading what it lacks), for
     /// plans that share one copy. `shared` must only ever hold tensors of one file.
     pub fn with_weights(mut self, shared: &Arc<GpuWeights>) -> Self {
@@ -330,7 +338,7 @@ impl Backend for GpuBackend<'_, '_> {
             act,
             residual: residual.copied(),
         };
-        let variant = self.gemm_variant(*x, *w);
+        let variant = self.matmul_variant(*x, *w);
         let out = out.or(residual.map(|r| self.pb.dtype(*r)));
         matmul::matmul(
             &mut self.pb,
@@ -373,7 +381,7 @@ impl Backend for GpuBackend<'_, '_> {
                 true => Some(self.stacked_import(bs)?),
                 false => None,
             };
-            let variant = self.gemm_variant(*x, w);
+            let variant = self.matmul_variant(*x, w);
             let add = add.copied();
             outs.extend(matmul::linear_planes(
                 &mut self.pb,
@@ -389,7 +397,7 @@ impl Backend for GpuBackend<'_, '_> {
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {
-        let variant = self.gemm_variant(*a, *b);
+        let variant = self.matmul_variant(*a, *b);
         let opt = matmul::Matmul {
             variant,
             ..Default::default()

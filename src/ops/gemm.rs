@@ -25,6 +25,12 @@ pub enum Variant {
     Coop(CoopShape),
 }
 
+/// Up to this many rows of A, the tiled core's 64-row tile is at least three quarters
+/// padding: the plain core (a 16x16 block of outputs a workgroup) ran the mask decoder's
+/// 2 x 256 @ 256 x 16384 5.5 and 3.9 times as fast on Mesa 26's and 22.3's lavapipe
+/// (`cargo bench --bench kernels skinny`).
+pub const SKINNY_ROWS: usize = 16;
+
 impl Variant {
     /// The fastest core the context has for f16 operands: cooperative where the adapter
     /// has a usable configuration (and `OTDRIVE_COOP` is not `off`), else tiled.
@@ -37,6 +43,15 @@ impl Variant {
     pub fn for_operands(ctx: &GpuContext, a: DType, b: DType) -> Variant {
         match Variant::best(ctx) {
             Variant::Coop(_) if a != DType::F16 || b != DType::F16 => Variant::Tiled,
+            v => v,
+        }
+    }
+
+    /// This core for a product with `m` rows of A: the tiled core gives way to the plain
+    /// one up to [`SKINNY_ROWS`] rows.
+    pub fn for_rows(self, m: usize) -> Variant {
+        match self {
+            Variant::Tiled if m <= SKINNY_ROWS => Variant::Plain,
             v => v,
         }
     }
@@ -193,4 +208,21 @@ fn epilogue_variants() -> Vec<(bool, bool, Activation)> {
         }
     }
     v
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn skinny_products_leave_the_tiled_core_for_the_plain_one() {
+        assert_eq!(Variant::Tiled.for_rows(2), Variant::Plain);
+        assert_eq!(Variant::Tiled.for_rows(SKINNY_ROWS), Variant::Plain);
+        assert_eq!(Variant::Tiled.for_rows(SKINNY_ROWS + 1), Variant::Tiled);
+        let coop = Variant::Coop(CoopShape {
+            size: 8,
+            subgroup: 8,
+        });
+        assert_eq!(coop.for_rows(2), coop);
+    }
 }
