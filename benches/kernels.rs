@@ -4,6 +4,7 @@
 //!
 //!     cargo bench --bench kernels                 # every case
 //!     cargo bench --bench kernels -- matmul       # cases whose name contains "matmul"
+//!     cargo bench --bench kernels -- "cold tiled" # a GEMM case on one core
 //!     cargo bench --bench kernels -- --iters 10   # more timed runs per case (default 3)
 //!
 //! The best GEMM rate printed last is this adapter's roofline for the model's figures;
@@ -449,11 +450,13 @@ fn main() {
     let mut clock = Clock::Wall;
     let mut cores = vec![Variant::Plain, Variant::Tiled];
     cores.extend(ctx.coop.map(Variant::Coop));
-    for c in gemm_cases()
-        .iter()
-        .filter(|c| filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
-    {
+    for c in gemm_cases() {
         for &v in &cores {
+            // The filter matches the name with the core, as "matmul cold tiled".
+            let name = format!("{} {}", c.name, v.name());
+            if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+                continue;
+            }
             let mut pb = PlanBuilder::new(&ctx);
             let out = (c.build)(&mut pb, &mut rng, v);
             pb.keep(out);
@@ -461,7 +464,6 @@ fn main() {
             let m = measure(&ctx, &plan, 1, iters).unwrap_or_else(|e| panic!("{}: {e}", c.name));
             clock = m.clock;
             let g = c.flops / (m.median_ms / 1e3) / 1e9;
-            let name = format!("{} {}", c.name, v.name());
             println!(
                 "{name:<20} {:<26} {:>11.3} {g:>9.2} {:>9}",
                 c.shape, m.median_ms, "-"

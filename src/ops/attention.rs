@@ -194,10 +194,14 @@ fn pick(
             ))
         }
         Kernel::Tiled if !tiled_fits(pb, head_dim) => {
-            return Err(format!(
-                "the tiled kernel needs head_dim 32 or 64 and {} B of workgroup memory",
-                tiled_bytes(head_dim).unwrap_or(0)
-            ))
+            return Err(match tiled_bytes(head_dim) {
+                None => "the tiled kernel covers head_dim 32 and 64 only".into(),
+                Some(b) => format!(
+                    "the tiled kernel needs {b} B of workgroup memory at head_dim {head_dim}; \
+                     the adapter has {} B",
+                    pb.ctx().limits.max_compute_workgroup_storage_size
+                ),
+            })
         }
         k => k,
     })
@@ -274,7 +278,7 @@ pub fn attention(
     let groups = match kernel {
         Kernel::Split => [sq[0] as u32, h as u32, 1],
         Kernel::Coop(c) => [sq[0].div_ceil(c.size as usize) as u32, h as u32, 1],
-        // 64 queries a workgroup, as the rows kernel.
+        // Rows and Tiled: 64 queries a workgroup.
         _ => [sq[0].div_ceil(64) as u32, h as u32, 1],
     };
     pb.dispatch(&label, src, binds, groups)?;

@@ -284,4 +284,19 @@ fn bad_shapes_are_errors_naming_the_op() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("mask [4, 8] must be [4, 9]"), "{e}");
+    // The tiled kernel asked for at a head dim it does not cover (2 heads of 32 are fine
+    // where the adapter has the workgroup memory).
+    let tiled = |heads| Attention {
+        heads,
+        kernel: Kernel::Tiled,
+        ..opt
+    };
+    let e = attention(&mut pb, q, k, k, &tiled(4))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("covers head_dim 32 and 64 only"), "{e}");
+    assert_eq!(
+        attention(&mut pb, q, k, k, &tiled(2)).is_ok(),
+        tiled_fits(&pb, 32)
+    );
 }
