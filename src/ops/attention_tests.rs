@@ -35,6 +35,33 @@ fn check(ctx: &GpuContext, c: &Case, mask: bool, rng: &mut Rng) -> HostTensor {
     check_types(ctx, c, mask, F16, rng)
 }
 
+/// Runs one attention of `opt` (its mask taken from `mask`) with inputs uploaded as `t`
+/// on `ctx`, and reads the output back.
+fn run_attention(
+    ctx: &GpuContext,
+    (q, k, v): (&HostTensor, &HostTensor, &HostTensor),
+    mask: Option<&HostTensor>,
+    t: Types,
+    opt: &Attention,
+) -> HostTensor {
+    let mut pb = PlanBuilder::new(ctx);
+    let (qi, ki, vi) = (
+        pb.input("q", &q.shape, t.q),
+        pb.input("k", &k.shape, t.kv),
+        pb.input("v", &v.shape, t.kv),
+    );
+    let mi = mask.map(|m| pb.input("mask", &m.shape, t.mask));
+    let opt = Attention { mask: mi, ..*opt };
+    let o = attention(&mut pb, qi, ki, vi, &opt).unwrap();
+    pb.keep(o);
+    let plan = pb.finish().unwrap();
+    let mut inputs = vec![(qi, q), (ki, k), (vi, v)];
+    if let (Some(mi), Some(m)) = (mi, mask) {
+        inputs.push((mi, m));
+    }
+    run_plan_on(ctx, &plan, &inputs, o)
+}
+
 /// One attention with inputs of `t` (values f16-exact where stored as f16) against
 /// the reference.
 fn check_types(ctx: &GpuContext, c: &Case, mask: bool, t: Types, rng: &mut Rng) -> HostTensor {
@@ -43,34 +70,14 @@ fn check_types(ctx: &GpuContext, c: &Case, mask: bool, t: Types, rng: &mut Rng) 
     let k = rng.tensor(&[c.nk, width], 1.0, t.kv);
     let v = rng.tensor(&[c.nk, width], 1.0, t.kv);
     let m = mask.then(|| random_mask(c.nq, c.nk, rng));
-    let mut pb = PlanBuilder::new(ctx);
-    let (qi, ki, vi) = (
-        pb.input("q", &q.shape, t.q),
-        pb.input("k", &k.shape, t.kv),
-        pb.input("v", &v.shape, t.kv),
-    );
-    let mi = m.as_ref().map(|m| pb.input("mask", &m.shape, t.mask));
     let scale = (c.head_dim as f32).powf(-0.5);
-    let o = attention(
-        &mut pb,
-        qi,
-        ki,
-        vi,
-        &Attention {
-            heads: c.heads,
-            scale,
-            mask: mi,
-            kernel: c.kernel,
-        },
-    )
-    .unwrap();
-    pb.keep(o);
-    let plan = pb.finish().unwrap();
-    let mut inputs = vec![(qi, &q), (ki, &k), (vi, &v)];
-    if let (Some(mi), Some(m)) = (mi, m.as_ref()) {
-        inputs.push((mi, m));
-    }
-    let got = run_plan_on(ctx, &plan, &inputs, o);
+    let opt = Attention {
+        heads: c.heads,
+        scale,
+        mask: None,
+        kernel: c.kernel,
+    };
+    let got = run_attention(ctx, (&q, &k, &v), m.as_ref(), t, &opt);
     let want = attention_ref(&q, &k, &v, c.heads, scale, m.as_ref());
     let what = format!(
         "{:?} attention {}q x {}k, {}x{} mask={mask}, q {:?}, kv {:?}",
@@ -221,33 +228,14 @@ fn fully_masked_rows_attend_everywhere() {
         let v = rng.tensor(&[nk, width], 1.0, DType::F16);
         let all = HostTensor::new(&[nq, nk], vec![1.0; nq * nk]);
         let run = |mask: bool| {
-            let mut pb = PlanBuilder::new(gpu());
-            let (qi, ki, vi) = (
-                pb.input("q", &[nq, width], DType::F16),
-                pb.input("k", &[nk, width], DType::F16),
-                pb.input("v", &[nk, width], DType::F16),
-            );
-            let mi = mask.then(|| pb.input("mask", &[nq, nk], DType::F16));
-            let o = attention(
-                &mut pb,
-                qi,
-                ki,
-                vi,
-                &Attention {
-                    heads,
-                    scale: 0.25,
-                    mask: mi,
-                    kernel,
-                },
-            )
-            .unwrap();
-            pb.keep(o);
-            let plan = pb.finish().unwrap();
-            let mut inputs = vec![(qi, &q), (ki, &k), (vi, &v)];
-            if let Some(mi) = mi {
-                inputs.push((mi, &all));
-            }
-            run_plan_on(gpu(), &plan, &inputs, o)
+            let opt = Attention {
+                heads,
+                scale: 0.25,
+                mask: None,
+                kernel,
+            };
+            let mask = mask.then_some(&all);
+            run_attention(gpu(), (&q, &k, &v), mask, F16, &opt)
         };
         assert_eq!(run(true).data, run(false).data, "{kernel:?}");
     }
