@@ -27,7 +27,7 @@ pub enum Variant {
 
 /// Up to this many rows of A, the tiled core's 64-row tile is at least three quarters
 /// padding: the plain core (a 16x16 block of outputs a workgroup) ran the mask decoder's
-/// 2 x 256 @ 256 x 16384 5.5 and 3.9 times as fast on Mesa 26's and 22.3's lavapipe
+/// 2 x 256 @ 256 x 16384 5.9 and 3.9 times as fast on Mesa 26's and 22.3's lavapipe
 /// (`cargo bench --bench kernels skinny`).
 pub const SKINNY_ROWS: usize = 16;
 
