@@ -234,7 +234,8 @@ fn cases() -> Vec<Case> {
             bytes: 0.0,
             build: |pb, _| eva02_attention(pb, Kernel::Tiled),
         },
-        // Auto: the cooperative kernel where the adapter has one, else tiled.
+        // Auto: the cooperative kernel where the adapter has one, else tiled (rows on
+        // Mesa 26 and later's llvmpipe).
         Case {
             name: "attention auto",
             shape: "1025x1025, 12x64",

@@ -9,7 +9,7 @@
 // same running max, so the partial sums agree); they are added once at the end.
 // Hidden keys (masked, or past nk) get the score HIDDEN and weight 0.
 // Grid: (ceil(nq / 64), heads, 1). HEAD_DIM: 32 or 64 (workgroup memory is 32 KiB at 64).
-// Uses load4_k, load4_v, hidden and row_uses_mask from attention.wgsl.
+// Uses load4_v, hidden and row_uses_mask from attention.wgsl.
 const FT_ROWS: u32 = 64u;
 const FT_KEYS: u32 = 32u;
 const DV: u32 = HEAD_DIM / 32u;      // vec4 of O columns per invocation
@@ -32,6 +32,16 @@ fn k_at(j: u32, col: u32) -> f32 {
         return f32(k[j * p.heads * HEAD_DIM + col]);
     }
     return 0.0;
+}
+
+// Invocation (lx, ly)'s block of S or P (s[r]: row 8 ly + r at keys 4 lx + 0..3) into
+// ft_s, transposed to its [key][query / 4] layout.
+fn store_block(s: array<vec4<f32>, 8>, lx: u32, ly: u32) {
+    for (var c = 0u; c < 4u; c++) {
+        let at = (4u * lx + c) * 16u + 2u * ly;
+        ft_s[at] = vec4<f32>(s[0][c], s[1][c], s[2][c], s[3][c]);
+        ft_s[at + 1u] = vec4<f32>(s[4][c], s[5][c], s[6][c], s[7][c]);
+    }
 }
 
 @compute @workgroup_size(8, 8)
@@ -93,11 +103,7 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
                 s[r][c] = select(s[r][c] * p.scale, HIDDEN, off);
             }
         }
-        for (var c = 0u; c < 4u; c++) {
-            let at = (4u * lx + c) * 16u + 2u * ly;
-            ft_s[at] = vec4<f32>(s[0][c], s[1][c], s[2][c], s[3][c]);
-            ft_s[at + 1u] = vec4<f32>(s[4][c], s[5][c], s[6][c], s[7][c]);
-        }
+        store_block(s, lx, ly);
         workgroupBarrier();
         // Row max over the whole tile; V replaces K meanwhile.
         var mx_lo = m_lo;
@@ -136,11 +142,7 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
                 acc[(r + 4u) * DV + c] *= corr_hi[r];
             }
         }
-        for (var c = 0u; c < 4u; c++) {
-            let at = (4u * lx + c) * 16u + 2u * ly;
-            ft_s[at] = vec4<f32>(s[0][c], s[1][c], s[2][c], s[3][c]);
-            ft_s[at + 1u] = vec4<f32>(s[4][c], s[5][c], s[6][c], s[7][c]);
-        }
+        store_block(s, lx, ly);
         workgroupBarrier();
         // O += P V.
         for (var j = 0u; j < FT_KEYS; j++) {

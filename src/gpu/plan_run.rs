@@ -90,30 +90,26 @@ impl Plan {
     /// Encodes every dispatch into one compute pass and submits once. Does not wait.
     pub fn run(&self, ctx: &GpuContext) -> Result<()> {
         ctx.checked("running the plan", || {
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            {
-                let mut pass = enc.begin_compute_pass(&Default::default());
-                for s in &self.steps {
-                    s.encode(&mut pass);
-                }
-            }
-            ctx.queue.submit([enc.finish()]);
+            ctx.queue.submit([self.encode(ctx)]);
         })
     }
 
     /// Encodes every dispatch as [`Plan::run`] does and drops the commands unsubmitted:
     /// the host's encoding cost of a frame, for benchmarks.
     pub fn encode_only(&self, ctx: &GpuContext) -> Result<()> {
-        ctx.checked("encoding the plan", || {
-            let mut enc = ctx.device.create_command_encoder(&Default::default());
-            {
-                let mut pass = enc.begin_compute_pass(&Default::default());
-                for s in &self.steps {
-                    s.encode(&mut pass);
-                }
+        ctx.checked("encoding the plan", || drop(self.encode(ctx)))
+    }
+
+    /// Every dispatch in one compute pass, as one command buffer.
+    fn encode(&self, ctx: &GpuContext) -> wgpu::CommandBuffer {
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            for s in &self.steps {
+                s.encode(&mut pass);
             }
-            drop(enc.finish());
-        })
+        }
+        enc.finish()
     }
 
     /// Runs once with a timestamp around every dispatch and returns (label, milliseconds)
