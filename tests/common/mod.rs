@@ -1,6 +1,8 @@
 //! Helpers the tests of the binaries share.
 #![allow(dead_code)] // each test file uses its own part of them
 
+pub mod c_frames;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
