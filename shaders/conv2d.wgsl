@@ -1,6 +1,6 @@
 // Implicit-GEMM 2-D convolution on the GEMM core, batch 1.
 // C[co, p] = sum_k W[co, k] * im2col(x)[k, p], k = (ci, ky, kx), p = (oy, ox).
-// Defines: HAS_BIAS, HAS_RES, OUT_TOKENS: bool; ACT: u32; T: x, weight and bias type;
+// Defines: HAS_BIAS, HAS_RES, OUT_TOKENS, VEC_A: bool; ACT: u32; T: x, weight and bias type;
 // TY: output and residual type.
 
 struct Params {
@@ -22,8 +22,10 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<T>;      // [Cout]
 @group(0) @binding(4) var<storage, read> res: array<TY>;      // the output's layout
 @group(0) @binding(5) var<storage, read_write> y: array<TY>;  // [Cout, Ho, Wo], or [Ho*Wo, Cout] if OUT_TOKENS
+@group(0) @binding(6) var<storage, read> wt4: array<vec4<T>>; // wt, four at a time (VEC_A)
 
 const B_ALONG_K: bool = false;
+const VEC_B: bool = false; // B is im2col(x): four neighbours along n are not contiguous
 
 fn dims() -> vec3<u32> {
     return vec3<u32>(p.cout, p.ho * p.wo, p.cin * p.kh * p.kw);
@@ -31,6 +33,16 @@ fn dims() -> vec3<u32> {
 
 fn load_a(batch: u32, m: u32, k: u32) -> f32 {
     return f32(wt[m * p.cin * p.kh * p.kw + k]);
+}
+
+// W[m, k..k + 4]: a filter row starts at a multiple of 4 where VEC_A (K % 4 == 0).
+fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
+    return vec4<f32>(wt4[(m * p.cin * p.kh * p.kw + k) / 4u]);
+}
+
+fn load_b4(batch: u32, k: u32, n: u32) -> vec4<f32> {
+    return vec4<f32>(load_b(batch, k, n), load_b(batch, k, n + 1u),
+        load_b(batch, k, n + 2u), load_b(batch, k, n + 3u)); // not called: VEC_B is false
 }
 
 fn load_b(batch: u32, k: u32, n: u32) -> f32 {

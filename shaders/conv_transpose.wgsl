@@ -2,7 +2,7 @@
 // batch 1, on the GEMM core:
 // C[(co, dy, dx), p] = sum_ci W[ci, (co, dy, dx)] * x[ci, p], scattered to
 // y[co, iy*s + dy, ix*s + dx] for p = (iy, ix).
-// Defines: HAS_BIAS, HAS_RES: bool; ACT: u32; T: element type.
+// Defines: HAS_BIAS, HAS_RES, VEC_B: bool; ACT: u32; T: element type.
 
 struct Params {
     cin: u32,
@@ -18,8 +18,10 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<T>;      // [Cout]
 @group(0) @binding(4) var<storage, read> res: array<T>;       // [Cout, H*s, W*s]
 @group(0) @binding(5) var<storage, read_write> y: array<T>;   // [Cout, H*s, W*s]
+@group(0) @binding(6) var<storage, read> x4: array<vec4<T>>;  // x, four at a time (VEC_B)
 
 const B_ALONG_K: bool = false;
+const VEC_A: bool = false; // A (the weight) runs along m, not k
 
 fn dims() -> vec3<u32> {
     return vec3<u32>(p.cout * p.s * p.s, p.h * p.w, p.cin);
@@ -27,6 +29,16 @@ fn dims() -> vec3<u32> {
 
 fn load_a(batch: u32, m: u32, k: u32) -> f32 {
     return f32(wt[k * p.cout * p.s * p.s + m]);
+}
+
+fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
+    return vec4<f32>(load_a(batch, m, k), load_a(batch, m, k + 1u),
+        load_a(batch, m, k + 2u), load_a(batch, m, k + 3u)); // not called: VEC_A is false
+}
+
+// x[k, n..n + 4]: a channel plane starts at a multiple of 4 where VEC_B (H W % 4 == 0).
+fn load_b4(batch: u32, k: u32, n: u32) -> vec4<f32> {
+    return vec4<f32>(x4[(k * p.h * p.w + n) / 4u]);
 }
 
 fn load_b(batch: u32, k: u32, n: u32) -> f32 {

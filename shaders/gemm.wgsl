@@ -5,6 +5,14 @@
 //   fn load_b(batch: u32, k: u32, n: u32) -> f32 // called only in range
 //   fn store_c(batch: u32, m: u32, n: u32, acc: f32) // epilogue, called only in range
 //   const B_ALONG_K: bool                        // B is contiguous along k (else along n)
+//   const VEC_A: bool, VEC_B: bool               // the tiled and coop cores read A, B four
+//                                                // at a time, through:
+//   fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32>  // A[m, k..k+4]; k % 4 == 0
+//   fn load_b4(batch: u32, k: u32, n: u32) -> vec4<f32>  // B[k..k+4, n] if B_ALONG_K,
+//                                                // else B[k, n..n+4]; n % 4 == 0
+// load_a4 and load_b4 are called only with VEC_A / VEC_B, and only where all four
+// elements are in range: the kernel sets VEC_A only where K % 4 == 0, VEC_B only where
+// the contiguous dim of B is a multiple of 4.
 // The batch is workgroup_id.z. Accumulation is f32.
 
 // Plain: one invocation per output element. Grid: (ceil(N/16), ceil(M/16), batch).
@@ -44,28 +52,17 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let t = lid.y * 8u + lid.x;
     var acc: array<vec4<f32>, 16>; // [row r][half h] = acc[2 r + h]
     for (var k0 = 0u; k0 < d.z; k0 += TILE_K) {
-        // Each invocation fills four vec4 of each tile: 4 consecutive m (or n) at one k.
-        // A rows are contiguous along k, so neighbouring invocations take neighbouring k.
-        for (var q = 0u; q < 4u; q++) {
-            let e = t + 64u * q;
-            let ak = e % TILE_K;
-            let am = (e / TILE_K) * 4u;
-            tile_a[ak * 16u + am / 4u] = vec4<f32>(
-                checked_a(batch, m0 + am, k0 + ak, d),
-                checked_a(batch, m0 + am + 1u, k0 + ak, d),
-                checked_a(batch, m0 + am + 2u, k0 + ak, d),
-                checked_a(batch, m0 + am + 3u, k0 + ak, d));
-            var bk = e / 16u;
-            var bn = (e % 16u) * 4u;
-            if (B_ALONG_K) {
-                bk = e % TILE_K;
-                bn = (e / TILE_K) * 4u;
-            }
-            tile_b[bk * 16u + bn / 4u] = vec4<f32>(
-                checked_b(batch, k0 + bk, n0 + bn, d),
-                checked_b(batch, k0 + bk, n0 + bn + 1u, d),
-                checked_b(batch, k0 + bk, n0 + bn + 2u, d),
-                checked_b(batch, k0 + bk, n0 + bn + 3u, d));
+        if (VEC_A) {
+            fill_along_k4(true, batch, m0, k0, t, d);
+        } else {
+            fill_a(batch, m0, k0, t, d);
+        }
+        if (VEC_B && B_ALONG_K) {
+            fill_along_k4(false, batch, n0, k0, t, d);
+        } else if (VEC_B) {
+            fill_b4_along_n(batch, k0, n0, t, d);
+        } else {
+            fill_b(batch, k0, n0, t, d);
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TILE_K; kk++) {
@@ -87,6 +84,83 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     for (var r = 0u; r < 8u; r++) {
         store_row(batch, m + r, n, acc[2u * r], d);
         store_row(batch, m + r, n + 4u, acc[2u * r + 1u], d);
+    }
+}
+
+// Tile fills, scalar: each invocation writes four vec4 of the tile, 4 consecutive m (or
+// n) at one k. A rows are contiguous along k, so neighbouring invocations take
+// neighbouring k.
+fn fill_a(batch: u32, m0: u32, k0: u32, t: u32, d: vec3<u32>) {
+    for (var q = 0u; q < 4u; q++) {
+        let e = t + 64u * q;
+        let ak = e % TILE_K;
+        let am = (e / TILE_K) * 4u;
+        tile_a[ak * 16u + am / 4u] = vec4<f32>(
+            checked_a(batch, m0 + am, k0 + ak, d),
+            checked_a(batch, m0 + am + 1u, k0 + ak, d),
+            checked_a(batch, m0 + am + 2u, k0 + ak, d),
+            checked_a(batch, m0 + am + 3u, k0 + ak, d));
+    }
+}
+
+fn fill_b(batch: u32, k0: u32, n0: u32, t: u32, d: vec3<u32>) {
+    for (var q = 0u; q < 4u; q++) {
+        let e = t + 64u * q;
+        var bk = e / 16u;
+        var bn = (e % 16u) * 4u;
+        if (B_ALONG_K) {
+            bk = e % TILE_K;
+            bn = (e / TILE_K) * 4u;
+        }
+        tile_b[bk * 16u + bn / 4u] = vec4<f32>(
+            checked_b(batch, k0 + bk, n0 + bn, d),
+            checked_b(batch, k0 + bk, n0 + bn + 1u, d),
+            checked_b(batch, k0 + bk, n0 + bn + 2u, d),
+            checked_b(batch, k0 + bk, n0 + bn + 3u, d));
+    }
+}
+
+// Tile fills, four at a time. Along k (A, and B where B_ALONG_K), invocation t loads a
+// 4x4 block, tile rows 4 (t / 4) + i at k = 4 (t % 4) + j, as four vec4 along k (four
+// neighbouring invocations read 16 consecutive k of one row), and stores it transposed
+// into the k-major tile: tile[(k + j) * 16 + row / 4][i].
+fn fill_along_k4(is_a: bool, batch: u32, row0: u32, k0: u32, t: u32, d: vec3<u32>) {
+    let row = (t / 4u) * 4u;
+    let kt = (t % 4u) * 4u;
+    let k = k0 + kt;
+    let rows = select(d.y, d.x, is_a);
+    var r: array<vec4<f32>, 4>;
+    for (var i = 0u; i < 4u; i++) {
+        r[i] = vec4<f32>();
+        if (row0 + row + i < rows && k < d.z) {
+            if (is_a) {
+                r[i] = load_a4(batch, row0 + row + i, k);
+            } else {
+                r[i] = load_b4(batch, k, row0 + row + i);
+            }
+        }
+    }
+    for (var j = 0u; j < 4u; j++) {
+        let v = vec4<f32>(r[0][j], r[1][j], r[2][j], r[3][j]);
+        if (is_a) {
+            tile_a[(kt + j) * 16u + row / 4u] = v;
+        } else {
+            tile_b[(kt + j) * 16u + row / 4u] = v;
+        }
+    }
+}
+
+// Along n, a B tile row is 16 vec4 and each invocation loads four of them as they are.
+fn fill_b4_along_n(batch: u32, k0: u32, n0: u32, t: u32, d: vec3<u32>) {
+    for (var q = 0u; q < 4u; q++) {
+        let e = t + 64u * q;
+        let bk = e / 16u;
+        let bn = (e % 16u) * 4u;
+        var v = vec4<f32>();
+        if (k0 + bk < d.z && n0 + bn < d.y) {
+            v = load_b4(batch, k0 + bk, n0 + bn);
+        }
+        tile_b[bk * 16u + bn / 4u] = v;
     }
 }
 

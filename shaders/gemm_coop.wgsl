@@ -1,6 +1,6 @@
 // Cooperative-matrix GEMM core: the interface of gemm.wgsl (dims, load_a, load_b,
-// store_c, B_ALONG_K), whose checked_a / checked_b it uses, so matmul, conv2d and
-// conv_transpose run on it unchanged. Needs `enable wgpu_cooperative_matrix;`.
+// store_c, B_ALONG_K; load_a4, load_b4 under VEC_A, VEC_B), whose checked_a / checked_b
+// it uses, so matmul, conv2d and conv_transpose run on it unchanged. Needs `enable wgpu_cooperative_matrix;`.
 // Defines (chosen at plan time from the adapter, never assumed):
 //   CS: u32   edge of the square coop tile (8 or 16)
 //   SG: u32   the adapter's fixed subgroup size; a workgroup is 4 subgroups, 4 SG invocations
@@ -50,21 +50,56 @@ fn gemm_coop(
         acc[i] = CC();
     }
     for (var k0 = 0u; k0 < d.z; k0 += CB_K) {
-        // Stage A: neighbouring invocations take neighbouring k (A rows run along k).
-        for (var e = t; e < CB_M * CB_K; e += WG) {
-            let r = e / CB_K;
-            let c = e % CB_K;
-            coop_a[r * A_STRIDE + c] = f16(checked_a(batch, m0 + r, k0 + c, d));
-        }
-        // Stage B: along k where B is contiguous along k, else along n.
-        for (var e = t; e < CB_K * CB_N; e += WG) {
-            var r = e / CB_N;
-            var c = e % CB_N;
-            if (B_ALONG_K) {
-                r = e % CB_K;
-                c = e / CB_K;
+        // Stage A: neighbouring invocations take neighbouring k (A rows run along k),
+        // four at a time where VEC_A.
+        if (VEC_A) {
+            for (var e = t; e < CB_M * CB_K / 4u; e += WG) {
+                let r = e / (CB_K / 4u);
+                let c = (e % (CB_K / 4u)) * 4u;
+                var v = vec4<f32>();
+                if (m0 + r < d.x && k0 + c < d.z) {
+                    v = load_a4(batch, m0 + r, k0 + c);
+                }
+                for (var j = 0u; j < 4u; j++) {
+                    coop_a[r * A_STRIDE + c + j] = f16(v[j]);
+                }
             }
-            coop_b[r * B_STRIDE + c] = f16(checked_b(batch, k0 + r, n0 + c, d));
+        } else {
+            for (var e = t; e < CB_M * CB_K; e += WG) {
+                let r = e / CB_K;
+                let c = e % CB_K;
+                coop_a[r * A_STRIDE + c] = f16(checked_a(batch, m0 + r, k0 + c, d));
+            }
+        }
+        // Stage B: along k where B is contiguous along k, else along n; four at a time
+        // along that dim where VEC_B.
+        if (VEC_B) {
+            for (var e = t; e < CB_K * CB_N / 4u; e += WG) {
+                var r = e / (CB_N / 4u);
+                var c = (e % (CB_N / 4u)) * 4u;
+                if (B_ALONG_K) {
+                    r = (e % (CB_K / 4u)) * 4u;
+                    c = e / (CB_K / 4u);
+                }
+                var v = vec4<f32>();
+                if (k0 + r < d.z && n0 + c < d.y) {
+                    v = load_b4(batch, k0 + r, n0 + c);
+                }
+                let step = select(1u, B_STRIDE, B_ALONG_K);
+                for (var j = 0u; j < 4u; j++) {
+                    coop_b[r * B_STRIDE + c + j * step] = f16(v[j]);
+                }
+            }
+        } else {
+            for (var e = t; e < CB_K * CB_N; e += WG) {
+                var r = e / CB_N;
+                var c = e % CB_N;
+                if (B_ALONG_K) {
+                    r = e % CB_K;
+                    c = e / CB_K;
+                }
+                coop_b[r * B_STRIDE + c] = f16(checked_b(batch, k0 + r, n0 + c, d));
+            }
         }
         workgroupBarrier();
         for (var kk = 0u; kk < CB_K; kk += CS) {

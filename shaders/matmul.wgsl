@@ -1,6 +1,7 @@
 // Matmul on the GEMM core: C = act((A + A2) @ B + bias) + R, f32 accumulation. With
 // HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32.
-// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD: bool; ACT: u32 (ACT_*); TA, TB, TY, TADD.
+// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, VEC_A, VEC_B: bool; ACT: u32 (ACT_*);
+// TA, TB, TY, TADD. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
 
 struct Params {
     m: u32,
@@ -19,6 +20,8 @@ struct Params {
 @group(0) @binding(4) var<storage, read> res: array<TY>;      // [batch, M, N]
 @group(0) @binding(5) var<storage, read_write> c: array<TY>;  // [batch, M, N]
 @group(0) @binding(6) var<storage, read> a_add: array<TADD>;  // a's shape (HAS_ADD)
+@group(0) @binding(7) var<storage, read> a4: array<vec4<TA>>; // a (VEC_A)
+@group(0) @binding(8) var<storage, read> b4: array<vec4<TB>>; // b (VEC_B)
 
 const B_ALONG_K: bool = TRANS_B;
 
@@ -32,6 +35,24 @@ fn load_a(batch: u32, m: u32, k: u32) -> f32 {
         return f32(a[i]) + f32(a_add[i]);
     }
     return f32(a[i]);
+}
+
+// A[m, k..k + 4]: a row of A starts at a multiple of 4 where VEC_A.
+fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
+    let i = batch * p.a_bs + m * p.k + k;
+    let v = vec4<f32>(a4[i / 4u]);
+    if (HAS_ADD) {
+        return v + vec4<f32>(
+            f32(a_add[i]), f32(a_add[i + 1u]), f32(a_add[i + 2u]), f32(a_add[i + 3u]));
+    }
+    return v;
+}
+
+fn load_b4(batch: u32, k: u32, n: u32) -> vec4<f32> {
+    if (TRANS_B) {
+        return vec4<f32>(b4[(batch * p.b_bs + n * p.k + k) / 4u]);
+    }
+    return vec4<f32>(b4[(batch * p.b_bs + k * p.n + n) / 4u]);
 }
 
 fn load_b(batch: u32, k: u32, n: u32) -> f32 {

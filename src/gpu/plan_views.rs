@@ -43,6 +43,12 @@ impl PlanBuilder<'_> {
         Some(self.view_at(label, x, &rows, offset))
     }
 
+    /// Whether `x` starts at a multiple of 16 bytes of its buffer, so that a shader may
+    /// read it as `vec4` of f32 or f16.
+    pub fn vec4_aligned(&self, x: TensorId) -> bool {
+        self.tensors[x.0].view_offset.is_multiple_of(16)
+    }
+
     /// The least row count >= `rows` of rows of `row_bytes` bytes at which a plane of a
     /// buffer starts at an offset the adapter binds: how far apart to put planes that
     /// [`PlanBuilder::view_rows`] must view.

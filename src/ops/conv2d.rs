@@ -42,9 +42,11 @@ impl Default for Conv2d {
     }
 }
 
-fn source(v: Variant, out_tokens: bool, t: DType, ty: DType) -> ShaderSource {
+/// `vec_a`: the weights are read four at a time ([`gemm::reads_vec4`]).
+fn source(v: Variant, out_tokens: bool, t: DType, ty: DType, vec_a: bool) -> ShaderSource {
     v.source("conv2d", SHADER)
         .bool("OUT_TOKENS", out_tokens)
+        .bool("VEC_A", vec_a)
         .alias("T", t.wgsl())
         .alias("TY", ty.wgsl())
 }
@@ -62,7 +64,9 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                 if matches!(v, Variant::Coop(_)) && t != DType::F16 {
                     continue; // f32 operands take the tiled core
                 }
-                out.extend(gemm::with_every_epilogue(source(v, tokens, t, ty)));
+                for &vec_a in gemm::vec4_choices(v) {
+                    out.extend(gemm::with_every_epilogue(source(v, tokens, t, ty, vec_a)));
+                }
             }
         }
     }
@@ -117,8 +121,11 @@ pub fn conv2d(pb: &mut PlanBuilder, x: TensorId, w: TensorId, opt: &Conv2d) -> R
     let params = [
         cin, sx[1], sx[2], cout, ho, wo, sw[2], sw[3], opt.stride, opt.pad,
     ];
-    let binds = ep.binds(&params, x, w, y);
-    let src = ep.define(source(opt.variant, opt.out_tokens, t, ty));
+    // The weights [Cout, Cin, kh, kw] are A, contiguous along K = Cin kh kw.
+    let vec_a = gemm::reads_vec4(pb, opt.variant, w, cin * sw[2] * sw[3]);
+    let mut binds = ep.binds(&params, x, w, y);
+    binds.push(gemm::vec4_bind(w, vec_a));
+    let src = ep.define(source(opt.variant, opt.out_tokens, t, ty, vec_a));
     pb.dispatch(&label, src, binds, opt.variant.groups(cout, ho * wo, 1))?;
     pb.count_flops(2 * cout * ho * wo * cin * sw[2] * sw[3]);
     Ok(y)
@@ -255,6 +262,18 @@ mod tests {
                 2,
                 1,
                 Activation::Gelu,
+                false,
+                DType::F16,
+                &mut rng,
+            );
+            // K = 4 x 3 x 3 = 36: the weights are read four at a time.
+            check(
+                v,
+                [4, 13, 11],
+                [7, 4, 3, 3],
+                1,
+                1,
+                Activation::None,
                 false,
                 DType::F16,
                 &mut rng,

@@ -13,8 +13,11 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/conv_transpose.wgsl");
 
-fn source(v: Variant, t: DType) -> ShaderSource {
-    v.source("conv_transpose", SHADER).alias("T", t.wgsl())
+/// `vec_b`: x is read four at a time ([`gemm::reads_vec4`]).
+fn source(v: Variant, t: DType, vec_b: bool) -> ShaderSource {
+    v.source("conv_transpose", SHADER)
+        .alias("T", t.wgsl())
+        .bool("VEC_B", vec_b)
 }
 
 /// Every variant [`conv_transpose`] can create, for shader validation.
@@ -25,7 +28,9 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             if matches!(v, Variant::Coop(_)) && t != DType::F16 {
                 continue; // f32 operands take the tiled core
             }
-            out.extend(gemm::with_every_epilogue(source(v, t)));
+            for &vec_b in gemm::vec4_choices(v) {
+                out.extend(gemm::with_every_epilogue(source(v, t, vec_b)));
+            }
         }
     }
     out
@@ -61,8 +66,11 @@ pub fn conv_transpose(
     epilogue.check(pb, "conv_transpose", cout, t, &out_shape, t)?;
     let label = format!("conv_transpose({}, {})", pb.short(x), pb.short(w));
     let y = pb.temp(&label, &out_shape, t);
-    let binds = epilogue.binds(&[cin, h, wd, cout, s], x, w, y);
-    let src = epilogue.define(source(variant, t));
+    // x [Cin, H W] is B, contiguous along N = H W.
+    let vec_b = gemm::reads_vec4(pb, variant, x, h * wd);
+    let mut binds = epilogue.binds(&[cin, h, wd, cout, s], x, w, y);
+    binds.push(gemm::vec4_bind(x, vec_b));
+    let src = epilogue.define(source(variant, t, vec_b));
     pb.dispatch(&label, src, binds, variant.groups(cout * s * s, h * wd, 1))?;
     pb.count_flops(2 * cin * cout * s * s * h * wd);
     Ok(y)
@@ -139,6 +147,7 @@ mod tests {
         let mut rng = Rng::new(seed());
         for v in gemm_variants() {
             check(v, [7, 9, 13], [7, 11, 2, 2], Activation::Gelu, &mut rng);
+            // H W = 12: x is read four at a time.
             check(v, [5, 3, 4], [5, 3, 3, 3], Activation::None, &mut rng);
         }
     }

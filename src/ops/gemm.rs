@@ -109,6 +109,32 @@ impl Variant {
     }
 }
 
+/// Whether the tiled or cooperative core reads `t`, an operand whose contiguous dim (K, or N for a B
+/// stored [K, N]) is `len`, four elements at a time (`VEC_A` / `VEC_B` in
+/// `shaders/gemm.wgsl`): where `len` is a multiple of 4, so every run of four starts a
+/// vec4, and `t` starts 16-byte aligned. The plain core reads singly.
+pub(crate) fn reads_vec4(pb: &PlanBuilder, v: Variant, t: TensorId, len: usize) -> bool {
+    v != Variant::Plain && len.is_multiple_of(4) && pb.vec4_aligned(t)
+}
+
+/// The `VEC_A` (or `VEC_B`) values core `v` is built with, for validation.
+pub(crate) fn vec4_choices(v: Variant) -> &'static [bool] {
+    match v {
+        Variant::Plain => &[false],
+        _ => &[false, true],
+    }
+}
+
+/// The binding of an operand read four at a time: `t` where it is, else the placeholder
+/// (a vec4 array over a short tensor would be smaller than one element).
+pub(crate) fn vec4_bind(t: TensorId, vec4: bool) -> Bind {
+    if vec4 {
+        Bind::Read(t)
+    } else {
+        Bind::Unused
+    }
+}
+
 /// What a GEMM kernel applies to each accumulated output: `act(acc + bias) + residual`.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Epilogue {
@@ -224,5 +250,16 @@ mod tests {
             subgroup: 8,
         });
         assert_eq!(coop.for_rows(2), coop);
+    }
+
+    #[test]
+    fn operands_are_read_four_at_a_time_only_along_multiples_of_four() {
+        let mut pb = PlanBuilder::new(crate::testing::gpu());
+        let t = pb.input("t", &[8, 36], DType::F16);
+        assert!(reads_vec4(&pb, Variant::Tiled, t, 36));
+        assert!(!reads_vec4(&pb, Variant::Tiled, t, 45));
+        assert!(!reads_vec4(&pb, Variant::Plain, t, 36));
+        assert!(matches!(vec4_bind(t, false), Bind::Unused));
+        assert!(matches!(vec4_bind(t, true), Bind::Read(r) if r == t));
     }
 }

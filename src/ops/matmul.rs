@@ -28,17 +28,19 @@ pub struct Matmul {
     pub a_add: Option<TensorId>,
 }
 
-/// `add`: the dtype of the tensor added to A, if any.
+/// `add`: the dtype of the tensor added to A, if any; `vec4`: whether A and B are read
+/// four at a time ([`gemm::reads_vec4`]).
 fn source(
     v: Variant,
     trans_b: bool,
     add: Option<DType>,
-    ta: DType,
-    tb: DType,
-    ty: DType,
+    (ta, tb, ty): (DType, DType, DType),
+    vec4: (bool, bool),
 ) -> ShaderSource {
     v.source("matmul", SHADER)
         .bool("TRANS_B", trans_b)
+        .bool("VEC_A", vec4.0)
+        .bool("VEC_B", vec4.1)
         .bool("HAS_ADD", add.is_some())
         .alias("TADD", add.unwrap_or(ta).wgsl())
         .alias("TA", ta.wgsl())
@@ -64,22 +66,36 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                 if matches!(v, Variant::Coop(_)) && (ta, tb) != (DType::F16, DType::F16) {
                     continue; // f32 operands take the tiled core
                 }
-                out.extend(gemm::with_every_epilogue(source(v, t, None, ta, tb, ty)));
                 // An added A (either dtype) only in Linear layout, where the model uses it.
-                for add in [DType::F16, DType::F32].into_iter().filter(|_| t) {
-                    out.extend(gemm::with_every_epilogue(source(
-                        v,
-                        t,
-                        Some(add),
-                        ta,
-                        tb,
-                        ty,
-                    )));
+                let adds = [None, Some(DType::F16), Some(DType::F32)];
+                for add in adds.into_iter().filter(|a| t || a.is_none()) {
+                    for &va in gemm::vec4_choices(v) {
+                        for &vb in gemm::vec4_choices(v) {
+                            let src = source(v, t, add, (ta, tb, ty), (va, vb));
+                            out.extend(gemm::with_every_epilogue(src));
+                        }
+                    }
                 }
             }
         }
     }
     out
+}
+
+/// Whether [`matmul`]'s core reads `a` and `b` four at a time: A is contiguous along K,
+/// B along K with `trans_b`, else along N.
+fn reads_vec4(
+    pb: &PlanBuilder,
+    v: Variant,
+    (a, b): (TensorId, TensorId),
+    (n, k): (usize, usize),
+    trans_b: bool,
+) -> (bool, bool) {
+    let b_len = if trans_b { k } else { n };
+    (
+        gemm::reads_vec4(pb, v, a, k),
+        gemm::reads_vec4(pb, v, b, b_len),
+    )
 }
 
 /// Dimensions of a matmul: (batch, M, N, K, whether `b` is batched).
@@ -126,17 +142,19 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     check_add(pb, "matmul", a, opt.a_add)?;
     let label = format!("matmul({}, {})", pb.short(a), pb.short(b));
     let c = pb.temp(&label, &out_shape, ty);
+    let vec4 = reads_vec4(pb, opt.variant, (a, b), (n, k), opt.trans_b);
     let src = ep.define(source(
         opt.variant,
         opt.trans_b,
         opt.a_add.map(|t| pb.dtype(t)),
-        pb.dtype(a),
-        pb.dtype(b),
-        ty,
+        (pb.dtype(a), pb.dtype(b), ty),
+        vec4,
     ));
     let params = [m, n, k, m * k, if batched { k * n } else { 0 }, m * n, 0];
     let mut binds = ep.binds(&params, a, b, c);
     binds.push(opt.a_add.map_or(Bind::Unused, Bind::Read));
+    binds.push(gemm::vec4_bind(a, vec4.0));
+    binds.push(gemm::vec4_bind(b, vec4.1));
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
     pb.count_flops(2 * batch * m * n * k);
     Ok(c)
@@ -182,11 +200,15 @@ pub fn linear_planes(
         ..Default::default()
     };
     let add = a_add.map(|t| pb.dtype(t));
-    let src = ep.define(source(variant, true, add, pb.dtype(a), pb.dtype(w), out));
+    let vec4 = reads_vec4(pb, variant, (a, w), (n, k), true);
+    let types = (pb.dtype(a), pb.dtype(w), out);
+    let src = ep.define(source(variant, true, add, types, vec4));
     // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
     let params = [m, n, k, 0, n * k, mp * n, n];
     let mut binds = ep.binds(&params, a, w, c);
     binds.push(a_add.map_or(Bind::Unused, Bind::Read));
+    binds.push(gemm::vec4_bind(a, vec4.0));
+    binds.push(gemm::vec4_bind(w, vec4.1));
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
     pb.count_flops(2 * planes * m * n * k);
     (0..planes)
@@ -343,7 +365,8 @@ mod tests {
     #[test]
     fn tiled_and_coop_match_reference_on_odd_shapes_with_every_epilogue() {
         // M, N, K off every tile multiple (8, 16, 32, 64); the coop core where the adapter
-        // has one.
+        // has one. The last two read A and B four at a time (K = 36 and 44, N = 132 for
+        // the B stored [K, N]) with M and N still off the tiles and B batched.
         for v in fast_gemm_variants() {
             check_epilogues(
                 v,
@@ -351,6 +374,8 @@ mod tests {
                     (&[67, 45], &[45, 130], false),
                     (&[2, 65, 17], &[63, 17], true),
                     (&[3, 5, 129], &[3, 129, 7], false),
+                    (&[2, 67, 36], &[2, 36, 132], false),
+                    (&[70, 44], &[61, 44], true),
                 ],
             );
         }
