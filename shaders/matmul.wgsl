@@ -1,5 +1,6 @@
 // Matmul on the GEMM core: C = act((A + A2) @ B + bias) + R, f32 accumulation. With
-// HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32.
+// HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32, for the
+// batches below add_below (the planes of a stacked Linear that read it).
 // Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, VEC_A, VEC_B: bool; ACT: u32 (ACT_*);
 // TA, TB, TY, TADD. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
 
@@ -11,6 +12,7 @@ struct Params {
     b_bs: u32,  // batch stride of B (0: one B for every batch)
     c_bs: u32,  // batch stride of C and R
     bias_bs: u32,  // batch stride of the bias (0: one bias for every batch)
+    add_below: u32,  // batches that read A + A2 (HAS_ADD)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -31,7 +33,7 @@ fn dims() -> vec3<u32> {
 
 fn load_a(batch: u32, m: u32, k: u32) -> f32 {
     let i = batch * p.a_bs + m * p.k + k;
-    if (HAS_ADD) {
+    if (HAS_ADD && batch < p.add_below) {
         return f32(a[i]) + f32(a_add[i]);
     }
     return f32(a[i]);
@@ -41,7 +43,7 @@ fn load_a(batch: u32, m: u32, k: u32) -> f32 {
 fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
     let i = batch * p.a_bs + m * p.k + k;
     let v = vec4<f32>(a4[i / 4u]);
-    if (HAS_ADD) {
+    if (HAS_ADD && batch < p.add_below) {
         return v + vec4<f32>(
             f32(a_add[i]), f32(a_add[i + 1u]), f32(a_add[i + 2u]), f32(a_add[i + 3u]));
     }

@@ -73,28 +73,31 @@ pub trait Backend {
         residual: Option<&Self::T>,
         out: Option<DType>,
     ) -> Result<Self::T>;
-    /// Linear layers of one input, `(x + add) @ w^T + b` for each pair of weight and
-    /// optional bias names, no activation or residual (`add`: a position embedding of
-    /// `x`'s shape, or none); on the GPU the outputs are `out`, else `x`'s dtype. The GPU
-    /// plan adds `add` as the GEMM reads `x` and runs layers of one shape as one GEMM
+    /// Linear layers of one input, `x' @ w^T + b` for each pair of weight and optional
+    /// bias names, no activation or residual; on the GPU the outputs are `out`, else
+    /// `x`'s dtype. `add`: `(a, n)`, a position embedding of `x`'s shape that the first
+    /// `n` layers read added (`x' = x + a`, the others `x' = x`), or none. The GPU plan
+    /// adds it as the GEMM reads `x` and runs layers of one shape as one GEMM
     /// ([`crate::ops::matmul::linear_planes`]); by default they run one by one.
     fn linears(
         &mut self,
         x: &Self::T,
-        add: Option<&Self::T>,
+        add: Option<(&Self::T, usize)>,
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<Self::T>> {
-        let x = match add {
-            Some(a) => self.binary(x, a, Binary::Add)?,
-            None => x.clone(),
+        let (sum, added) = match add {
+            Some((a, n)) => (self.binary(x, a, Binary::Add)?, n),
+            None => (x.clone(), 0),
         };
         layers
             .iter()
-            .map(|(w, b)| {
+            .enumerate()
+            .map(|(i, (w, b))| {
                 let w = self.weight(w)?;
                 let b = b.as_ref().map(|b| self.weight(b)).transpose()?;
-                self.linear(&x, &w, b.as_ref(), Activation::None, None, out)
+                let input = if i < added { &sum } else { x };
+                self.linear(input, &w, b.as_ref(), Activation::None, None, out)
             })
             .collect()
     }

@@ -357,7 +357,7 @@ impl Backend for GpuBackend<'_, '_> {
     fn linears(
         &mut self,
         x: &TensorId,
-        add: Option<&TensorId>,
+        add: Option<(&TensorId, usize)>,
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
@@ -374,6 +374,11 @@ impl Backend for GpuBackend<'_, '_> {
         };
         let mut outs = Vec::with_capacity(layers.len());
         for group in groups {
+            // Of this group's layers, those among the first `n` read the added input.
+            let add = add.and_then(|(a, n)| {
+                let n = n.saturating_sub(outs.len()).min(group.len());
+                (n > 0).then_some((*a, n))
+            });
             let ws: Vec<Option<&str>> = group.iter().map(|(w, _)| Some(w.as_str())).collect();
             let bs: Vec<Option<&str>> = group.iter().map(|(_, b)| b.as_deref()).collect();
             let w = self.stacked_import(ws)?;
@@ -382,7 +387,6 @@ impl Backend for GpuBackend<'_, '_> {
                 false => None,
             };
             let variant = self.matmul_variant(*x, w);
-            let add = add.copied();
             outs.extend(matmul::linear_planes(
                 &mut self.pb,
                 *x,

@@ -78,12 +78,13 @@ pub fn linear<B: Backend>(
     be.linear(x, &w, b.as_ref(), act, residual, None)
 }
 
-/// Linear layers `{name}` of one input `x + add`, each with its bias, no activation or
-/// residual: [`Backend::linears`], which the GPU plan runs as one GEMM.
+/// Linear layers `{name}` of one input, each with its bias, no activation or residual:
+/// [`Backend::linears`], which the GPU plan runs as one GEMM. `add`: `(a, n)`, added to
+/// `x` for the first `n` layers.
 pub fn linears_to<B: Backend>(
     be: &mut B,
     x: &B::T,
-    add: Option<&B::T>,
+    add: Option<(&B::T, usize)>,
     layers: &[(&str, Bias)],
     out: Option<DType>,
 ) -> Result<Vec<B::T>> {
@@ -94,19 +95,18 @@ pub fn linears_to<B: Backend>(
     be.linears(x, add, &named, out)
 }
 
-/// `residual + out_proj(attention(q_proj(q + q_add), k_proj(k), v_proj(v)))`, PyTorch's
-/// `nn.MultiheadAttention` (its packed `in_proj` stored as `{name}.{q,k,v}_proj`, all
-/// with biases), scale head_dim^-0.5. `q_add`: the queries' position embedding, added
-/// as q_proj reads them. `k`: `None` where the keys' input is the queries' (`q + q_add`,
-/// self-attention), so q_proj and k_proj run as one [`Backend::linears`]. `mask`: see
-/// [`Backend::attention`].
-#[allow(clippy::too_many_arguments)]
+/// `residual + out_proj(attention(q_proj(q + q_add), k_proj(keys), v_proj(values)))`,
+/// PyTorch's `nn.MultiheadAttention` (its packed `in_proj` stored as
+/// `{name}.{q,k,v}_proj`, all with biases), scale head_dim^-0.5. `q_add`: the queries'
+/// position embedding, added as q_proj reads them. `kv`: `None` for self-attention, keys
+/// `q + q_add` and values `q`, all three projections one [`Backend::linears`];
+/// `Some((v, k_add))` for cross-attention, values `v` and keys `v + k_add`, k_proj and
+/// v_proj one [`Backend::linears`]. `mask`: see [`Backend::attention`].
 pub fn mha<B: Backend>(
     be: &mut B,
     name: &str,
     (q, q_add): (&B::T, Option<&B::T>),
-    k: Option<&B::T>,
-    v: &B::T,
+    kv: Option<(&B::T, Option<&B::T>)>,
     heads: usize,
     mask: Option<&B::T>,
     residual: &B::T,
@@ -116,17 +116,22 @@ pub fn mha<B: Backend>(
         format!("{name}.k_proj"),
         format!("{name}.v_proj"),
     );
-    let mut qk = match k {
-        Some(k) => {
-            let mut p = linears_to(be, q, q_add, &[(&qn, Bias::Own)], None)?;
-            p.extend(linears_to(be, k, None, &[(&kn, Bias::Own)], None)?);
+    let (q_l, k_l, v_l) = (
+        (&qn[..], Bias::Own),
+        (&kn[..], Bias::Own),
+        (&vn[..], Bias::Own),
+    );
+    let mut qkv = match kv {
+        Some((v, k_add)) => {
+            let mut p = linears_to(be, q, q_add.map(|a| (a, 1)), &[q_l], None)?;
+            p.extend(linears_to(be, v, k_add.map(|a| (a, 1)), &[k_l, v_l], None)?);
             p
         }
-        None => linears_to(be, q, q_add, &[(&qn, Bias::Own), (&kn, Bias::Own)], None)?,
+        None => linears_to(be, q, q_add.map(|a| (a, 2)), &[q_l, k_l, v_l], None)?,
     };
-    let kp = qk.pop().expect("two projections");
-    let qp = qk.pop().expect("two projections");
-    let vp = linear(be, v, &vn, Bias::Own, Activation::None, None)?;
+    let vp = qkv.pop().expect("three projections");
+    let kp = qkv.pop().expect("three projections");
+    let qp = qkv.pop().expect("three projections");
     let width = be.shape(&qp)[1];
     let scale = ((width / heads) as f32).powf(-0.5);
     let a = be.attention(&qp, &kp, &vp, heads, scale, mask)?;

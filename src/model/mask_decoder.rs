@@ -153,14 +153,13 @@ pub fn forward<B: Backend>(
     text: &B::T,
 ) -> Result<B::T> {
     let d = &c.decode;
+    // Per level: the values, and the keys' position embedding (keys = values + it).
     let mut src = Vec::new();
-    let mut key = Vec::new();
+    let mut pos = Vec::new();
     for (l, &(h, w)) in px.sizes.iter().enumerate() {
         let lvl = embedding_row(be, &format!("{PREFIX}.level_embed.weight"), l)?;
-        let s = be.binary(&px.memory[l], &lvl, Binary::Add)?;
-        let p = position(be, c, &format!("{PREFIX}.position.{l}"), h, w)?;
-        key.push(be.binary(&s, &p, Binary::Add)?);
-        src.push(s);
+        src.push(be.binary(&px.memory[l], &lvl, Binary::Add)?);
+        pos.push(position(be, c, &format!("{PREFIX}.position.{l}"), h, w)?);
     }
     let q = linear(
         be,
@@ -196,8 +195,7 @@ pub fn forward<B: Backend>(
             be,
             &format!("{ln}.attentions.0"),
             (&query, Some(&qpos)),
-            Some(&key[l]),
-            &src[l],
+            Some((&src[l], Some(&pos[l]))),
             d.heads,
             hide,
             &query,
@@ -208,7 +206,6 @@ pub fn forward<B: Backend>(
             &format!("{ln}.attentions.1"),
             (&query, Some(&qpos)),
             None,
-            &query,
             d.heads,
             None,
             &query,

@@ -261,7 +261,6 @@ pub fn forward<B: Backend>(
     )?;
     let text_k = be.cast(&text_k, DType::F16)?;
     let text_pos = be.weight(&format!("{PREFIX}.text_pos_embed.weight"))?;
-    let key = be.binary(&text_k, &text_pos, Binary::Add)?;
     for l in 0..d.pixel_layers {
         let ln = format!("{PREFIX}.encoder.layers.{l}");
         let a0 = format!("{ln}.attentions.0");
@@ -277,7 +276,7 @@ pub fn forward<B: Backend>(
         let mut ow = linears_to(
             be,
             &query,
-            Some(&pos),
+            Some((&pos, 2)),
             &[(&on, Bias::Own), (&wn, Bias::Own)],
             None,
         )?;
@@ -290,8 +289,7 @@ pub fn forward<B: Backend>(
             be,
             &format!("{ln}.attentions.1"),
             (&query, Some(&pos)),
-            Some(&key),
-            &text_k,
+            Some((&text_k, Some(&text_pos))),
             d.heads,
             None,
             &query,

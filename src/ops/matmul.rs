@@ -150,7 +150,16 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         (pb.dtype(a), pb.dtype(b), ty),
         vec4,
     ));
-    let params = [m, n, k, m * k, if batched { k * n } else { 0 }, m * n, 0];
+    let params = [
+        m,
+        n,
+        k,
+        m * k,
+        if batched { k * n } else { 0 },
+        m * n,
+        0,
+        batch,
+    ];
     let mut binds = ep.binds(&params, a, b, c);
     binds.push(opt.a_add.map_or(Bind::Unused, Bind::Read));
     binds.push(gemm::vec4_bind(a, vec4.0));
@@ -160,16 +169,17 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     Ok(c)
 }
 
-/// `(a + a_add) @ w[p]^T + bias[p]` for every plane p of `w` [P, N, K] (Linear layout,
-/// as one weight file's P layers of one input stacked), in one dispatch: P outputs
-/// [M, N] of dtype `out`. They are views of one [P * Mp, N] tensor, Mp >= M the least
-/// row count at which every plane starts at an offset the adapter binds; `bias` is
-/// [P, N]; `a_add` (optional) `a`'s shape.
+/// `a' @ w[p]^T + bias[p]` for every plane p of `w` [P, N, K] (Linear layout, as one
+/// weight file's P layers of one input stacked), in one dispatch: P outputs [M, N] of
+/// dtype `out`. They are views of one [P * Mp, N] tensor, Mp >= M the least row count
+/// at which every plane starts at an offset the adapter binds; `bias` is [P, N].
+/// `a_add`: `(t, n)`, a tensor of `a`'s shape that planes `p < n` read added
+/// (`a' = a + t`; the others `a' = a`), or none.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_planes(
     pb: &mut PlanBuilder,
     a: TensorId,
-    a_add: Option<TensorId>,
+    a_add: Option<(TensorId, usize)>,
     w: TensorId,
     bias: Option<TensorId>,
     out: DType,
@@ -191,7 +201,11 @@ pub fn linear_planes(
             )));
         }
     }
-    check_add(pb, "linear_planes", a, a_add)?;
+    let (add, added) = match a_add {
+        Some((t, n)) => (Some(t), n),
+        None => (None, 0),
+    };
+    check_add(pb, "linear_planes", a, add)?;
     let mp = pb.bindable_rows(m, n * out.size());
     let label = format!("matmul({}, {})", pb.short(a), pb.short(w));
     let c = pb.temp(&label, &[planes * mp, n], out);
@@ -199,14 +213,14 @@ pub fn linear_planes(
         bias,
         ..Default::default()
     };
-    let add = a_add.map(|t| pb.dtype(t));
+    let add_dtype = add.map(|t| pb.dtype(t));
     let vec4 = reads_vec4(pb, variant, (a, w), (n, k), true);
     let types = (pb.dtype(a), pb.dtype(w), out);
-    let src = ep.define(source(variant, true, add, types, vec4));
+    let src = ep.define(source(variant, true, add_dtype, types, vec4));
     // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
-    let params = [m, n, k, 0, n * k, mp * n, n];
+    let params = [m, n, k, 0, n * k, mp * n, n, added];
     let mut binds = ep.binds(&params, a, w, c);
-    binds.push(a_add.map_or(Bind::Unused, Bind::Read));
+    binds.push(add.map_or(Bind::Unused, Bind::Read));
     binds.push(gemm::vec4_bind(a, vec4.0));
     binds.push(gemm::vec4_bind(w, vec4.1));
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
@@ -458,7 +472,8 @@ mod tests {
     }
 
     /// One [`linear_planes`] of `planes` layers [N, K] against the reference per plane,
-    /// with a tensor of dtype `add` added to `a` where given.
+    /// with a tensor of dtype `add.0` added to `a` for the first `add.1` planes where
+    /// given.
     #[allow(clippy::too_many_arguments)]
     fn check_planes(
         v: Variant,
@@ -466,9 +481,11 @@ mod tests {
         k: usize,
         n: usize,
         planes: usize,
-        add: Option<DType>,
+        add: Option<(DType, usize)>,
         rng: &mut Rng,
     ) {
+        let added = add.map_or(0, |(_, n)| n);
+        let add = add.map(|(t, _)| t);
         let a = rng.tensor(&[m, k], 1.0, DType::F16);
         let pos = add.map(|t| rng.tensor(&[m, k], 1.0, t));
         let w = rng.tensor(&[planes, n, k], 1.0 / (k as f32).sqrt(), DType::F16);
@@ -478,6 +495,7 @@ mod tests {
         let pi = add.map(|t| pb.input("pos", &[m, k], t));
         let wi = pb.constant("w", &w, DType::F16);
         let bi = pb.constant("bias", &bias, DType::F16);
+        let pi = pi.map(|t| (t, added));
         let outs = linear_planes(&mut pb, ai, pi, wi, Some(bi), DType::F16, v).unwrap();
         assert_eq!(
             pb.len(),
@@ -487,7 +505,7 @@ mod tests {
         outs.iter().for_each(|&o| pb.keep(o));
         let plan = pb.finish().unwrap();
         plan.write(gpu(), ai, &a.data).unwrap();
-        if let (Some(pi), Some(pos)) = (pi, &pos) {
+        if let (Some((pi, _)), Some(pos)) = (pi, &pos) {
             plan.write(gpu(), pi, &pos.data).unwrap();
         }
         plan.poison(gpu());
@@ -502,12 +520,14 @@ mod tests {
         for (p, &o) in outs.iter().enumerate() {
             let wp = HostTensor::new(&[n, k], w.data[p * n * k..][..n * k].to_vec());
             let bp = HostTensor::new(&[n], bias.data[p * n..][..n].to_vec());
-            let want = matmul_ref(&sum, &wp, true, Some(&bp), Activation::None, None);
+            let input = if p < added { &sum } else { &a };
+            let want = matmul_ref(input, &wp, true, Some(&bp), Activation::None, None);
             let got = plan.read(gpu(), o).unwrap();
             // As the single matmul: f16 output rounding dominates (the sum is f32 on
             // both sides).
-            let what =
-                format!("{v:?} plane {p} of {planes}: [{m}, {k}] (+ {add:?}) @ [{n}, {k}]^T");
+            let what = format!(
+                "{v:?} plane {p} of {planes}: [{m}, {k}] (+ {add:?} below {added}) @ [{n}, {k}]^T"
+            );
             assert_close(&what, &got, &want, REL, 2e-2);
         }
     }
@@ -515,13 +535,16 @@ mod tests {
     #[test]
     fn linear_planes_match_one_matmul_per_plane() {
         // Odd M, N, K (off every tile and, at N = 45, off the binding alignment, so the
-        // planes get padding rows), a position embedding of either dtype added, and
+        // planes get padding rows), a position embedding of either dtype added to every
+        // plane or to the first ones only (q and k of a self-attention, not v), and
         // EVA02's q, k, v: 1025 tokens, 3 x 768 x 768.
         let mut rng = Rng::new(seed());
         for v in std::iter::once(Variant::Plain).chain(fast_gemm_variants()) {
             check_planes(v, 67, 29, 45, 3, None, &mut rng);
-            check_planes(v, 5, 64, 8, 2, Some(DType::F16), &mut rng);
-            check_planes(v, 37, 40, 24, 1, Some(DType::F32), &mut rng);
+            check_planes(v, 5, 64, 8, 2, Some((DType::F16, 2)), &mut rng);
+            check_planes(v, 37, 40, 24, 1, Some((DType::F32, 1)), &mut rng);
+            check_planes(v, 19, 37, 33, 3, Some((DType::F16, 2)), &mut rng);
+            check_planes(v, 21, 64, 40, 2, Some((DType::F32, 1)), &mut rng);
         }
         for v in fast_gemm_variants() {
             check_planes(v, 1025, 768, 768, 3, None, &mut rng);
