@@ -1,4 +1,4 @@
-// Shared by every kernel: activations, erf, and the flat workgroup index.
+// Shared by every kernel: activations, the unary ops, erf, and the flat workgroup index.
 // The define step writes `enable f16;` and the variant's constants above this file.
 
 const ACT_NONE: u32 = 0u;
@@ -35,6 +35,28 @@ fn activate(x: f32, act: u32) -> f32 {
         case 1u: { return gelu(x); }
         case 2u: { return silu(x); }
         case 3u: { return max(x, 0.0); }
+        default: { return x; }
+    }
+}
+
+// Unary ops (`Unary::code` in ops/elementwise.rs), for elementwise.wgsl and for the
+// kernels that apply one to their output (resize, cosine). `scale` is OP_SCALE's factor.
+const OP_CAST: u32 = 0u;
+const OP_GELU: u32 = 1u;
+const OP_SIGMOID: u32 = 2u;
+const OP_SILU: u32 = 3u;
+const OP_SCALE: u32 = 4u;
+const OP_ONE_MINUS: u32 = 5u;
+const OP_SIGMOID_BELOW_HALF: u32 = 6u;
+
+fn unary_op(x: f32, op: u32, scale: f32) -> f32 {
+    switch op {
+        case 1u: { return gelu(x); }
+        case 2u: { return sigmoid(x); }
+        case 3u: { return silu(x); }
+        case 4u: { return x * scale; }
+        case 5u: { return 1.0 - x; }
+        case 6u: { return select(0.0, 1.0, sigmoid(x) < 0.5); }
         default: { return x; }
     }
 }

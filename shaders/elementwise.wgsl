@@ -13,13 +13,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> b: array<TB>;        // [nb]
 @group(0) @binding(3) var<storage, read_write> y: array<TY>;  // [n]
 
-const OP_CAST: u32 = 0u;
-const OP_GELU: u32 = 1u;
-const OP_SIGMOID: u32 = 2u;
-const OP_SILU: u32 = 3u;
-const OP_SCALE: u32 = 4u;
-const OP_ONE_MINUS: u32 = 5u;
-const OP_SIGMOID_BELOW_HALF: u32 = 6u;
+// Unary ops (codes below 16) are common.wgsl's unary_op.
 const OP_ADD: u32 = 16u;
 const OP_MUL: u32 = 17u;
 const OP_SWIGLU: u32 = 18u;
@@ -32,20 +26,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         return;
     }
     let x = f32(a[i]);
-    var r = x;
-    if (OP == OP_GELU) {
-        r = gelu(x);
-    } else if (OP == OP_SIGMOID) {
-        r = sigmoid(x);
-    } else if (OP == OP_SILU) {
-        r = silu(x);
-    } else if (OP == OP_SCALE) {
-        r = x * p.scale;
-    } else if (OP == OP_ONE_MINUS) {
-        r = 1.0 - x;
-    } else if (OP == OP_SIGMOID_BELOW_HALF) {
-        r = select(0.0, 1.0, sigmoid(x) < 0.5);
-    } else if (OP >= OP_ADD) {
+    var r = unary_op(x, OP, p.scale);
+    if (OP >= OP_ADD) {
         let v = f32(b[i % p.nb]);
         if (OP == OP_ADD) {
             r = x + v;

@@ -1,7 +1,9 @@
 // Resize of a [C, H, W] map to [C, Ho, Wo], PyTorch's F.interpolate semantics:
 // - bilinear, align_corners=False: src = max((dst + 0.5) * in/out - 0.5, 0), clamped taps;
 // - nearest: src = min(floor(dst * in/out), in - 1).
-// One invocation per output element. Defines: BILINEAR: bool, T (x), TY (y).
+// Then common.wgsl's unary op THEN on each output (OP_CAST: none), with `scale`.
+// One invocation per output element. Defines: BILINEAR, TOKENS: bool; THEN: u32; T (x),
+// TY (y). With TOKENS, y is written [Ho * Wo, C] (a token per pixel) instead.
 
 struct Params {
     c: u32,
@@ -9,11 +11,12 @@ struct Params {
     w: u32,
     ho: u32,
     wo: u32,
+    scale: f32,  // THEN's factor (OP_SCALE)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<T>;         // [C, H, W]
-@group(0) @binding(2) var<storage, read_write> y: array<TY>;  // [C, Ho, Wo]
+@group(0) @binding(2) var<storage, read_write> y: array<TY>;  // [C, Ho, Wo] or [Ho * Wo, C]
 
 // Source coordinate and the two taps with the weight of the second, along one axis.
 fn taps(dst: u32, n_in: u32, n_out: u32) -> vec3<f32> {
@@ -36,10 +39,17 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if (i >= p.c * p.ho * p.wo) {
         return;
     }
-    let ox = i % p.wo;
-    let oy = (i / p.wo) % p.ho;
-    let ch = i / (p.wo * p.ho);
+    // i indexes y in its own layout.
+    var ch = i / (p.wo * p.ho);
+    var px = i % (p.wo * p.ho);
+    if (TOKENS) {
+        ch = i % p.c;
+        px = i / p.c;
+    }
+    let ox = px % p.wo;
+    let oy = px / p.wo;
     let base = ch * p.h * p.w;
+    var v: f32;
     if (BILINEAR) {
         let ty = taps(oy, p.h, p.ho);
         let tx = taps(ox, p.w, p.wo);
@@ -47,8 +57,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let r1 = base + u32(ty.y) * p.w;
         let top = mix(f32(x[r0 + u32(tx.x)]), f32(x[r0 + u32(tx.y)]), tx.z);
         let bottom = mix(f32(x[r1 + u32(tx.x)]), f32(x[r1 + u32(tx.y)]), tx.z);
-        y[i] = TY(mix(top, bottom, ty.z));
+        v = mix(top, bottom, ty.z);
     } else {
-        y[i] = TY(f32(x[base + nearest(oy, p.h, p.ho) * p.w + nearest(ox, p.w, p.wo)]));
+        v = f32(x[base + nearest(oy, p.h, p.ho) * p.w + nearest(ox, p.w, p.wo)]);
     }
+    y[i] = TY(unary_op(v, THEN, p.scale));
 }

@@ -165,8 +165,8 @@ pub fn forward<B: Backend>(
     let mut x = precision::at(be, &x, be.precision().residual)?;
     let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
     let rope = (
-        be.constant("rope.cos", &cos)?,
-        be.constant("rope.sin", &sin)?,
+        be.constant("rope.cos", &cos, DType::F32)?,
+        be.constant("rope.sin", &sin, DType::F32)?,
     );
     let mut feature = None;
     for i in 0..b.depth {

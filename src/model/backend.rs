@@ -5,11 +5,12 @@
 use super::precision::Precision;
 use crate::error::Result;
 use crate::ops::activation::Activation;
+use crate::ops::cosine::CosineOpt;
 use crate::ops::d2nt::{Intrinsics, Version};
 use crate::ops::deform_attn::DeformAttn;
 use crate::ops::elementwise::{Binary, Unary};
 use crate::ops::preprocess::NormalLayout;
-use crate::ops::resize::Mode;
+use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::tensor::{DType, HostTensor};
 
@@ -48,8 +49,10 @@ pub trait Backend {
     fn weight(&mut self, name: &str) -> Result<Self::T>;
     /// A scalar weight (a temperature), read on the host at build time.
     fn scalar(&mut self, name: &str) -> Result<f32>;
-    /// A constant computed by the model itself (RoPE tables), stored in f32.
-    fn constant(&mut self, name: &str, value: &HostTensor) -> Result<Self::T>;
+    /// A constant computed by the model itself (RoPE tables, position embeddings), stored
+    /// as `dtype` on the GPU (a table the network reads in f16 is rounded once, on
+    /// upload, rather than cast every frame); the CPU reference keeps f32.
+    fn constant(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<Self::T>;
     /// A per-frame input, stored as `dtype` on the GPU.
     fn input(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<Self::T>;
     fn shape(&self, t: &Self::T) -> Vec<usize>;
@@ -218,9 +221,42 @@ pub trait Backend {
     ) -> Result<Self::T>;
     /// Row-wise cosine against a few vectors: [rows, dim] x [n, dim] -> [rows, n] f32.
     fn cosine(&mut self, x: &Self::T, v: &Self::T) -> Result<Self::T>;
+    /// [`Backend::cosine`] of `x` read as `opt` says (a [dim, rows] map's pixels) with
+    /// `opt.then` applied: the GPU plan does it in one dispatch; by default a transpose,
+    /// the cosine and the unary op.
+    fn cosine_to(&mut self, x: &Self::T, v: &Self::T, opt: CosineOpt) -> Result<Self::T> {
+        let x = match opt.channels_first {
+            true => {
+                let s = self.shape(x);
+                self.transpose(x, &[s[1], s[0]])?
+            }
+            false => x.clone(),
+        };
+        let y = self.cosine(&x, v)?;
+        opt.then.map_or(Ok(y.clone()), |op| self.unary(&y, op))
+    }
     /// softmax(x * scale) over the last axis, f32.
     fn softmax(&mut self, x: &Self::T, scale: f32) -> Result<Self::T>;
     fn resize(&mut self, x: &Self::T, size: (usize, usize), mode: Mode) -> Result<Self::T>;
+    /// [`Backend::resize`] then `opt.then` and, with `opt.tokens`, a transpose to
+    /// [Ho Wo, C]: the GPU plan does it in one dispatch; by default one op each.
+    fn resize_to(
+        &mut self,
+        x: &Self::T,
+        size: (usize, usize),
+        mode: Mode,
+        opt: ResizeOpt,
+    ) -> Result<Self::T> {
+        let y = self.resize(x, size, mode)?;
+        let y = opt.then.map_or(Ok(y.clone()), |op| self.unary(&y, op))?;
+        match opt.tokens {
+            true => {
+                let c = self.shape(&y)[0];
+                self.transpose(&y, &[size.0 * size.1, c])
+            }
+            false => Ok(y),
+        }
+    }
     fn sinkhorn(&mut self, cost: &Self::T, nu: &Self::T, opt: &Sinkhorn) -> Result<Self::T>;
     fn barycentric(&mut self, plans: &[&Self::T], t: &Self::T, out_chw: bool) -> Result<Self::T>;
     fn soft_union(&mut self, s_rgb: &Self::T, s_sne: &Self::T, temperature: f32)

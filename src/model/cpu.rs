@@ -72,7 +72,7 @@ impl Backend for CpuBackend<'_> {
         self.weights.scalar(name)
     }
 
-    fn constant(&mut self, _name: &str, value: &HostTensor) -> Result<HostTensor> {
+    fn constant(&mut self, _name: &str, value: &HostTensor, _: DType) -> Result<HostTensor> {
         Ok(value.clone())
     }
 

@@ -12,12 +12,13 @@ use crate::error::{Error, Result};
 use crate::gpu::tensor::{GpuTensor, ReadBack};
 use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
+use crate::ops::cosine::CosineOpt;
 use crate::ops::d2nt::{self, Intrinsics, Version};
 use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary, unary, Binary, Unary};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::preprocess::{self, NormalLayout};
-use crate::ops::resize::Mode;
+use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
     attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
@@ -292,8 +293,8 @@ impl Backend for GpuBackend<'_, '_> {
         self.weights.scalar(name)
     }
 
-    fn constant(&mut self, name: &str, value: &HostTensor) -> Result<TensorId> {
-        Ok(self.pb.constant(name, value, DType::F32))
+    fn constant(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<TensorId> {
+        Ok(self.pb.constant(name, value, dtype))
     }
 
     fn input(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<TensorId> {
@@ -584,6 +585,10 @@ impl Backend for GpuBackend<'_, '_> {
         cosine::cosine(&mut self.pb, *x, *v)
     }
 
+    fn cosine_to(&mut self, x: &TensorId, v: &TensorId, opt: CosineOpt) -> Result<TensorId> {
+        cosine::cosine_to(&mut self.pb, *x, *v, opt)
+    }
+
     fn softmax(&mut self, x: &TensorId, scale: f32) -> Result<TensorId> {
         softmax::softmax(&mut self.pb, *x, scale, DType::F32)
     }
@@ -591,6 +596,17 @@ impl Backend for GpuBackend<'_, '_> {
     fn resize(&mut self, x: &TensorId, size: (usize, usize), mode: Mode) -> Result<TensorId> {
         let dtype = self.pb.dtype(*x);
         resize::resize(&mut self.pb, *x, size, mode, dtype)
+    }
+
+    fn resize_to(
+        &mut self,
+        x: &TensorId,
+        size: (usize, usize),
+        mode: Mode,
+        opt: ResizeOpt,
+    ) -> Result<TensorId> {
+        let dtype = self.pb.dtype(*x);
+        resize::resize_to(&mut self.pb, *x, size, mode, dtype, opt)
     }
 
     fn sinkhorn(&mut self, cost: &TensorId, nu: &TensorId, opt: &Sinkhorn) -> Result<TensorId> {

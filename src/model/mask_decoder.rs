@@ -26,7 +26,7 @@ use crate::config::Config;
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::ops::elementwise::{Binary, Unary};
-use crate::ops::resize::Mode;
+use crate::ops::resize::{Mode, ResizeOpt};
 use crate::tensor::DType;
 
 const PREFIX: &str = "decode_head";
@@ -134,9 +134,12 @@ fn predict<B: Backend>(
         Some((hl, wl)) => {
             let mask = be.decision_logits(&format!("dec.{i}.mask"), &mask)?;
             let mask = precision::at(be, &mask, p.mask_resize)?;
-            let small = be.resize(&mask, (hl, wl), Mode::Bilinear)?;
-            let small = be.reshape(&small, &[q, hl * wl])?;
-            Some(be.unary(&small, Unary::SigmoidBelowHalf)?)
+            let hide = ResizeOpt {
+                then: Some(Unary::SigmoidBelowHalf),
+                ..Default::default()
+            };
+            let small = be.resize_to(&mask, (hl, wl), Mode::Bilinear, hide)?;
+            Some(be.reshape(&small, &[q, hl * wl])?)
         }
         None => None,
     };

@@ -17,8 +17,9 @@ use super::weights::{linear_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
+use crate::ops::cosine::CosineOpt;
 use crate::ops::elementwise::Unary;
-use crate::ops::resize::Mode;
+use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::{Init as SinkInit, Sinkhorn};
 
 /// `text_proj` and the learnable OT temperature.
@@ -52,15 +53,12 @@ pub fn sinkhorn_options(c: &Config) -> Sinkhorn {
 }
 
 /// A score map [anchors, G, G] at a level of `hw` pixels, as [pixels, anchors].
-fn level_scores<B: Backend>(
-    be: &mut B,
-    score: &B::T,
-    anchors: usize,
-    h: usize,
-    w: usize,
-) -> Result<B::T> {
-    let s = be.resize(score, (h, w), Mode::Bilinear)?;
-    be.transpose(&s, &[h * w, anchors])
+fn level_scores<B: Backend>(be: &mut B, score: &B::T, h: usize, w: usize) -> Result<B::T> {
+    let tokens = ResizeOpt {
+        tokens: true,
+        ..Default::default()
+    };
+    be.resize_to(score, (h, w), Mode::Bilinear, tokens)
 }
 
 /// Fuses one level: `rgb`, `sne` are [C, H, W] maps; returns the fused [C, H, W] map.
@@ -83,17 +81,20 @@ pub fn fuse_level<B: Backend>(
     }
     let shape = be.shape(rgb);
     let (ch, h, w) = (shape[0], shape[1], shape[2]);
-    let anchors = c.scene.anchors;
-    let s_rgb = level_scores(be, scores.0, anchors, h, w)?;
-    let s_sne = level_scores(be, scores.1, anchors, h, w)?;
+    let s_rgb = level_scores(be, scores.0, h, w)?;
+    let s_sne = level_scores(be, scores.1, h, w)?;
     let nu = be.soft_union(&s_rgb, &s_sne, temperature)?;
     be.dump(&format!("ot.l{level}.nu"), &nu)?;
     let opt = sinkhorn_options(c);
     let mut plans = Vec::new();
     for (name, f) in [("rgb", rgb), ("sne", sne)] {
-        let rows = be.transpose(f, &[h * w, ch])?;
-        let cos = be.cosine(&rows, t)?;
-        let cost = be.unary(&cos, Unary::OneMinus)?;
+        // The cost 1 - cos of every pixel with each anchor, read from the map in place.
+        let pixels = be.reshape(f, &[ch, h * w])?;
+        let cost_of = CosineOpt {
+            channels_first: true,
+            then: Some(Unary::OneMinus),
+        };
+        let cost = be.cosine_to(&pixels, t, cost_of)?;
         let plan = be.sinkhorn(&cost, &nu, &opt)?;
         be.dump(&format!("ot.l{level}.plan_{name}"), &plan)?;
         plans.push(plan);

@@ -204,11 +204,8 @@ pub(crate) fn position<B: Backend>(
     h: usize,
     w: usize,
 ) -> Result<B::T> {
-    let p = be.constant(
-        name,
-        &sine_position(h, w, c.decode.width, c.decode.pos_temperature),
-    )?;
-    be.cast(&p, DType::F16)
+    let table = sine_position(h, w, c.decode.width, c.decode.pos_temperature);
+    be.constant(name, &table, DType::F16)
 }
 
 /// Runs the pixel decoder on the fused levels p1..p4 and the refined text T [anchors, E];
@@ -245,6 +242,7 @@ pub fn forward<B: Backend>(
     let refs = be.constant(
         &format!("{PREFIX}.reference_points"),
         &reference_points(&sizes),
+        DType::F32,
     )?;
     let geometry = DeformAttn {
         heads: d.heads,

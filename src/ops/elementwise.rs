@@ -38,6 +38,33 @@ pub enum Binary {
     SwiGlu,
 }
 
+/// `THEN` and the scale factor of a kernel that applies `then` (if any) to its output
+/// with common.wgsl's `unary_op`: resize and cosine.
+pub(crate) fn define_then(src: ShaderSource, then: Option<Unary>) -> ShaderSource {
+    src.u32("THEN", then.map_or(0, Unary::code))
+}
+
+/// The scale word of such a kernel's params: `Scale`'s factor, else 1.
+pub(crate) fn then_scale(then: Option<Unary>) -> u32 {
+    match then {
+        Some(Unary::Scale(s)) => s.to_bits(),
+        _ => 1f32.to_bits(),
+    }
+}
+
+/// Output ops worth validating on such a kernel: none, and those the model applies.
+pub(crate) fn then_variants() -> [Option<Unary>; 3] {
+    [None, Some(Unary::OneMinus), Some(Unary::SigmoidBelowHalf)]
+}
+
+/// The CPU reference of `then` on `x`.
+pub(crate) fn then_ref(x: HostTensor, then: Option<Unary>) -> HostTensor {
+    match then {
+        Some(op) => unary_ref(&x, op),
+        None => x,
+    }
+}
+
 impl Unary {
     fn code(self) -> u32 {
         match self {

@@ -1,6 +1,8 @@
 //! Resize of a [C, H, W] map to [C, Ho, Wo], as PyTorch's `F.interpolate` with a target
 //! size: bilinear with `align_corners=False`, or nearest. Math in f32.
 
+use super::elementwise::{define_then, then_ref, then_scale, then_variants, Unary};
+use super::layout::transpose_ref;
 use crate::error::{shape_err, Result};
 use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
 use crate::tensor::{DType, HostTensor};
@@ -16,21 +18,36 @@ pub enum Mode {
     Nearest,
 }
 
-fn source(mode: Mode, t: DType, ty: DType) -> ShaderSource {
-    ShaderSource::new("resize", "main", &[SHADER])
-        .bool("BILINEAR", mode == Mode::Bilinear)
-        .alias("T", t.wgsl())
-        .alias("TY", ty.wgsl())
+/// What [`resize_to`] does to its output beyond [`resize`].
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ResizeOpt {
+    /// Applied to each output in the same dispatch (the decoder's `SigmoidBelowHalf`).
+    pub then: Option<Unary>,
+    /// The output is [Ho Wo, C], a token per pixel, instead of [C, Ho, Wo].
+    pub tokens: bool,
 }
 
-/// Every variant [`resize`] can create, for shader validation.
+fn source(mode: Mode, t: DType, ty: DType, opt: ResizeOpt) -> ShaderSource {
+    let src = ShaderSource::new("resize", "main", &[SHADER])
+        .bool("BILINEAR", mode == Mode::Bilinear)
+        .bool("TOKENS", opt.tokens)
+        .alias("T", t.wgsl())
+        .alias("TY", ty.wgsl());
+    define_then(src, opt.then)
+}
+
+/// Every variant [`resize_to`] can create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
     let mut v = Vec::new();
     for mode in [Mode::Bilinear, Mode::Nearest] {
         for t in ts {
             for ty in ts {
-                v.push(source(mode, t, ty));
+                for tokens in [false, true] {
+                    for then in then_variants() {
+                        v.push(source(mode, t, ty, ResizeOpt { then, tokens }));
+                    }
+                }
             }
         }
     }
@@ -45,6 +62,18 @@ pub fn resize(
     mode: Mode,
     out: DType,
 ) -> Result<TensorId> {
+    resize_to(pb, x, size, mode, out, ResizeOpt::default())
+}
+
+/// [`resize`], then what `opt` asks, in the same dispatch.
+pub fn resize_to(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    size: (usize, usize),
+    mode: Mode,
+    out: DType,
+    opt: ResizeOpt,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     if sx.len() != 3 || sx.contains(&0) || size.0 == 0 || size.1 == 0 {
         return Err(shape_err(
@@ -54,15 +83,35 @@ pub fn resize(
     }
     let (c, ho, wo) = (sx[0], size.0, size.1);
     let label = format!("resize({})", pb.short(x));
-    let y = pb.temp(&label, &[c, ho, wo], out);
-    let params = [c, sx[1], sx[2], ho, wo]
+    let shape = match opt.tokens {
+        true => vec![ho * wo, c],
+        false => vec![c, ho, wo],
+    };
+    let y = pb.temp(&label, &shape, out);
+    let mut params: Vec<u32> = [c, sx[1], sx[2], ho, wo]
         .iter()
         .map(|&v| v as u32)
         .collect();
+    params.push(then_scale(opt.then));
     let binds = vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)];
     let groups = grid_1d(pb.ctx(), ((c * ho * wo) as u32).div_ceil(WG_1D));
-    pb.dispatch(&label, source(mode, pb.dtype(x), out), binds, groups)?;
+    pb.dispatch(&label, source(mode, pb.dtype(x), out, opt), binds, groups)?;
     Ok(y)
+}
+
+/// CPU reference of [`resize_to`], from [`resize_ref`] and the elementwise and layout
+/// references.
+pub fn resize_to_ref(
+    x: &HostTensor,
+    size: (usize, usize),
+    mode: Mode,
+    opt: ResizeOpt,
+) -> HostTensor {
+    let y = then_ref(resize_ref(x, size, mode), opt.then);
+    match opt.tokens {
+        true => transpose_ref(&y, &[size.0 * size.1, x.shape[0]]),
+        false => y,
+    }
 }
 
 /// Source taps along one axis for bilinear: (i0, i1, weight of i1).
@@ -159,6 +208,44 @@ mod tests {
             DType::F32,
             &mut rng,
         ); // logits -> frame
+    }
+
+    #[test]
+    fn output_op_and_token_layout_match_the_composed_reference() {
+        // The fused forms the model records: score maps resized to a level as tokens
+        // (OT fusion), mask logits resized and thresholded (the decoder's hidden keys);
+        // and a scaled, transposed one. Odd shapes, f32 output.
+        let mut rng = Rng::new(seed());
+        let cases = [
+            ((2, 32, 32), (128, 128), None, true),
+            ((3, 13, 9), (7, 17), Some(Unary::SigmoidBelowHalf), false),
+            ((3, 13, 9), (7, 17), Some(Unary::Scale(-2.5)), true),
+        ];
+        for ((c, h, w), size, then, tokens) in cases {
+            let x = rng.tensor(&[c, h, w], 1.0, DType::F16);
+            let opt = ResizeOpt { then, tokens };
+            let mut pb = PlanBuilder::new(gpu());
+            let xi = pb.input("x", &[c, h, w], DType::F16);
+            let y = resize_to(&mut pb, xi, size, Mode::Bilinear, DType::F32, opt).unwrap();
+            pb.keep(y);
+            let plan = pb.finish().unwrap();
+            let got = run_plan(&plan, &[(xi, &x)], y);
+            let want = resize_to_ref(&x, size, Mode::Bilinear, opt);
+            let what = format!("{opt:?} [{c}, {h}, {w}] -> {size:?}");
+            assert_eq!(got.shape, want.shape, "{what}");
+            if then == Some(Unary::SigmoidBelowHalf) {
+                // A 0/1 decision on the interpolated value: equal wherever that value is
+                // further from the threshold (0) than the lerps' order can move it.
+                let plain = resize_ref(&x, size, Mode::Bilinear);
+                let differ = (0..got.numel())
+                    .filter(|&i| got.data[i] != want.data[i] && plain.data[i].abs() > 1e-5)
+                    .count();
+                assert_eq!(differ, 0, "{what}");
+            } else {
+                // As the f32 case above: only the order of the lerps differs.
+                assert_close(&what, &got, &want, 1e-6, 1e-5);
+            }
+        }
     }
 
     #[test]
