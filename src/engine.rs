@@ -154,6 +154,8 @@ pub struct Engine {
     /// flight, and the ticket each one holds.
     slots: Vec<(ReadBack, Option<u64>)>,
     next_ticket: u64,
+    /// Built with every dump kept ([`Engine::with_dumps`]).
+    dumps: bool,
 }
 
 /// Frames an engine keeps in flight at most: [`Engine::submit`] refuses a third until
@@ -223,6 +225,29 @@ impl Engine {
         shared: &Arc<GpuWeights>,
         frame: &Frame,
     ) -> Result<Self> {
+        Self::build(ctx, weights, shared, frame, false)
+    }
+
+    /// [`Engine::new`] keeping every intermediate the model dumps, for
+    /// `engine.model.read_dumps` after a frame (`otdrive --dump`, comparisons with the
+    /// authors' forward pass). An engine without them keeps only its outputs: the
+    /// others' memory is reused and work done only for them is not recorded.
+    pub fn with_dumps(ctx: &Arc<GpuContext>, weights: &Weights, frame: &Frame) -> Result<Self> {
+        Self::build(ctx, weights, &GpuWeights::new(), frame, true)
+    }
+
+    /// Whether this engine keeps every dump ([`Engine::with_dumps`]).
+    pub fn has_dumps(&self) -> bool {
+        self.dumps
+    }
+
+    fn build(
+        ctx: &Arc<GpuContext>,
+        weights: &Weights,
+        shared: &Arc<GpuWeights>,
+        frame: &Frame,
+        dumps: bool,
+    ) -> Result<Self> {
         let config = weights
             .config
             .clone()
@@ -230,6 +255,9 @@ impl Engine {
         let (h, w) = frame.size()?;
         check_frame_size(h, w, ctx.max_binding_bytes(), &ctx.info.name)?;
         let mut g = GpuBackend::new(ctx, weights).with_weights(shared);
+        if !dumps {
+            g = g.dumping_only(&OUTPUTS);
+        }
         frame::forward(&mut g, &config, frame)?;
         let model = g.finish()?;
         let slots = (0..IN_FLIGHT)
@@ -243,6 +271,7 @@ impl Engine {
             template: template(frame),
             slots,
             next_ticket: 1,
+            dumps,
         })
     }
 

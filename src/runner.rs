@@ -95,9 +95,18 @@ impl<'a> Runner<'a> {
             };
             return Ok((out, dumps.then_some(d)));
         };
-        if !self.engine.as_ref().is_some_and(|e| e.fits(frame)) {
+        // An engine of this frame's shape, and one keeping every dump if they are asked
+        // for (built so the first time they are).
+        if !self
+            .engine
+            .as_ref()
+            .is_some_and(|e| e.fits(frame) && (e.has_dumps() || !dumps))
+        {
             self.engine = None; // free the old plan's memory before building the next
-            self.engine = Some(Engine::new(ctx, self.weights, frame)?);
+            self.engine = Some(match dumps {
+                true => Engine::with_dumps(ctx, self.weights, frame)?,
+                false => Engine::new(ctx, self.weights, frame)?,
+            });
             self.builds += 1;
         }
         let engine = self.engine.as_mut().expect("built just above");

@@ -261,6 +261,35 @@ impl<'c> PlanBuilder<'c> {
         }
     }
 
+    /// Drops the dispatches whose work nothing uses: those that write only tensors (by
+    /// their root's memory) that are neither kept nor read by a dispatch that stays.
+    /// Dead work is recorded where a model computes a value only for a dump the plan
+    /// was not asked to keep (the decoder's intermediate class logits).
+    fn prune(&mut self) {
+        let mut live = vec![false; self.tensors.len()];
+        for (i, d) in self.tensors.iter().enumerate() {
+            live[d.view_of.unwrap_or(i)] |= d.keep;
+        }
+        let mut stays = vec![false; self.pending.len()];
+        for (s, p) in self.pending.iter().enumerate().rev() {
+            let mut written = p.binds.iter().filter_map(|b| match b {
+                Bind::Write(t) => Some(self.root(*t)),
+                _ => None,
+            });
+            if !written.any(|r| live[r]) {
+                continue;
+            }
+            stays[s] = true;
+            for b in &p.binds {
+                if let Bind::Read(t) | Bind::Write(t) = b {
+                    live[self.root(*t)] = true;
+                }
+            }
+        }
+        let mut stays = stays.into_iter();
+        self.pending.retain(|_| stays.next() == Some(true));
+    }
+
     /// Lifetimes of the temporaries, in dispatch indices; `None` for unused ones.
     fn lifetimes(&self) -> Result<Vec<Option<Lifetime>>> {
         let n = self.pending.len();
@@ -306,8 +335,13 @@ impl<'c> PlanBuilder<'c> {
         Ok(life)
     }
 
-    /// Allocates the arena, compiles the pipelines and creates every bind group.
-    pub fn finish(self) -> Result<Plan> {
+    /// Drops dead dispatches ([`Self::prune`]), allocates the arena, compiles the
+    /// pipelines and creates every bind group.
+    pub fn finish(mut self) -> Result<Plan> {
+        // The graph as recorded is checked whole, dead dispatches included: a read before
+        // any write is a bug of the caller wherever it is.
+        self.lifetimes()?;
+        self.prune();
         let ctx = self.ctx;
         // Inputs and intermediates are bound whole: none may exceed what the adapter binds.
         let limit = ctx.max_binding_bytes();

@@ -175,3 +175,43 @@ fn row_views_bind_inside_their_root_where_aligned() {
         .collect();
     assert_eq!(plan.read(gpu(), z).unwrap().data, doubled);
 }
+
+#[test]
+fn dispatches_whose_outputs_nothing_uses_are_dropped() {
+    // x -> a (kept) and x -> b -> c (read by nothing): b and c's dispatches go, and a view
+    // of a root read later keeps the dispatch that writes the root.
+    let mut pb = PlanBuilder::new(gpu());
+    let x = pb.input("x", &[6, 8], DType::F16);
+    let a = unary(&mut pb, x, Unary::Gelu, DType::F16).unwrap();
+    let b = unary(&mut pb, x, Unary::Silu, DType::F16).unwrap();
+    let _c = unary(&mut pb, b, Unary::Sigmoid, DType::F16).unwrap();
+    let r = unary(&mut pb, x, Unary::OneMinus, DType::F16).unwrap();
+    let rows = pb
+        .view_rows("rows", r, 0, 6)
+        .expect("the whole tensor is aligned");
+    let d = unary(&mut pb, rows, Unary::Scale(2.0), DType::F32).unwrap();
+    pb.keep(a);
+    pb.keep(d);
+    let plan = pb.finish().unwrap();
+    let ops: Vec<&str> = plan.paths().map(|(l, _)| l).collect();
+    assert_eq!(ops.len(), 3, "{ops:?}");
+    assert!(
+        ops.iter()
+            .all(|l| !l.starts_with("Silu") && !l.starts_with("Sigmoid")),
+        "{ops:?}"
+    );
+    let input = Rng::new(9).tensor(&[6, 8], 1.0, DType::F16);
+    plan.write(gpu(), x, &input.data).unwrap();
+    plan.poison(gpu());
+    plan.run(gpu()).unwrap();
+    let want: Vec<f32> = input.data.iter().map(|v| 2.0 * (1.0 - v)).collect();
+    let got = plan.read(gpu(), d).unwrap();
+    let worst = got
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(g, w)| (g - w).abs())
+        .fold(0.0, f32::max);
+    // 1 - x written as f16 (half an ulp of values up to ~4), doubled.
+    assert!(worst <= 4e-3, "the kept chain ran: worst {worst}");
+}

@@ -124,6 +124,8 @@ pub struct GpuBackend<'c, 'w> {
     uploaded: HashMap<String, TensorId>,
     inputs: Vec<(String, TensorId, HostTensor)>,
     dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
+    /// The dumps to record; `None`: every one the model makes.
+    dump_only: Option<Vec<String>>,
     precision: Precision,
 }
 
@@ -136,6 +138,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             uploaded: HashMap::new(),
             inputs: Vec::new(),
             dumps: BTreeMap::new(),
+            dump_only: None,
             precision: Precision::for_context(ctx),
         }
     }
@@ -170,6 +173,13 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
     /// plans that share one copy. `shared` must only ever hold tensors of one file.
     pub fn with_weights(mut self, shared: &Arc<GpuWeights>) -> Self {
         self.shared = Arc::clone(shared);
+        self
+    }
+
+    /// Records only the dumps `names`: the others are neither kept nor readable, so their
+    /// memory is reused and work done only for them is dropped from the plan.
+    pub fn dumping_only(mut self, names: &[&str]) -> Self {
+        self.dump_only = Some(names.iter().map(|n| n.to_string()).collect());
         self
     }
 
@@ -313,6 +323,13 @@ impl Backend for GpuBackend<'_, '_> {
                 "dump `{name}`: {:?} cannot be viewed as {shape:?}",
                 self.pb.shape(*t)
             )));
+        }
+        if self
+            .dump_only
+            .as_ref()
+            .is_some_and(|o| !o.iter().any(|n| n == name))
+        {
+            return Ok(());
         }
         self.pb.keep(*t);
         if self
