@@ -209,9 +209,21 @@ fn eva02_attention(pb: &mut PlanBuilder, kernel: Kernel) -> TensorId {
 fn cases() -> Vec<Case> {
     let attn = |q: usize, k: usize, h: usize, d: usize| 4.0 * (q * k * h * d) as f64;
     vec![
-        // First: the copy bandwidth the memory-bound kernels are set against.
+        // First: the copy bandwidth the memory-bound kernels are set against, rows a
+        // multiple of 4 so that it moves four elements an invocation (`layout::copy`'s
+        // best); then the same copy with odd rows, one element an invocation.
         Case {
             name: "copy",
+            shape: "12300x1024",
+            flops: 0.0,
+            bytes: 2.0 * 2.0 * 12300.0 * 1024.0,
+            build: |pb, _| {
+                let x = input(pb, &[12300, 1024]);
+                copy_of(pb, x).unwrap()
+            },
+        },
+        Case {
+            name: "copy odd",
             shape: "12300x1025",
             flops: 0.0,
             bytes: 2.0 * 2.0 * 12300.0 * 1025.0,
@@ -392,7 +404,7 @@ fn cases() -> Vec<Case> {
 /// The adapter's own copy rate, GB/s (bytes read plus written): `copy_buffer_to_buffer`
 /// of 50 MB, the median of `iters` wall-clock runs from submit to completion.
 fn buffer_copy_gbs(ctx: &GpuContext, iters: usize) -> f64 {
-    let bytes = 2 * 12300 * 1025 * 2; // the copy case's f16 [12300, 1025], rounded to 4
+    let bytes = 2 * 12300 * 1024 * 2; // the copy case's f16 [12300, 1024]
     let buffer = |usage| {
         ctx.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("bench.copy"),

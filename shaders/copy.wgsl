@@ -1,7 +1,9 @@
 // Strided 2-D copy, the data movement between ops:
 // y[dst_off + r * dst_stride + c] = x[src_off + r * src_stride + c]          (plain)
 // y[dst_off + c * dst_stride + r] = x[src_off + r * src_stride + c]          (TRANSPOSE)
-// for r < rows, c < cols. One invocation per element. Defines: TRANSPOSE: bool, T.
+// for r < rows, c < cols. One invocation per element. Defines: TRANSPOSE: bool, T: the
+// element type, or a vec4 of it where columns, strides and offsets are counted in fours
+// (layout.rs picks it where they all divide by 4).
 
 struct Params {
     rows: u32,

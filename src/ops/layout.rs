@@ -8,19 +8,24 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/copy.wgsl");
 
-fn source(transpose: bool, t: DType) -> ShaderSource {
+/// `vec4`: elements move four at a time (`T` is `vec4` of the dtype).
+fn source(transpose: bool, t: DType, vec4: bool) -> ShaderSource {
+    let ty = match vec4 {
+        true => format!("vec4<{}>", t.wgsl()),
+        false => t.wgsl().to_string(),
+    };
     ShaderSource::new("copy", "main", &[SHADER])
         .bool("TRANSPOSE", transpose)
-        .alias("T", t.wgsl())
+        .alias("T", &ty)
 }
 
 /// Every variant the ops below create, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
-    for tr in [false, true] {
-        for t in [DType::F16, DType::F32] {
-            v.push(source(tr, t));
-        }
+    for t in [DType::F16, DType::F32] {
+        v.push(source(true, t, false));
+        v.push(source(false, t, false));
+        v.push(source(false, t, true));
     }
     v
 }
@@ -35,7 +40,9 @@ fn as_matrix(pb: &PlanBuilder, x: TensorId, op: &'static str) -> Result<(usize, 
     }
 }
 
-/// Copies a rows x cols block of `x` into `y` at the given offsets and strides.
+/// Copies a rows x cols block of `x` into `y` at the given offsets and strides (in
+/// elements); four elements at a time where every one of those is a multiple of 4 and
+/// both tensors start 16-byte aligned, not transposing.
 #[allow(clippy::too_many_arguments)]
 fn copy(
     pb: &mut PlanBuilder,
@@ -48,14 +55,21 @@ fn copy(
     dst: (usize, usize),
     transpose: bool,
 ) -> Result<()> {
-    let params = [rows, cols, src.0, src.1, dst.0, dst.1]
+    let dims = [rows, cols, src.0, src.1, dst.0, dst.1];
+    let vec4 = !transpose
+        && dims[1..].iter().all(|d| d.is_multiple_of(4))
+        && pb.vec4_aligned(x)
+        && pb.vec4_aligned(y);
+    let unit = if vec4 { 4 } else { 1 };
+    let params = dims
         .iter()
-        .map(|&v| v as u32)
+        .enumerate()
+        .map(|(i, &v)| if i == 0 { v as u32 } else { (v / unit) as u32 })
         .collect();
-    let groups = grid_1d(pb.ctx(), ((rows * cols) as u32).div_ceil(WG_1D));
+    let groups = grid_1d(pb.ctx(), ((rows * cols / unit) as u32).div_ceil(WG_1D));
     pb.dispatch(
         label,
-        source(transpose, pb.dtype(x)),
+        source(transpose, pb.dtype(x), vec4),
         vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)],
         groups,
     )
@@ -220,9 +234,10 @@ mod tests {
 
     #[test]
     fn cls_concat_slice_and_transpose_copy_exactly() {
-        // EVA02 at 512: CLS + 1024 patch tokens of 768; and odd sizes.
+        // EVA02 at 512: CLS + 1024 patch tokens of 768; odd sizes; and 12 channels, whose
+        // rows, like 768's, move four elements at a time.
         let mut rng = Rng::new(seed());
-        for (n, c, grid) in [(1024, 768, 32), (49, 5, 7)] {
+        for (n, c, grid) in [(1024, 768, 32), (49, 5, 7), (9, 12, 3)] {
             let cls = rng.tensor(&[1, c], 1.0, DType::F16);
             let tokens = rng.tensor(&[n, c], 1.0, DType::F16);
             let mut pb = PlanBuilder::new(gpu());
