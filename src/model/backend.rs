@@ -233,7 +233,10 @@ pub trait Backend {
             false => x.clone(),
         };
         let y = self.cosine(&x, v)?;
-        opt.then.map_or(Ok(y.clone()), |op| self.unary(&y, op))
+        match opt.then {
+            Some(op) => self.unary(&y, op),
+            None => Ok(y),
+        }
     }
     /// softmax(x * scale) over the last axis, f32.
     fn softmax(&mut self, x: &Self::T, scale: f32) -> Result<Self::T>;
@@ -247,8 +250,10 @@ pub trait Backend {
         mode: Mode,
         opt: ResizeOpt,
     ) -> Result<Self::T> {
-        let y = self.resize(x, size, mode)?;
-        let y = opt.then.map_or(Ok(y.clone()), |op| self.unary(&y, op))?;
+        let mut y = self.resize(x, size, mode)?;
+        if let Some(op) = opt.then {
+            y = self.unary(&y, op)?;
+        }
         match opt.tokens {
             true => {
                 let c = self.shape(&y)[0];

@@ -124,6 +124,21 @@ mod tests {
     use super::*;
     use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
 
+    /// Runs [`cosine_to`] of an f16 `x` against f32 `v` and compares it with
+    /// [`cosine_to_ref`]: f32 throughout, so only the summation order differs (and 1 - cos
+    /// adds one f32 rounding of values <= 2).
+    fn check(x: &HostTensor, v: &HostTensor, opt: CosineOpt) {
+        let mut pb = PlanBuilder::new(gpu());
+        let xi = pb.input("x", &x.shape, DType::F16);
+        let vi = pb.constant("v", v, DType::F32);
+        let y = cosine_to(&mut pb, xi, vi, opt).unwrap();
+        pb.keep(y);
+        let plan = pb.finish().unwrap();
+        let got = run_plan(&plan, &[(xi, x)], y);
+        let what = format!("{opt:?} x {:?} v {:?}", x.shape, v.shape);
+        assert_close(&what, &got, &cosine_to_ref(x, v, opt), 1e-5, 1e-6);
+    }
+
     #[test]
     fn matches_reference_including_a_zero_row() {
         let mut rng = Rng::new(seed());
@@ -133,21 +148,7 @@ mod tests {
             let mut x = rng.tensor(&[rows, dim], 1.0, DType::F16);
             x.data[..dim].iter_mut().for_each(|v| *v = 0.0);
             let v = rng.tensor(&[nv, dim], 1.0, DType::F32);
-            let mut pb = PlanBuilder::new(gpu());
-            let xi = pb.input("x", &[rows, dim], DType::F16);
-            let vi = pb.constant("v", &v, DType::F32);
-            let y = cosine(&mut pb, xi, vi).unwrap();
-            pb.keep(y);
-            let plan = pb.finish().unwrap();
-            let got = run_plan(&plan, &[(xi, &x)], y);
-            // f32 throughout: only summation order differs.
-            assert_close(
-                &format!("cosine {rows}x{dim} vs {nv}"),
-                &got,
-                &cosine_ref(&x, &v),
-                1e-5,
-                1e-6,
-            );
+            check(&x, &v, CosineOpt::default());
         }
     }
 
@@ -163,21 +164,7 @@ mod tests {
                 channels_first: true,
                 then: Some(Unary::OneMinus),
             };
-            let mut pb = PlanBuilder::new(gpu());
-            let xi = pb.input("x", &[dim, rows], DType::F16);
-            let vi = pb.constant("v", &v, DType::F32);
-            let y = cosine_to(&mut pb, xi, vi, opt).unwrap();
-            pb.keep(y);
-            let plan = pb.finish().unwrap();
-            let got = run_plan(&plan, &[(xi, &x)], y);
-            // f32 throughout, as above; 1 - cos adds one f32 rounding of values <= 2.
-            assert_close(
-                &format!("cost {dim}x{rows} vs {nv}"),
-                &got,
-                &cosine_to_ref(&x, &v, opt),
-                1e-5,
-                1e-6,
-            );
+            check(&x, &v, opt);
         }
     }
 
