@@ -115,7 +115,7 @@ fn gemm_cases() -> Vec<GemmCase> {
             flops: 2.0 * 1025.0 * 768.0 * 3.0 * 768.0,
             build: |pb, r, v| {
                 let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[3, 768, 768]));
-                linear_planes(pb, x, None, w, None, F16, v).unwrap()[2]
+                linear_planes(pb, x, None, w, None, F16, v, None).unwrap()[2]
             },
         },
         GemmCase {

@@ -58,7 +58,7 @@ fn load_b(batch: u32, k: u32, n: u32) -> f32 {
     return f32(x[(ci * p.h + u32(iy)) * p.w + u32(ix)]);
 }
 
-fn store_c(batch: u32, m: u32, n: u32, acc: f32) {
+fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
     var i = m * p.ho * p.wo + n;
     if (OUT_TOKENS) {
         i = n * p.cout + m;

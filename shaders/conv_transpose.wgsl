@@ -45,7 +45,7 @@ fn load_b(batch: u32, k: u32, n: u32) -> f32 {
     return f32(x[k * p.h * p.w + n]);
 }
 
-fn store_c(batch: u32, m: u32, n: u32, acc: f32) {
+fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
     let taps = p.s * p.s;
     let co = m / taps;
     let oy = (n / p.w) * p.s + (m % taps) / p.s;

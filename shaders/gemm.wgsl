@@ -3,7 +3,10 @@
 //   fn dims() -> vec3<u32>                       // (M, N, K)
 //   fn load_a(batch: u32, m: u32, k: u32) -> f32 // called only in range
 //   fn load_b(batch: u32, k: u32, n: u32) -> f32 // called only in range
-//   fn store_c(batch: u32, m: u32, n: u32, acc: f32) // epilogue, called only in range
+//   fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) // epilogue, called only
+//                                                // in range; `pair` is the accumulator of
+//                                                // column n ^ 1 (RoPE's partner) where the
+//                                                // core has it (tiled, coop), else 0 (plain)
 //   const B_ALONG_K: bool                        // B is contiguous along k (else along n)
 //   const VEC_A: bool, VEC_B: bool               // the tiled and coop cores read A, B four
 //                                                // at a time, through:
@@ -28,7 +31,7 @@ fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var k = 0u; k < d.z; k++) {
         acc += load_a(gid.z, m, k) * load_b(gid.z, k, n);
     }
-    store_c(gid.z, m, n, acc);
+    store_c(gid.z, m, n, acc, 0.0);
 }
 
 // Tiled: a 64x64 block of C per workgroup of 8x8 invocations. Invocation (lx, ly) holds the
@@ -183,8 +186,9 @@ fn store_row(batch: u32, m: u32, n: u32, v: vec4<f32>, d: vec3<u32>) {
     if (m >= d.x) {
         return;
     }
-    if (n < d.y) { store_c(batch, m, n, v.x); }
-    if (n + 1u < d.y) { store_c(batch, m, n + 1u, v.y); }
-    if (n + 2u < d.y) { store_c(batch, m, n + 2u, v.z); }
-    if (n + 3u < d.y) { store_c(batch, m, n + 3u, v.w); }
+    // n is a multiple of 4: the pairs (n, n + 1) and (n + 2, n + 3) are both here.
+    if (n < d.y) { store_c(batch, m, n, v.x, v.y); }
+    if (n + 1u < d.y) { store_c(batch, m, n + 1u, v.y, v.x); }
+    if (n + 2u < d.y) { store_c(batch, m, n + 2u, v.z, v.w); }
+    if (n + 3u < d.y) { store_c(batch, m, n + 3u, v.w, v.z); }
 }

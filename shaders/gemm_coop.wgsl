@@ -125,7 +125,8 @@ fn gemm_coop(
                 let m = m0 + qm + i * CS + e / CS;
                 let n = n0 + qn + j * CS + e % CS;
                 if (m < d.x && n < d.y) {
-                    store_c(batch, m, n, coop_stage[stage + e]);
+                    // Column n ^ 1 is element e ^ 1 of the staged tile (CS is even).
+                    store_c(batch, m, n, coop_stage[stage + e], coop_stage[stage + (e ^ 1u)]);
                 }
             }
             workgroupBarrier();

@@ -6,8 +6,9 @@
 //! - outputs: `cls` [1, embed], `tokens` [G*G, embed], and `feature`, the patch tokens of
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
+use super::backend::Roped;
 use super::backend::{Backend, ConvSpec};
-use super::layers::{linear, linears_to, norm_to, swiglu_norm_to, Bias};
+use super::layers::{linear, linears_roped_to, linears_to, norm_to, swiglu_norm_to, Bias};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -98,20 +99,26 @@ fn block<B: Backend>(
     let h = norm_to(be, x, &format!("{blk}.norm1"), eps, gin)?;
     let attn = |p: &str| format!("{blk}.attn.{p}");
     let (qb, vb) = (attn("q_bias"), attn("v_bias"));
-    let qkv = linears_to(
+    // q and k rotated from token 1 on (CLS is not).
+    let roped = Roped {
+        planes: 2,
+        cos: &rope.0,
+        sin: &rope.1,
+        heads: b.heads,
+        start: 1,
+    };
+    let qkv = linears_roped_to(
         be,
         &h,
-        None,
         &[
             (&attn("q_proj"), Bias::Named(&qb)),
             (&attn("k_proj"), Bias::None),
             (&attn("v_proj"), Bias::Named(&vb)),
         ],
         inner,
+        roped,
     )?;
     let [q, k, v] = array(qkv);
-    let qk = be.ropes(&[&q, &k], &rope.0, &rope.1, b.heads, 1)?;
-    let [q, k] = array(qk);
     let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5), None)?;
     let a = norm_to(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps, gin)?;
     let x = linear(

@@ -14,6 +14,17 @@ use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::tensor::{DType, HostTensor};
 
+/// The rotary embedding of [`Backend::linears_roped`]: the first `planes` outputs, with
+/// the tables and token range of [`Backend::rope`].
+#[derive(Clone, Copy, Debug)]
+pub struct Roped<'a, T> {
+    pub planes: usize,
+    pub cos: &'a T,
+    pub sin: &'a T,
+    pub heads: usize,
+    pub start: usize,
+}
+
 /// Options of a convolution through the backend.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvSpec {
@@ -200,6 +211,22 @@ pub trait Backend {
         xs.iter()
             .map(|x| self.rope(x, cos, sin, heads, start))
             .collect()
+    }
+    /// [`Backend::linears`] of `x` (no position embedding), then [`Backend::ropes`] of the
+    /// first `rope.planes` outputs (EVA02's q and k of q, k, v); the GPU plan rotates in
+    /// the GEMM's epilogue where its core has each column's partner, one dispatch.
+    fn linears_roped(
+        &mut self,
+        x: &Self::T,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+        rope: Roped<'_, Self::T>,
+    ) -> Result<Vec<Self::T>> {
+        let mut outs = self.linears(x, None, layers, out)?;
+        let rotated: Vec<&Self::T> = outs[..rope.planes].iter().collect();
+        let rotated = self.ropes(&rotated, rope.cos, rope.sin, rope.heads, rope.start)?;
+        outs.splice(..rope.planes, rotated);
+        Ok(outs)
     }
     fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
     fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;

@@ -5,7 +5,7 @@ use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
-use super::backend::{Backend, ConvSpec};
+use super::backend::{Backend, ConvSpec, Roped};
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
@@ -154,6 +154,74 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         }
         let t = self.shared.stacked(self.pb.ctx(), self.weights, &names)?;
         Ok(self.pb.import(&stack_key(&names), t))
+    }
+
+    /// [`Backend::linears`]: layers of one shape as one [`matmul::linear_planes`]. With
+    /// `rope`, rotates in that GEMM's epilogue where it can; returns the outputs and
+    /// whether they were rotated.
+    fn stacked_linears(
+        &mut self,
+        x: &TensorId,
+        add: Option<(&TensorId, usize)>,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+        rope: Option<Roped<'_, TensorId>>,
+    ) -> Result<(Vec<TensorId>, bool)> {
+        let out = out.unwrap_or(self.pb.dtype(*x));
+        let shapes = layers
+            .iter()
+            .map(|(w, _)| Ok(self.weights.get(w)?.shape.clone()))
+            .collect::<Result<Vec<_>>>()?;
+        // Layers of one shape stack into one GEMM; others run one GEMM each.
+        let groups: Vec<&[(String, Option<String>)]> = if shapes.iter().all(|s| s == &shapes[0]) {
+            vec![layers]
+        } else {
+            layers.chunks(1).collect()
+        };
+        let mut outs = Vec::with_capacity(layers.len());
+        let mut rotated = false;
+        for group in groups {
+            // Of this group's layers, those among the first `n` read the added input.
+            let add = add.and_then(|(a, n)| {
+                let n = n.saturating_sub(outs.len()).min(group.len());
+                (n > 0).then_some((*a, n))
+            });
+            let ws: Vec<Option<&str>> = group.iter().map(|(w, _)| Some(w.as_str())).collect();
+            let bs: Vec<Option<&str>> = group.iter().map(|(_, b)| b.as_deref()).collect();
+            let w = self.stacked_import(ws)?;
+            let b = match bs.iter().any(|b| b.is_some()) {
+                true => Some(self.stacked_import(bs)?),
+                false => None,
+            };
+            let variant = self.matmul_variant(*x, w);
+            // The rotation goes into the first group's epilogue where that group holds
+            // the rotated layers and its core can ([`matmul::rope_fits`]).
+            let plane_rope = rope
+                .filter(|r| {
+                    outs.is_empty()
+                        && r.planes <= group.len()
+                        && matmul::rope_fits(self.pb.ctx(), variant)
+                })
+                .map(|r| matmul::PlaneRope {
+                    cos: *r.cos,
+                    sin: *r.sin,
+                    planes: r.planes,
+                    start: r.start,
+                    heads: r.heads,
+                });
+            rotated |= plane_rope.is_some();
+            outs.extend(matmul::linear_planes(
+                &mut self.pb,
+                *x,
+                add,
+                w,
+                b,
+                out,
+                variant,
+                plane_rope,
+            )?);
+        }
+        Ok((outs, rotated))
     }
 
     /// The GEMM core for operands `a` and `b` on this context.
@@ -379,41 +447,21 @@ impl Backend for GpuBackend<'_, '_> {
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        let out = out.unwrap_or(self.pb.dtype(*x));
-        let shapes = layers
-            .iter()
-            .map(|(w, _)| Ok(self.weights.get(w)?.shape.clone()))
-            .collect::<Result<Vec<_>>>()?;
-        // Layers of one shape stack into one GEMM; others run one GEMM each.
-        let groups: Vec<&[(String, Option<String>)]> = if shapes.iter().all(|s| s == &shapes[0]) {
-            vec![layers]
-        } else {
-            layers.chunks(1).collect()
-        };
-        let mut outs = Vec::with_capacity(layers.len());
-        for group in groups {
-            // Of this group's layers, those among the first `n` read the added input.
-            let add = add.and_then(|(a, n)| {
-                let n = n.saturating_sub(outs.len()).min(group.len());
-                (n > 0).then_some((*a, n))
-            });
-            let ws: Vec<Option<&str>> = group.iter().map(|(w, _)| Some(w.as_str())).collect();
-            let bs: Vec<Option<&str>> = group.iter().map(|(_, b)| b.as_deref()).collect();
-            let w = self.stacked_import(ws)?;
-            let b = match bs.iter().any(|b| b.is_some()) {
-                true => Some(self.stacked_import(bs)?),
-                false => None,
-            };
-            let variant = self.matmul_variant(*x, w);
-            outs.extend(matmul::linear_planes(
-                &mut self.pb,
-                *x,
-                add,
-                w,
-                b,
-                out,
-                variant,
-            )?);
+        Ok(self.stacked_linears(x, add, layers, out, None)?.0)
+    }
+
+    fn linears_roped(
+        &mut self,
+        x: &TensorId,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+        rope: Roped<'_, TensorId>,
+    ) -> Result<Vec<TensorId>> {
+        let (mut outs, rotated) = self.stacked_linears(x, None, layers, out, Some(rope))?;
+        if !rotated {
+            let xs: Vec<&TensorId> = outs[..rope.planes].iter().collect();
+            let r = self.ropes(&xs, rope.cos, rope.sin, rope.heads, rope.start)?;
+            outs.splice(..rope.planes, r);
         }
         Ok(outs)
     }

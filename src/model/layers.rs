@@ -1,6 +1,6 @@
 //! Named layers on top of [`Backend`]: a LayerNorm or Linear found by its weights' names.
 
-use super::backend::Backend;
+use super::backend::{Backend, Roped};
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::tensor::DType;
@@ -88,11 +88,27 @@ pub fn linears_to<B: Backend>(
     layers: &[(&str, Bias)],
     out: Option<DType>,
 ) -> Result<Vec<B::T>> {
-    let named: Vec<(String, Option<String>)> = layers
+    be.linears(x, add, &weight_names(layers), out)
+}
+
+/// [`linears_to`] without an embedding and with `rope` on the first outputs:
+/// [`Backend::linears_roped`].
+pub fn linears_roped_to<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    layers: &[(&str, Bias)],
+    out: Option<DType>,
+    rope: Roped<'_, B::T>,
+) -> Result<Vec<B::T>> {
+    be.linears_roped(x, &weight_names(layers), out, rope)
+}
+
+/// The weight and bias names of layers `{name}`.
+fn weight_names(layers: &[(&str, Bias)]) -> Vec<(String, Option<String>)> {
+    layers
         .iter()
         .map(|&(name, bias)| (format!("{name}.weight"), bias.of(name)))
-        .collect();
-    be.linears(x, add, &named, out)
+        .collect()
 }
 
 /// `residual + out_proj(attention(q_proj(q + q_add), k_proj(keys), v_proj(values)))`,

@@ -28,17 +28,38 @@ pub struct Matmul {
     pub a_add: Option<TensorId>,
 }
 
+/// EVA02's rotary embedding in [`linear_planes`]' epilogue (`HAS_ROPE` in
+/// `shaders/matmul.wgsl`), as [`super::rope::rope`] applies it: planes `0..planes`
+/// rotate their rows `start..start + count`, `cos` and `sin` [count, head_dim] f32.
+#[derive(Clone, Copy, Debug)]
+pub struct PlaneRope {
+    pub cos: TensorId,
+    pub sin: TensorId,
+    pub planes: usize,
+    pub start: usize,
+    pub heads: usize,
+}
+
+/// Whether [`linear_planes`] can rotate in its epilogue on core `v`: it needs each
+/// column's partner, which the tiled and cooperative cores hold and the plain one does
+/// not, and two more storage buffers than the GEMM's eight.
+pub fn rope_fits(ctx: &crate::gpu::GpuContext, v: Variant) -> bool {
+    v != Variant::Plain && ctx.limits.max_storage_buffers_per_shader_stage >= 10
+}
+
 /// `add`: the dtype of the tensor added to A, if any; `vec4`: whether A and B are read
-/// four at a time ([`gemm::reads_vec4`]).
+/// four at a time ([`gemm::reads_vec4`]); `rope`: [`PlaneRope`] in the epilogue.
 fn source(
     v: Variant,
     trans_b: bool,
     add: Option<DType>,
     (ta, tb, ty): (DType, DType, DType),
     vec4: (bool, bool),
+    rope: bool,
 ) -> ShaderSource {
     v.source("matmul", SHADER)
         .bool("TRANS_B", trans_b)
+        .bool("HAS_ROPE", rope)
         .bool("VEC_A", vec4.0)
         .bool("VEC_B", vec4.1)
         .bool("HAS_ADD", add.is_some())
@@ -71,10 +92,15 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                 for add in adds.into_iter().filter(|a| t || a.is_none()) {
                     for &va in gemm::vec4_choices(v) {
                         for &vb in gemm::vec4_choices(v) {
-                            let src = source(v, t, add, (ta, tb, ty), (va, vb));
+                            let src = source(v, t, add, (ta, tb, ty), (va, vb), false);
                             out.extend(gemm::with_every_epilogue(src));
                         }
                     }
+                }
+                // RoPE in EVA02's q, k, v: Linear layout, no embedding, tiled or coop.
+                if t && v != Variant::Plain {
+                    let src = source(v, t, None, (ta, tb, ty), (true, true), true);
+                    out.extend(gemm::with_every_epilogue(src));
                 }
             }
         }
@@ -149,6 +175,7 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         opt.a_add.map(|t| pb.dtype(t)),
         (pb.dtype(a), pb.dtype(b), ty),
         vec4,
+        false,
     ));
     let params = [
         m,
@@ -159,11 +186,16 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         m * n,
         0,
         batch,
+        0,
+        0,
+        0,
+        0,
     ];
     let mut binds = ep.binds(&params, a, b, c);
     binds.push(opt.a_add.map_or(Bind::Unused, Bind::Read));
     binds.push(gemm::vec4_bind(a, vec4.0));
     binds.push(gemm::vec4_bind(b, vec4.1));
+    binds.extend([Bind::Unused, Bind::Unused]); // no RoPE tables
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
     pb.count_flops(2 * batch * m * n * k);
     Ok(c)
@@ -174,7 +206,8 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
 /// dtype `out`. They are views of one [P * Mp, N] tensor, Mp >= M the least row count
 /// at which every plane starts at an offset the adapter binds; `bias` is [P, N].
 /// `a_add`: `(t, n)`, a tensor of `a`'s shape that planes `p < n` read added
-/// (`a' = a + t`; the others `a' = a`), or none.
+/// (`a' = a + t`; the others `a' = a`), or none. `rope`: rotated as [`PlaneRope`] says,
+/// where [`rope_fits`] (an error elsewhere), and only without `a_add`.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_planes(
     pb: &mut PlanBuilder,
@@ -184,6 +217,7 @@ pub fn linear_planes(
     bias: Option<TensorId>,
     out: DType,
     variant: Variant,
+    rope: Option<PlaneRope>,
 ) -> Result<Vec<TensorId>> {
     let (sa, sw) = (pb.shape(a).to_vec(), pb.shape(w).to_vec());
     let bad = |d: &str| shape_err("linear_planes", format!("a {sa:?}, w {sw:?}: {d}"));
@@ -206,6 +240,12 @@ pub fn linear_planes(
         None => (None, 0),
     };
     check_add(pb, "linear_planes", a, add)?;
+    let rope_params = match rope {
+        Some(r) => {
+            check_rope(pb, r, (m, n, planes), variant, add.is_some()).map_err(|e| bad(&e))?
+        }
+        None => [0; 4],
+    };
     let mp = pb.bindable_rows(m, n * out.size());
     let label = format!("matmul({}, {})", pb.short(a), pb.short(w));
     let c = pb.temp(&label, &[planes * mp, n], out);
@@ -216,18 +256,62 @@ pub fn linear_planes(
     let add_dtype = add.map(|t| pb.dtype(t));
     let vec4 = reads_vec4(pb, variant, (a, w), (n, k), true);
     let types = (pb.dtype(a), pb.dtype(w), out);
-    let src = ep.define(source(variant, true, add_dtype, types, vec4));
+    let src = ep.define(source(
+        variant,
+        true,
+        add_dtype,
+        types,
+        vec4,
+        rope.is_some(),
+    ));
     // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
-    let params = [m, n, k, 0, n * k, mp * n, n, added];
+    let mut params = vec![m, n, k, 0, n * k, mp * n, n, added];
+    params.extend(rope_params);
     let mut binds = ep.binds(&params, a, w, c);
     binds.push(add.map_or(Bind::Unused, Bind::Read));
     binds.push(gemm::vec4_bind(a, vec4.0));
     binds.push(gemm::vec4_bind(w, vec4.1));
+    let table =
+        |t: fn(&PlaneRope) -> TensorId| rope.as_ref().map_or(Bind::Unused, |r| Bind::Read(t(r)));
+    binds.extend([table(|r| r.cos), table(|r| r.sin)]);
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
     pb.count_flops(2 * planes * m * n * k);
     (0..planes)
         .map(|p| super::layout::slice_rows(pb, c, p * mp, m))
         .collect()
+}
+
+/// The params `rope` gives a [`linear_planes`] of (M, N, planes) on `v` (rope_below,
+/// rope_start, rope_count, head_dim), or why it cannot run there.
+fn check_rope(
+    pb: &PlanBuilder,
+    r: PlaneRope,
+    (m, n, planes): (usize, usize, usize),
+    v: Variant,
+    added: bool,
+) -> std::result::Result<[usize; 4], String> {
+    if !rope_fits(pb.ctx(), v) || added {
+        return Err(format!("RoPE in the epilogue needs a tiled or coop core with 10 storage buffers and no added input (got {v:?})"));
+    }
+    let ts = pb.shape(r.cos).to_vec();
+    let head_dim = n / r.heads.max(1);
+    let ok = r.heads > 0
+        && n.is_multiple_of(r.heads)
+        && head_dim.is_multiple_of(2)
+        && ts.len() == 2
+        && ts[1] == head_dim
+        && pb.shape(r.sin) == ts
+        && pb.dtype(r.cos) == DType::F32
+        && pb.dtype(r.sin) == DType::F32
+        && r.start + ts[0] <= m
+        && r.planes <= planes;
+    if !ok {
+        return Err(format!(
+            "RoPE tables {ts:?} ({} heads, rows {}.., {} planes) do not fit [{m}, {n}] x {planes}",
+            r.heads, r.start, r.planes
+        ));
+    }
+    Ok([r.planes, r.start, ts[0], head_dim])
 }
 
 /// Checks that `add`, if any, has `a`'s shape.
@@ -282,6 +366,7 @@ pub fn matmul_ref(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::rope::{eva02_tables, rope_ref};
     use crate::testing::{assert_close, fast_gemm_variants, gpu, run_plan, seed, Rng};
 
     /// Records, runs and compares one matmul; returns (rel_l2, max_abs).
@@ -496,7 +581,7 @@ mod tests {
         let wi = pb.constant("w", &w, DType::F16);
         let bi = pb.constant("bias", &bias, DType::F16);
         let pi = pi.map(|t| (t, added));
-        let outs = linear_planes(&mut pb, ai, pi, wi, Some(bi), DType::F16, v).unwrap();
+        let outs = linear_planes(&mut pb, ai, pi, wi, Some(bi), DType::F16, v, None).unwrap();
         assert_eq!(
             pb.len(),
             1,
@@ -549,6 +634,90 @@ mod tests {
         for v in fast_gemm_variants() {
             check_planes(v, 1025, 768, 768, 3, None, &mut rng);
         }
+    }
+
+    /// EVA02's q, k, v with RoPE in the epilogue: `m` tokens of `heads` x `head_dim`, the
+    /// first `rotated` planes rotated from token 1 on, against the reference matmul and
+    /// then the reference rotation per plane.
+    fn check_roped(v: Variant, m: usize, heads: usize, head_dim: usize, rotated: usize) {
+        let mut rng = Rng::new(seed());
+        let (n, k, planes) = (heads * head_dim, heads * head_dim, 3);
+        let a = rng.tensor(&[m, k], 1.0, DType::F16);
+        let w = rng.tensor(&[planes, n, k], 1.0 / (k as f32).sqrt(), DType::F16);
+        let bias = rng.tensor(&[planes, n], 0.5, DType::F16);
+        let grid = ((m - 1) as f64).sqrt() as usize;
+        let (cos, sin) = eva02_tables(grid, head_dim, 16.0, 1e4).unwrap();
+        let mut pb = PlanBuilder::new(gpu());
+        let ai = pb.input("a", &[m, k], DType::F16);
+        let wi = pb.constant("w", &w, DType::F16);
+        let bi = pb.constant("bias", &bias, DType::F16);
+        let (ci, si) = (
+            pb.constant("cos", &cos, DType::F32),
+            pb.constant("sin", &sin, DType::F32),
+        );
+        let rope = PlaneRope {
+            cos: ci,
+            sin: si,
+            planes: rotated,
+            start: 1,
+            heads,
+        };
+        let outs =
+            linear_planes(&mut pb, ai, None, wi, Some(bi), DType::F16, v, Some(rope)).unwrap();
+        assert_eq!(pb.len(), 1, "the rotation is in the GEMM's dispatch");
+        outs.iter().for_each(|&o| pb.keep(o));
+        let plan = pb.finish().unwrap();
+        plan.write(gpu(), ai, &a.data).unwrap();
+        plan.poison(gpu());
+        plan.run(gpu()).unwrap();
+        for (p, &o) in outs.iter().enumerate() {
+            let wp = HostTensor::new(&[n, k], w.data[p * n * k..][..n * k].to_vec());
+            let bp = HostTensor::new(&[n], bias.data[p * n..][..n].to_vec());
+            let mut want = matmul_ref(&a, &wp, true, Some(&bp), Activation::None, None);
+            if p < rotated {
+                want = rope_ref(&want, &cos, &sin, heads, 1);
+            }
+            let got = plan.read(gpu(), o).unwrap();
+            // One f16 rounding of the rotated output (the reference rotates in f32);
+            // the rotation's own f32 arithmetic adds ~1e-7.
+            let what = format!("{v:?} RoPE plane {p} of {planes} ({rotated} rotated), {m} tokens");
+            assert_close(&what, &got, &want, REL, 2e-2);
+        }
+    }
+
+    #[test]
+    fn linear_planes_rotate_q_and_k_in_the_epilogue() {
+        // A small grid (26 tokens: CLS + 5 x 5, 2 heads of 8; M and N off every tile) and
+        // EVA02's (1025 tokens, 12 heads of 64), on every core that holds the partner
+        // column; the plain core refuses.
+        for v in fast_gemm_variants() {
+            check_roped(v, 26, 2, 8, 2);
+            check_roped(v, 1025, 12, 64, 2);
+        }
+        let mut pb = PlanBuilder::new(gpu());
+        let a = pb.input("a", &[26, 16], DType::F16);
+        let w = pb.input("w", &[3, 16, 16], DType::F16);
+        let t = pb.input("t", &[25, 8], DType::F32);
+        let rope = PlaneRope {
+            cos: t,
+            sin: t,
+            planes: 2,
+            start: 1,
+            heads: 2,
+        };
+        let e = linear_planes(
+            &mut pb,
+            a,
+            None,
+            w,
+            None,
+            DType::F16,
+            Variant::Plain,
+            Some(rope),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("RoPE") && e.contains("Plain"), "{e}");
     }
 
     #[test]
