@@ -2,7 +2,7 @@
 // HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32, for the
 // batches below add_below (the planes of a stacked Linear that read it). With HAS_ROPE,
 // the batches below rope_below (q and k) get EVA02's rotary embedding after the bias, as
-// ops/rope.rs: rows rope_start.. rope_start + rope_count (tokens) rotate, pairs of
+// ops/rope.rs: rows rope_start..rope_start + rope_count (tokens) rotate, pairs of
 // columns (2i, 2i + 1) of each head (x0, x1) -> x0 cos - x1 sin, x1 cos + x0 sin; it
 // needs the partner column, so it runs on the tiled and coop cores only.
 // Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, VEC_A, VEC_B, HAS_ROPE: bool; ACT: u32
