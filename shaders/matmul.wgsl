@@ -1,12 +1,10 @@
 // Matmul on the GEMM core: C = act((A + A2) @ B + bias) + R, f32 accumulation. With
 // HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32, for the
-// batches below add_below (the planes of a stacked Linear that read it). With HAS_ROPE,
-// the batches below rope_below (q and k) get EVA02's rotary embedding after the bias, as
-// ops/rope.rs: rows rope_start..rope_start + rope_count (tokens) rotate, pairs of
-// columns (2i, 2i + 1) of each head (x0, x1) -> x0 cos - x1 sin, x1 cos + x0 sin; it
-// needs the partner column, so it runs on the tiled and coop cores only.
-// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, VEC_A, VEC_B, HAS_ROPE: bool; ACT: u32
-// (ACT_*); TA, TB, TY, TADD. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
+// batches below add_below (the planes of a stacked Linear that read it). After the bias,
+// `rotated` from the part that follows (matmul_rope.wgsl: EVA02's RoPE of q and k;
+// matmul_no_rope.wgsl: none).
+// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, VEC_A, VEC_B: bool; ACT: u32 (ACT_*);
+// TA, TB, TY, TADD. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
 
 struct Params {
     m: u32,
@@ -17,7 +15,7 @@ struct Params {
     c_bs: u32,  // batch stride of C and R
     bias_bs: u32,  // batch stride of the bias (0: one bias for every batch)
     add_below: u32,  // batches that read A + A2 (HAS_ADD)
-    rope_below: u32,  // batches rotated (HAS_ROPE)
+    rope_below: u32,  // batches rotated (matmul_rope.wgsl)
     rope_start: u32,  // first row rotated
     rope_count: u32,  // rows rotated
     head_dim: u32,
@@ -32,8 +30,6 @@ struct Params {
 @group(0) @binding(6) var<storage, read> a_add: array<TADD>;  // a's shape (HAS_ADD)
 @group(0) @binding(7) var<storage, read> a4: array<vec4<TA>>; // a (VEC_A)
 @group(0) @binding(8) var<storage, read> b4: array<vec4<TB>>; // b (VEC_B)
-@group(0) @binding(9) var<storage, read> cos_t: array<f32>;   // [rope_count, head_dim] (HAS_ROPE)
-@group(0) @binding(10) var<storage, read> sin_t: array<f32>;  // [rope_count, head_dim] (HAS_ROPE)
 
 const B_ALONG_K: bool = TRANS_B;
 
@@ -80,15 +76,7 @@ fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
     if (HAS_BIAS) {
         v += f32(bias[batch * p.bias_bs + n]);
     }
-    if (HAS_ROPE && batch < p.rope_below && m >= p.rope_start && m < p.rope_start + p.rope_count) {
-        var w = pair; // column n ^ 1 (N is even where HAS_ROPE)
-        if (HAS_BIAS) {
-            w += f32(bias[batch * p.bias_bs + (n ^ 1u)]);
-        }
-        let r = (m - p.rope_start) * p.head_dim + n % p.head_dim;
-        let rot = select(w, -w, n % 2u == 0u);
-        v = v * cos_t[r] + rot * sin_t[r];
-    }
+    v = rotated(batch, m, n, v, pair);
     v = activate(v, ACT);
     if (HAS_RES) {
         v += f32(res[i]);

@@ -37,6 +37,13 @@ impl ShaderSource {
         }
     }
 
+    /// Appends `part` (a whole WGSL file) after the parts so far: a piece a variant
+    /// chooses between (matmul's epilogue with or without RoPE).
+    pub fn part(mut self, part: &'static str) -> Self {
+        self.parts.push(part);
+        self
+    }
+
     /// Adds `enable NAME;` ahead of everything else.
     pub fn enable(mut self, name: &'static str) -> Self {
         self.enables.push(name);

@@ -14,6 +14,9 @@ use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/matmul.wgsl");
+/// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows [`SHADER`].
+const ROPE: &str = include_str!("../../shaders/matmul_rope.wgsl");
+const NO_ROPE: &str = include_str!("../../shaders/matmul_no_rope.wgsl");
 
 /// Options of [`matmul`].
 #[derive(Clone, Copy, Debug, Default)]
@@ -28,9 +31,10 @@ pub struct Matmul {
     pub a_add: Option<TensorId>,
 }
 
-/// EVA02's rotary embedding in [`linear_planes`]' epilogue (`HAS_ROPE` in
-/// `shaders/matmul.wgsl`), as [`super::rope::rope`] applies it: planes `0..planes`
-/// rotate their rows `start..start + count`, `cos` and `sin` [count, head_dim] f32.
+/// EVA02's rotary embedding in [`linear_planes`]' epilogue (`shaders/matmul_rope.wgsl`,
+/// with its two tables as bindings 9 and 10; other matmuls declare neither), as
+/// [`super::rope::rope`] applies it: planes `0..planes` rotate their rows
+/// `start..start + count`, `cos` and `sin` [count, head_dim] f32.
 #[derive(Clone, Copy, Debug)]
 pub struct PlaneRope {
     pub cos: TensorId,
@@ -58,8 +62,8 @@ fn source(
     rope: bool,
 ) -> ShaderSource {
     v.source("matmul", SHADER)
+        .part(if rope { ROPE } else { NO_ROPE })
         .bool("TRANS_B", trans_b)
-        .bool("HAS_ROPE", rope)
         .bool("VEC_A", vec4.0)
         .bool("VEC_B", vec4.1)
         .bool("HAS_ADD", add.is_some())
@@ -195,7 +199,6 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     binds.push(opt.a_add.map_or(Bind::Unused, Bind::Read));
     binds.push(gemm::vec4_bind(a, vec4.0));
     binds.push(gemm::vec4_bind(b, vec4.1));
-    binds.extend([Bind::Unused, Bind::Unused]); // no RoPE tables
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
     pb.count_flops(2 * batch * m * n * k);
     Ok(c)
@@ -271,9 +274,9 @@ pub fn linear_planes(
     binds.push(add.map_or(Bind::Unused, Bind::Read));
     binds.push(gemm::vec4_bind(a, vec4.0));
     binds.push(gemm::vec4_bind(w, vec4.1));
-    let table =
-        |t: fn(&PlaneRope) -> TensorId| rope.as_ref().map_or(Bind::Unused, |r| Bind::Read(t(r)));
-    binds.extend([table(|r| r.cos), table(|r| r.sin)]);
+    if let Some(r) = rope {
+        binds.extend([Bind::Read(r.cos), Bind::Read(r.sin)]);
+    }
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
     pb.count_flops(2 * planes * m * n * k);
     (0..planes)
