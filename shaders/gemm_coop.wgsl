@@ -1,6 +1,7 @@
 // Cooperative-matrix GEMM core: the interface of gemm.wgsl (dims, load_a, load_b,
 // store_c, B_ALONG_K; load_a4, load_b4 under VEC_A, VEC_B), whose checked_a / checked_b
-// it uses, so matmul, conv2d and conv_transpose run on it unchanged. Needs `enable wgpu_cooperative_matrix;`.
+// it uses, so matmul, conv2d and conv_transpose run on it unchanged.
+// Needs `enable wgpu_cooperative_matrix;`.
 // Defines (chosen at plan time from the adapter, never assumed):
 //   CS: u32   edge of the square coop tile (8 or 16)
 //   SG: u32   the adapter's fixed subgroup size; a workgroup is 4 subgroups, 4 SG invocations

@@ -25,6 +25,19 @@ pub struct Roped<'a, T> {
     pub start: usize,
 }
 
+/// `outs` with its first `rope.planes` tensors rotated by [`Backend::ropes`]: what
+/// [`Backend::linears_roped`] does after the linears where the rotation is not fused.
+pub(crate) fn rope_first<B: Backend + ?Sized>(
+    be: &mut B,
+    mut outs: Vec<B::T>,
+    rope: Roped<'_, B::T>,
+) -> Result<Vec<B::T>> {
+    let xs: Vec<&B::T> = outs[..rope.planes].iter().collect();
+    let rotated = be.ropes(&xs, rope.cos, rope.sin, rope.heads, rope.start)?;
+    outs.splice(..rope.planes, rotated);
+    Ok(outs)
+}
+
 /// Options of a convolution through the backend.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvSpec {
@@ -222,11 +235,8 @@ pub trait Backend {
         out: Option<DType>,
         rope: Roped<'_, Self::T>,
     ) -> Result<Vec<Self::T>> {
-        let mut outs = self.linears(x, None, layers, out)?;
-        let rotated: Vec<&Self::T> = outs[..rope.planes].iter().collect();
-        let rotated = self.ropes(&rotated, rope.cos, rope.sin, rope.heads, rope.start)?;
-        outs.splice(..rope.planes, rotated);
-        Ok(outs)
+        let outs = self.linears(x, None, layers, out)?;
+        rope_first(self, outs, rope)
     }
     fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
     fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;

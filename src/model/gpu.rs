@@ -5,7 +5,7 @@ use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
-use super::backend::{Backend, ConvSpec, Roped};
+use super::backend::{rope_first, Backend, ConvSpec, Roped};
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
@@ -457,13 +457,10 @@ impl Backend for GpuBackend<'_, '_> {
         out: Option<DType>,
         rope: Roped<'_, TensorId>,
     ) -> Result<Vec<TensorId>> {
-        let (mut outs, rotated) = self.stacked_linears(x, None, layers, out, Some(rope))?;
-        if !rotated {
-            let xs: Vec<&TensorId> = outs[..rope.planes].iter().collect();
-            let r = self.ropes(&xs, rope.cos, rope.sin, rope.heads, rope.start)?;
-            outs.splice(..rope.planes, r);
+        match self.stacked_linears(x, None, layers, out, Some(rope))? {
+            (outs, true) => Ok(outs),
+            (outs, false) => rope_first(self, outs, rope),
         }
-        Ok(outs)
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {

@@ -109,8 +109,8 @@ impl Variant {
     }
 }
 
-/// Whether the tiled or cooperative core reads `t`, an operand whose contiguous dim (K, or N for a B
-/// stored [K, N]) is `len`, four elements at a time (`VEC_A` / `VEC_B` in
+/// Whether the tiled or cooperative core reads `t`, an operand whose contiguous dim (K,
+/// or N for a B stored [K, N]) is `len`, four elements at a time (`VEC_A` / `VEC_B` in
 /// `shaders/gemm.wgsl`): where `len` is a multiple of 4, so every run of four starts a
 /// vec4, and `t` starts 16-byte aligned. The plain core reads singly.
 pub(crate) fn reads_vec4(pb: &PlanBuilder, v: Variant, t: TensorId, len: usize) -> bool {
