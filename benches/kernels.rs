@@ -24,7 +24,7 @@ use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
 use otdrive::ops::layer_norm::{layer_norm, layer_norm_with, swiglu_layer_norm};
 use otdrive::ops::layout::copy_of;
-use otdrive::ops::matmul::{linear_planes, matmul, Matmul};
+use otdrive::ops::matmul::{linear_planes, matmul, Matmul, Prologue};
 use otdrive::ops::resize::{resize, Mode};
 use otdrive::ops::softmax::{softmax, softmax_with};
 use otdrive::ops::RowKernel;
@@ -115,7 +115,7 @@ fn gemm_cases() -> Vec<GemmCase> {
             flops: 2.0 * 1025.0 * 768.0 * 3.0 * 768.0,
             build: |pb, r, v| {
                 let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[3, 768, 768]));
-                linear_planes(pb, x, None, w, None, F16, v, None).unwrap()[2]
+                linear_planes(pb, x, Prologue::None, w, None, F16, v, None).unwrap()[2]
             },
         },
         GemmCase {

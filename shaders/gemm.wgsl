@@ -16,12 +16,24 @@
 // load_a4 and load_b4 are called only with VEC_A / VEC_B, and only where all four
 // elements are in range: the kernel sets VEC_A only where K % 4 == 0, VEC_B only where
 // the contiguous dim of B is a multiple of 4.
+//   fn begin_rows(batch: u32, m0: u32, rows: u32, t: u32, wg: u32)
+//                                                // prologue: every invocation t < wg of a
+//                                                // workgroup calls it once, before the
+//                                                // first load_a, for the workgroup's rows
+//                                                // m0..m0 + rows (m0 a multiple of rows,
+//                                                // rows <= 64); a workgroup barrier
+//                                                // follows. Empty where A needs nothing
+//                                                // (matmul's row norm fills it).
 // The batch is workgroup_id.z. Accumulation is f32.
 
 // Plain: one invocation per output element. Grid: (ceil(N/16), ceil(M/16), batch).
 @compute @workgroup_size(16, 16)
-fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>) {
+fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>,
+              @builtin(workgroup_id) wid: vec3<u32>,
+              @builtin(local_invocation_index) t: u32) {
     let d = dims();
+    begin_rows(gid.z, wid.y * 16u, 16u, t, 256u);
+    workgroupBarrier();
     let n = gid.x;
     let m = gid.y;
     if (m >= d.x || n >= d.y) {
@@ -53,6 +65,8 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let m0 = wid.y * TILE_M;
     let n0 = wid.x * TILE_N;
     let t = lid.y * 8u + lid.x;
+    begin_rows(batch, m0, TILE_M, t, 64u);
+    workgroupBarrier();
     var acc: array<vec4<f32>, 16>; // [row r][half h] = acc[2 r + h]
     for (var k0 = 0u; k0 < d.z; k0 += TILE_K) {
         if (VEC_A) {

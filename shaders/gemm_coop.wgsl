@@ -1,6 +1,6 @@
 // Cooperative-matrix GEMM core: the interface of gemm.wgsl (dims, load_a, load_b,
-// store_c, B_ALONG_K; load_a4, load_b4 under VEC_A, VEC_B), whose checked_a / checked_b
-// it uses, so matmul, conv2d and conv_transpose run on it unchanged.
+// store_c, begin_rows, B_ALONG_K; load_a4, load_b4 under VEC_A, VEC_B), whose
+// checked_a / checked_b it uses, so matmul, conv2d and conv_transpose run on it unchanged.
 // Needs `enable wgpu_cooperative_matrix;`.
 // Defines (chosen at plan time from the adapter, never assumed):
 //   CS: u32   edge of the square coop tile (8 or 16)
@@ -46,6 +46,8 @@ fn gemm_coop(
     let n0 = wid.x * CB_N;
     let qm = (sg / 2u) * QUAD;
     let qn = (sg % 2u) * QUAD;
+    begin_rows(batch, m0, CB_M, t, WG);
+    workgroupBarrier();
     var acc: array<CC, AT * AT>;                            // [i][j] = acc[i * AT + j]
     for (var i = 0u; i < AT * AT; i++) {
         acc[i] = CC();

@@ -1,10 +1,12 @@
-// Matmul on the GEMM core: C = act((A + A2) @ B + bias) + R, f32 accumulation. With
-// HAS_ADD, A2 (a position embedding) is added to A as the core reads it, in f32, for the
-// batches below add_below (the planes of a stacked Linear that read it). After the bias,
-// `rotated` from the part that follows (matmul_rope.wgsl: EVA02's RoPE of q and k;
-// matmul_no_rope.wgsl: none).
-// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, VEC_A, VEC_B: bool; ACT: u32 (ACT_*);
-// TA, TB, TY, TADD. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
+// Matmul on the GEMM core: C = act(A' @ B + bias) + R, f32 accumulation. A' is A as the
+// core reads it, in f32: with HAS_ADD, A + A2 (a position embedding) for the batches below
+// add_below (the planes of a stacked Linear that read it); with GATED, silu(A) * A2
+// (SwiGLU's product); then `normed` from the part that follows this file. After the bias,
+// `rotated` from the part after that. Parts:
+//   matmul_norm.wgsl (each row of A' LayerNorm-ed as it is read) or matmul_no_norm.wgsl;
+//   matmul_rope.wgsl (EVA02's RoPE of q and k) or matmul_no_rope.wgsl.
+// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, GATED, VEC_A, VEC_B: bool; ACT: u32
+// (ACT_*); TA, TB, TY, TA2. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
 
 struct Params {
     m: u32,
@@ -19,6 +21,7 @@ struct Params {
     rope_start: u32,  // first row rotated
     rope_count: u32,  // rows rotated
     head_dim: u32,
+    ln_eps: f32,  // the row norm's epsilon (matmul_norm.wgsl)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -27,7 +30,7 @@ struct Params {
 @group(0) @binding(3) var<storage, read> bias: array<TB>;     // [batch?, N]
 @group(0) @binding(4) var<storage, read> res: array<TY>;      // [batch, M, N]
 @group(0) @binding(5) var<storage, read_write> c: array<TY>;  // [batch, M, N]
-@group(0) @binding(6) var<storage, read> a_add: array<TADD>;  // a's shape (HAS_ADD)
+@group(0) @binding(6) var<storage, read> a2: array<TA2>;      // a's shape (HAS_ADD, GATED)
 @group(0) @binding(7) var<storage, read> a4: array<vec4<TA>>; // a (VEC_A)
 @group(0) @binding(8) var<storage, read> b4: array<vec4<TB>>; // b (VEC_B)
 
@@ -37,23 +40,42 @@ fn dims() -> vec3<u32> {
     return vec3<u32>(p.m, p.n, p.k);
 }
 
-fn load_a(batch: u32, m: u32, k: u32) -> f32 {
+// A[m, k] before the row norm.
+fn raw_a(batch: u32, m: u32, k: u32) -> f32 {
     let i = batch * p.a_bs + m * p.k + k;
+    let v = f32(a[i]);
     if (HAS_ADD && batch < p.add_below) {
-        return f32(a[i]) + f32(a_add[i]);
+        return v + f32(a2[i]);
     }
-    return f32(a[i]);
-}
-
-// A[m, k..k + 4]: a row of A starts at a multiple of 4 where VEC_A.
-fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
-    let i = batch * p.a_bs + m * p.k + k;
-    let v = vec4<f32>(a4[i / 4u]);
-    if (HAS_ADD && batch < p.add_below) {
-        return v + vec4<f32>(
-            f32(a_add[i]), f32(a_add[i + 1u]), f32(a_add[i + 2u]), f32(a_add[i + 3u]));
+    if (GATED) {
+        return silu(v) * f32(a2[i]);
     }
     return v;
+}
+
+// A[m, k..k + 4] before the row norm: a row of A starts at a multiple of 4 where VEC_A.
+fn raw_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
+    let i = batch * p.a_bs + m * p.k + k;
+    let v = vec4<f32>(a4[i / 4u]);
+    if (GATED) {
+        return vec4<f32>(silu(v.x), silu(v.y), silu(v.z), silu(v.w)) * a2_4(i);
+    }
+    if (HAS_ADD && batch < p.add_below) {
+        return v + a2_4(i);
+    }
+    return v;
+}
+
+fn a2_4(i: u32) -> vec4<f32> {
+    return vec4<f32>(f32(a2[i]), f32(a2[i + 1u]), f32(a2[i + 2u]), f32(a2[i + 3u]));
+}
+
+fn load_a(batch: u32, m: u32, k: u32) -> f32 {
+    return normed(m, k, raw_a(batch, m, k));
+}
+
+fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
+    return normed4(m, k, raw_a4(batch, m, k));
 }
 
 fn load_b4(batch: u32, k: u32, n: u32) -> vec4<f32> {

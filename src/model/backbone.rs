@@ -6,9 +6,8 @@
 //! - outputs: `cls` [1, embed], `tokens` [G*G, embed], and `feature`, the patch tokens of
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
-use super::backend::Roped;
-use super::backend::{Backend, ConvSpec};
-use super::layers::{linear, linears_roped_to, linears_to, norm_to, swiglu_norm_to, Bias};
+use super::backend::{After, Backend, ConvSpec, Roped};
+use super::layers::{linear, norm_to, normed_linear, normed_linears_to, Bias, Norm};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -96,7 +95,16 @@ fn block<B: Backend>(
     } else {
         DType::F16
     });
-    let h = norm_to(be, x, &format!("{blk}.norm1"), eps, gin)?;
+    let (n1, n2) = (format!("{blk}.norm1"), format!("{blk}.norm2"));
+    let (inner_ln, ffn_ln) = (
+        format!("{blk}.attn.inner_attn_ln"),
+        format!("{blk}.mlp.ffn_ln"),
+    );
+    // Each norm feeds one GEMM only, which normalises as it reads (Backend::normed_linears).
+    let norm = |name| Norm {
+        out: gin,
+        ..Norm::named(name, eps)
+    };
     let attn = |p: &str| format!("{blk}.attn.{p}");
     let (qb, vb) = (attn("q_bias"), attn("v_bias"));
     // q and k rotated from token 1 on (CLS is not).
@@ -107,41 +115,33 @@ fn block<B: Backend>(
         heads: b.heads,
         start: 1,
     };
-    let qkv = linears_roped_to(
+    let qkv = normed_linears_to(
         be,
-        &h,
+        x,
+        norm(&n1),
         &[
             (&attn("q_proj"), Bias::Named(&qb)),
             (&attn("k_proj"), Bias::None),
             (&attn("v_proj"), Bias::Named(&vb)),
         ],
+        After::Roped(roped),
         inner,
-        roped,
     )?;
     let [q, k, v] = array(qkv);
     let a = be.attention(&q, &k, &v, b.heads, (c.head_dim() as f32).powf(-0.5), None)?;
-    let a = norm_to(be, &a, &format!("{blk}.attn.inner_attn_ln"), eps, gin)?;
-    let x = linear(
-        be,
-        &a,
-        &format!("{blk}.attn.proj"),
-        Bias::Own,
-        Activation::None,
-        Some(x),
-    )?;
-    let h = norm_to(be, &x, &format!("{blk}.norm2"), eps, gin)?;
+    let proj = attn("proj");
+    let none = Activation::None;
+    let x = normed_linear(be, &a, norm(&inner_ln), (&proj, Bias::Own), none, Some(x))?;
     let (w1, w2) = (format!("{blk}.mlp.w1"), format!("{blk}.mlp.w2"));
-    let gates = linears_to(be, &h, None, &[(&w1, Bias::Own), (&w2, Bias::Own)], inner)?;
+    let layers = [(&w1[..], Bias::Own), (&w2[..], Bias::Own)];
+    let gates = normed_linears_to(be, &x, norm(&n2), &layers, After::Linears, inner)?;
     let [g1, g2] = array(gates);
-    let g = swiglu_norm_to(be, (&g1, &g2), &format!("{blk}.mlp.ffn_ln"), eps, gin)?;
-    linear(
-        be,
-        &g,
-        &format!("{blk}.mlp.w3"),
-        Bias::Own,
-        Activation::None,
-        Some(&x),
-    )
+    let w3 = format!("{blk}.mlp.w3");
+    let ffn = Norm {
+        gate: Some(&g2),
+        ..norm(&ffn_ln)
+    };
+    normed_linear(be, &g1, ffn, (&w3, Bias::Own), none, Some(&x))
 }
 
 /// Runs the backbone under `prefix` on `image` and dumps `{branch}.cls`,

@@ -38,6 +38,71 @@ pub(crate) fn rope_first<B: Backend + ?Sized>(
     Ok(outs)
 }
 
+/// The LayerNorm [`Backend::normed_linears`] applies to its input first: over the last
+/// axis with `gamma`, `beta` and `eps`, of `silu(x) * gate` (SwiGLU) where `gate` is
+/// given. `out`: the norm's output dtype on the GPU where the norm is written out rather
+/// than fused (else `x`'s); it is also the dtype the GEMM core is chosen for.
+#[derive(Clone, Copy, Debug)]
+pub struct NormIn<'a, T> {
+    pub gamma: &'a T,
+    pub beta: &'a T,
+    pub eps: f32,
+    pub gate: Option<&'a T>,
+    pub out: Option<DType>,
+}
+
+/// The Linear layers [`Backend::normed_linears`] runs on the normalised input.
+#[derive(Clone, Copy, Debug)]
+pub enum After<'a, T> {
+    /// [`Backend::linears`]: no embedding, activation or residual.
+    Linears,
+    /// [`Backend::linears_roped`].
+    Roped(Roped<'a, T>),
+    /// One layer as [`Backend::linear`], with its activation and residual.
+    Linear {
+        act: Activation,
+        residual: Option<&'a T>,
+    },
+}
+
+/// The norm, then the layers: what [`Backend::normed_linears`] does where the norm is not
+/// fused into the GEMM.
+pub(crate) fn norm_first<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    n: NormIn<'_, B::T>,
+    layers: &[(String, Option<String>)],
+    after: After<'_, B::T>,
+    out: Option<DType>,
+) -> Result<Vec<B::T>> {
+    let h = match n.gate {
+        Some(g) => be.swiglu_layer_norm(x, g, n.gamma, n.beta, n.eps, n.out)?,
+        None => be.layer_norm(x, n.gamma, n.beta, n.eps, n.out)?,
+    };
+    match after {
+        After::Linears => be.linears(&h, None, layers, out),
+        After::Roped(rope) => be.linears_roped(&h, layers, out, rope),
+        After::Linear { act, residual } => {
+            let (w, b) = one_layer(layers)?;
+            let w = be.weight(w)?;
+            let b = b.map(|b| be.weight(b)).transpose()?;
+            Ok(vec![be.linear(&h, &w, b.as_ref(), act, residual, out)?])
+        }
+    }
+}
+
+/// The weight and bias names of [`After::Linear`]'s one layer, an error for any other
+/// count.
+pub(crate) fn one_layer(layers: &[(String, Option<String>)]) -> Result<(&str, Option<&str>)> {
+    match layers {
+        [(w, b)] => Ok((w, b.as_deref())),
+        _ => Err(crate::error::Error::Plan(format!(
+            "a Linear layer with an activation or residual after a norm takes one layer, got {}",
+            layers.len()
+        ))),
+    }
+}
+
 /// Options of a convolution through the backend.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvSpec {
@@ -237,6 +302,20 @@ pub trait Backend {
     ) -> Result<Vec<Self::T>> {
         let outs = self.linears(x, None, layers, out)?;
         rope_first(self, outs, rope)
+    }
+    /// `after`'s Linear layers (outputs `out` on the GPU, as there) of `norm` applied to
+    /// `x`: the pre-norm blocks' norm feeding q, k, v, the MLP or a projection. The GPU
+    /// plan normalises the rows as the GEMM reads them where it can
+    /// ([`crate::ops::matmul::RowNorm`]), so the norm's output never goes to memory.
+    fn normed_linears(
+        &mut self,
+        x: &Self::T,
+        norm: NormIn<'_, Self::T>,
+        layers: &[(String, Option<String>)],
+        after: After<'_, Self::T>,
+        out: Option<DType>,
+    ) -> Result<Vec<Self::T>> {
+        norm_first(self, x, norm, layers, after, out)
     }
     fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
     fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;

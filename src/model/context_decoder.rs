@@ -12,8 +12,8 @@
 //! Attention: q/k/v projections without bias, `proj` with bias, scale head_dim^-0.5.
 //! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
 
-use super::backend::Backend;
-use super::layers::{linear, linears_to, norm, Bias};
+use super::backend::{After, Backend};
+use super::layers::{linear, linears_to, norm, normed_linear, normed_linears_to, Bias, Norm};
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -49,13 +49,14 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
-/// `x + proj(attention(q_proj(q), k_proj(kv), v_proj(kv)))`; `kv`: `None` where it is
-/// `q` itself (self-attention). Projections of one input run as one [`linears_to`].
+/// `x + proj(attention(q_proj(h), k_proj(kv), v_proj(kv)))`, `h` the norm `n` of `x`;
+/// `kv`: `None` where it is `h` itself (self-attention). Projections of one input run as
+/// one GEMM, the norm fused into the one that reads `h`.
 fn attend<B: Backend>(
     be: &mut B,
     c: &Config,
     name: &str,
-    q: &B::T,
+    n: Norm<'_, B::T>,
     kv: Option<&B::T>,
     x: &B::T,
 ) -> Result<B::T> {
@@ -65,24 +66,16 @@ fn attend<B: Backend>(
         format!("{name}.k_proj"),
         format!("{name}.v_proj"),
     );
-    let (k, v) = (&k_proj[..], &v_proj[..]);
+    let (q, k, v) = (
+        (&q_proj[..], Bias::None),
+        (&k_proj[..], Bias::None),
+        (&v_proj[..], Bias::None),
+    );
     let mut p = match kv {
-        None => linears_to(
-            be,
-            q,
-            None,
-            &[(&q_proj, Bias::None), (k, Bias::None), (v, Bias::None)],
-            None,
-        )?,
+        None => normed_linears_to(be, x, n, &[q, k, v], After::Linears, None)?,
         Some(kv) => {
-            let mut p = linears_to(be, q, None, &[(&q_proj, Bias::None)], None)?;
-            p.extend(linears_to(
-                be,
-                kv,
-                None,
-                &[(k, Bias::None), (v, Bias::None)],
-                None,
-            )?);
+            let mut p = normed_linears_to(be, x, n, &[q], After::Linears, None)?;
+            p.extend(linears_to(be, kv, None, &[k, v], None)?);
             p
         }
     };
@@ -118,57 +111,50 @@ pub fn forward<B: Backend>(
     visual: &B::T,
 ) -> Result<B::T> {
     let eps = c.context.ln_eps;
-    let m = norm(be, visual, &format!("{prefix}.memory_proj.0"), eps)?;
-    let m = linear(
+    let none = Activation::None;
+    let (m0, t0, o0) = (
+        format!("{prefix}.memory_proj.0"),
+        format!("{prefix}.text_proj.0"),
+        format!("{prefix}.out_proj.0"),
+    );
+    let (m1, t1, o1) = (
+        format!("{prefix}.memory_proj.1"),
+        format!("{prefix}.text_proj.1"),
+        format!("{prefix}.out_proj.1"),
+    );
+    let m = normed_linear(
         be,
-        &m,
-        &format!("{prefix}.memory_proj.1"),
-        Bias::Own,
-        Activation::None,
+        visual,
+        Norm::named(&m0, eps),
+        (&m1, Bias::Own),
+        none,
         None,
     )?;
     let m = norm(be, &m, &format!("{prefix}.memory_proj.2"), eps)?;
     let mem = be.cast(&m, DType::F32)?; // the text side runs in f32
-    let x = norm(be, text, &format!("{prefix}.text_proj.0"), eps)?;
-    let mut x = linear(
+    let mut x = normed_linear(
         be,
-        &x,
-        &format!("{prefix}.text_proj.1"),
-        Bias::Own,
-        Activation::None,
+        text,
+        Norm::named(&t0, eps),
+        (&t1, Bias::Own),
+        none,
         None,
     )?;
     for i in 0..c.context.layers {
         let l = format!("{prefix}.decoder.{i}");
-        let h = norm(be, &x, &format!("{l}.norm1"), eps)?;
-        x = attend(be, c, &format!("{l}.self_attn"), &h, None, &x)?;
-        let h = norm(be, &x, &format!("{l}.norm2"), eps)?;
-        x = attend(be, c, &format!("{l}.cross_attn"), &h, Some(&mem), &x)?;
-        let h = norm(be, &x, &format!("{l}.norm3"), eps)?;
-        let h = linear(
-            be,
-            &h,
-            &format!("{l}.mlp.0"),
-            Bias::Own,
-            Activation::Gelu,
-            None,
-        )?;
-        x = linear(
-            be,
-            &h,
-            &format!("{l}.mlp.3"),
-            Bias::Own,
-            Activation::None,
-            Some(&x),
-        )?;
+        let (n1, n2, n3) = (
+            format!("{l}.norm1"),
+            format!("{l}.norm2"),
+            format!("{l}.norm3"),
+        );
+        let sa = format!("{l}.self_attn");
+        x = attend(be, c, &sa, Norm::named(&n1, eps), None, &x)?;
+        let ca = format!("{l}.cross_attn");
+        x = attend(be, c, &ca, Norm::named(&n2, eps), Some(&mem), &x)?;
+        let (fc, proj) = (format!("{l}.mlp.0"), format!("{l}.mlp.3"));
+        let gelu = Activation::Gelu;
+        let h = normed_linear(be, &x, Norm::named(&n3, eps), (&fc, Bias::Own), gelu, None)?;
+        x = linear(be, &h, &proj, Bias::Own, none, Some(&x))?;
     }
-    let x = norm(be, &x, &format!("{prefix}.out_proj.0"), eps)?;
-    linear(
-        be,
-        &x,
-        &format!("{prefix}.out_proj.1"),
-        Bias::Own,
-        Activation::None,
-        None,
-    )
+    normed_linear(be, &x, Norm::named(&o0, eps), (&o1, Bias::Own), none, None)
 }

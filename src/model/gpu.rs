@@ -5,7 +5,7 @@ use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
-use super::backend::{rope_first, Backend, ConvSpec, Roped};
+use super::backend::{norm_first, one_layer, rope_first, After, Backend, ConvSpec, NormIn, Roped};
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
@@ -17,6 +17,7 @@ use crate::ops::d2nt::{self, Intrinsics, Version};
 use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary, unary, Binary, Unary};
 use crate::ops::gemm::{Epilogue, Variant};
+use crate::ops::matmul::Prologue;
 use crate::ops::preprocess::{self, NormalLayout};
 use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
@@ -156,13 +157,13 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         Ok(self.pb.import(&stack_key(&names), t))
     }
 
-    /// [`Backend::linears`]: layers of one shape as one [`matmul::linear_planes`]. With
-    /// `rope`, rotates in that GEMM's epilogue where it can; returns the outputs and
-    /// whether they were rotated.
+    /// [`Backend::linears`]: layers of one shape as one [`matmul::linear_planes`], reading
+    /// `x` through `prologue` ([`Prologue::Add`]'s count is of layers) as a GEMM operand
+    /// of dtype `reads` (for the choice of core). With `rope`, rotates in that GEMM's
+    /// epilogue where it can; returns the outputs and whether they were rotated.
     fn stacked_linears(
         &mut self,
-        x: &TensorId,
-        add: Option<(&TensorId, usize)>,
+        (x, prologue, reads): (&TensorId, Prologue, DType),
         layers: &[(String, Option<String>)],
         out: Option<DType>,
         rope: Option<Roped<'_, TensorId>>,
@@ -182,10 +183,13 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         let mut rotated = false;
         for group in groups {
             // Of this group's layers, those among the first `n` read the added input.
-            let add = add.and_then(|(a, n)| {
-                let n = n.saturating_sub(outs.len()).min(group.len());
-                (n > 0).then_some((*a, n))
-            });
+            let prologue = match prologue {
+                Prologue::Add(a, n) => match n.saturating_sub(outs.len()).min(group.len()) {
+                    0 => Prologue::None,
+                    n => Prologue::Add(a, n),
+                },
+                p => p,
+            };
             let ws: Vec<Option<&str>> = group.iter().map(|(w, _)| Some(w.as_str())).collect();
             let bs: Vec<Option<&str>> = group.iter().map(|(_, b)| b.as_deref()).collect();
             let w = self.stacked_import(ws)?;
@@ -193,7 +197,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
                 true => Some(self.stacked_import(bs)?),
                 false => None,
             };
-            let variant = self.matmul_variant(*x, w);
+            let variant = self.matmul_variant(*x, reads, w);
             // The rotation goes into the first group's epilogue where that group holds
             // the rotated layers and its core can ([`matmul::rope_fits`]).
             let plane_rope = rope
@@ -213,7 +217,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             outs.extend(matmul::linear_planes(
                 &mut self.pb,
                 *x,
-                add,
+                prologue,
                 w,
                 b,
                 out,
@@ -229,12 +233,13 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
     }
 
-    /// The GEMM core of a matmul or Linear layer with input `a`: [`Self::gemm_variant`]
+    /// The GEMM core of a matmul or Linear layer with input `a` read as dtype `reads`
+    /// (`a`'s own, or a norm's output fused into the GEMM): [`Variant::for_operands`]
     /// for its rows (every axis but the last).
-    fn matmul_variant(&self, a: TensorId, b: TensorId) -> Variant {
+    fn matmul_variant(&self, a: TensorId, reads: DType, b: TensorId) -> Variant {
         let s = self.pb.shape(a);
         let rows = s[..s.len() - 1].iter().product();
-        self.gemm_variant(a, b).for_rows(rows)
+        Variant::for_operands(self.pb.ctx(), reads, self.pb.dtype(b)).for_rows(rows)
     }
 
     /// Takes the weights' device copies from `shared` (uploading what it lacks), for
@@ -424,7 +429,7 @@ impl Backend for GpuBackend<'_, '_> {
             act,
             residual: residual.copied(),
         };
-        let variant = self.matmul_variant(*x, *w);
+        let variant = self.matmul_variant(*x, self.pb.dtype(*x), *w);
         let out = out.or(residual.map(|r| self.pb.dtype(*r)));
         matmul::matmul(
             &mut self.pb,
@@ -435,7 +440,7 @@ impl Backend for GpuBackend<'_, '_> {
                 epilogue,
                 out,
                 variant,
-                a_add: None,
+                prologue: Prologue::None,
             },
         )
     }
@@ -447,7 +452,9 @@ impl Backend for GpuBackend<'_, '_> {
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        Ok(self.stacked_linears(x, add, layers, out, None)?.0)
+        let prologue = add.map_or(Prologue::None, |(a, n)| Prologue::Add(*a, n));
+        let reads = (x, prologue, self.pb.dtype(*x));
+        Ok(self.stacked_linears(reads, layers, out, None)?.0)
     }
 
     fn linears_roped(
@@ -457,14 +464,66 @@ impl Backend for GpuBackend<'_, '_> {
         out: Option<DType>,
         rope: Roped<'_, TensorId>,
     ) -> Result<Vec<TensorId>> {
-        match self.stacked_linears(x, None, layers, out, Some(rope))? {
+        let reads = (x, Prologue::None, self.pb.dtype(*x));
+        match self.stacked_linears(reads, layers, out, Some(rope))? {
             (outs, true) => Ok(outs),
             (outs, false) => rope_first(self, outs, rope),
         }
     }
 
+    fn normed_linears(
+        &mut self,
+        x: &TensorId,
+        norm: NormIn<'_, TensorId>,
+        layers: &[(String, Option<String>)],
+        after: After<'_, TensorId>,
+        out: Option<DType>,
+    ) -> Result<Vec<TensorId>> {
+        if !matmul::norm_fits(self.pb.ctx()) {
+            return norm_first(self, x, norm, layers, after, out);
+        }
+        let prologue = Prologue::Norm(matmul::RowNorm {
+            gamma: *norm.gamma,
+            beta: *norm.beta,
+            eps: norm.eps,
+            gate: norm.gate.copied(),
+        });
+        // The GEMM reads what the norm would have written.
+        let reads = norm.out.unwrap_or(self.pb.dtype(*x));
+        let a = (x, prologue, reads);
+        match after {
+            After::Linears => Ok(self
+                .stacked_linears(a, layers, out.or(Some(reads)), None)?
+                .0),
+            After::Roped(rope) => {
+                match self.stacked_linears(a, layers, out.or(Some(reads)), Some(rope))? {
+                    (outs, true) => Ok(outs),
+                    (outs, false) => rope_first(self, outs, rope),
+                }
+            }
+            After::Linear { act, residual } => {
+                let (w, b) = one_layer(layers)?;
+                let w = self.weight(w)?;
+                let bias = b.map(|b| self.weight(b)).transpose()?;
+                let opt = matmul::Matmul {
+                    trans_b: true,
+                    epilogue: Epilogue {
+                        bias,
+                        act,
+                        residual: residual.copied(),
+                    },
+                    // As Backend::linear: the residual's dtype, else the input's.
+                    out: out.or(residual.map(|r| self.pb.dtype(*r))).or(Some(reads)),
+                    variant: self.matmul_variant(*x, reads, w),
+                    prologue,
+                };
+                Ok(vec![matmul::matmul(&mut self.pb, *x, w, &opt)?])
+            }
+        }
+    }
+
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {
-        let variant = self.matmul_variant(*a, *b);
+        let variant = self.matmul_variant(*a, self.pb.dtype(*a), *b);
         let opt = matmul::Matmul {
             variant,
             ..Default::default()

@@ -1,6 +1,6 @@
 //! Named layers on top of [`Backend`]: a LayerNorm or Linear found by its weights' names.
 
-use super::backend::{Backend, Roped};
+use super::backend::{After, Backend, NormIn};
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::tensor::DType;
@@ -22,17 +22,61 @@ pub fn norm_to<B: Backend>(
     be.layer_norm(x, &g, &b, eps, out)
 }
 
-/// The LayerNorm `name` of `silu(x) * gate` ([`Backend::swiglu_layer_norm`]), written
-/// `out` on the GPU.
-pub fn swiglu_norm_to<B: Backend>(
+/// A LayerNorm by its weights' names, in front of [`normed_linears_to`]'s layers:
+/// `{name}.weight` and `{name}.bias`, over `silu(x) * gate` where `gate` is given, written
+/// `out` on the GPU where it is not fused ([`NormIn`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Norm<'a, T> {
+    pub name: &'a str,
+    pub eps: f32,
+    pub gate: Option<&'a T>,
+    pub out: Option<DType>,
+}
+
+impl<'a, T> Norm<'a, T> {
+    /// The norm `name` of the input itself, written in the input's dtype.
+    pub fn named(name: &'a str, eps: f32) -> Self {
+        Norm {
+            name,
+            eps,
+            gate: None,
+            out: None,
+        }
+    }
+}
+
+/// `after`'s layers `{name}` of the norm `n` of `x` ([`Backend::normed_linears`]).
+pub fn normed_linears_to<B: Backend>(
     be: &mut B,
-    (x, gate): (&B::T, &B::T),
-    name: &str,
-    eps: f32,
+    x: &B::T,
+    n: Norm<'_, B::T>,
+    layers: &[(&str, Bias)],
+    after: After<'_, B::T>,
     out: Option<DType>,
+) -> Result<Vec<B::T>> {
+    let (gamma, beta) = norm_weights(be, n.name)?;
+    let norm = NormIn {
+        gamma: &gamma,
+        beta: &beta,
+        eps: n.eps,
+        gate: n.gate,
+        out: n.out,
+    };
+    be.normed_linears(x, norm, &weight_names(layers), after, out)
+}
+
+/// [`linear`] of the norm `n` of `x`: `act(norm(x) @ {name}.weight^T + bias) + residual`.
+pub fn normed_linear<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    n: Norm<'_, B::T>,
+    (name, bias): (&str, Bias),
+    act: Activation,
+    residual: Option<&B::T>,
 ) -> Result<B::T> {
-    let (g, b) = norm_weights(be, name)?;
-    be.swiglu_layer_norm(x, gate, &g, &b, eps, out)
+    let after = After::Linear { act, residual };
+    let mut outs = normed_linears_to(be, x, n, &[(name, bias)], after, None)?;
+    Ok(outs.pop().expect("one layer"))
 }
 
 /// A LayerNorm's `{name}.weight` and `{name}.bias`.
@@ -89,18 +133,6 @@ pub fn linears_to<B: Backend>(
     out: Option<DType>,
 ) -> Result<Vec<B::T>> {
     be.linears(x, add, &weight_names(layers), out)
-}
-
-/// [`linears_to`] without an embedding and with `rope` on the first outputs:
-/// [`Backend::linears_roped`].
-pub fn linears_roped_to<B: Backend>(
-    be: &mut B,
-    x: &B::T,
-    layers: &[(&str, Bias)],
-    out: Option<DType>,
-    rope: Roped<'_, B::T>,
-) -> Result<Vec<B::T>> {
-    be.linears_roped(x, &weight_names(layers), out, rope)
 }
 
 /// The weight and bias names of layers `{name}`.

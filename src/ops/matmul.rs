@@ -1,5 +1,6 @@
-//! Matmul: `C = act((A + A2) @ B + bias) + R`, f16 (or f32) in and out, f32
-//! accumulation; A2 (optional, A's shape, f16 or f32) is added as the GEMM reads A.
+//! Matmul: `C = act(A' @ B + bias) + R`, f16 (or f32) in and out, f32 accumulation.
+//! A' is A as the GEMM reads it ([`Prologue`]): as it is, plus a tensor of its shape,
+//! or each row LayerNorm-ed (of SwiGLU's product with a gate of its shape).
 //!
 //! - `a`: [..., M, K]; the leading dims are the batch.
 //! - `b`: [K, N] shared by every batch, or [batch, K, N]; with `trans_b`, [N, K] or
@@ -14,9 +15,47 @@ use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/matmul.wgsl");
-/// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows [`SHADER`].
+/// The prologue's row norm ([`RowNorm`]), or none: one of these follows [`SHADER`].
+const NORM: &str = include_str!("../../shaders/matmul_norm.wgsl");
+const NO_NORM: &str = include_str!("../../shaders/matmul_no_norm.wgsl");
+/// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows the norm's part.
 const ROPE: &str = include_str!("../../shaders/matmul_rope.wgsl");
 const NO_ROPE: &str = include_str!("../../shaders/matmul_no_rope.wgsl");
+
+/// What the GEMM does to A as it reads it, in f32.
+#[derive(Clone, Copy, Debug, Default)]
+pub enum Prologue {
+    /// A as it is.
+    #[default]
+    None,
+    /// `A + t`, `t` of A's shape (a position embedding), for the batches (a stacked
+    /// Linear's planes) below `n`; the others read A.
+    Add(TensorId, usize),
+    /// Each row of A LayerNorm-ed ([`RowNorm`]).
+    Norm(RowNorm),
+}
+
+/// A LayerNorm over each row of A (its K elements) in the GEMM's prologue
+/// (`shaders/matmul_norm.wgsl`, weights at bindings 11 and 12), so that the norm's
+/// output never goes to memory: `layer_norm(A)`, or with `gate` (A's shape)
+/// `layer_norm(silu(A) * gate)`, as [`super::layer_norm::layer_norm_ref`] and
+/// [`super::layer_norm::swiglu_layer_norm`] compute them. `gamma`, `beta`: [K], one dtype.
+/// Every workgroup computes its own rows' statistics: the rows are read twice more per
+/// 64 (or 16) output columns, against the norm's one write and one read of them.
+#[derive(Clone, Copy, Debug)]
+pub struct RowNorm {
+    pub gamma: TensorId,
+    pub beta: TensorId,
+    pub eps: f32,
+    pub gate: Option<TensorId>,
+}
+
+/// Whether a matmul can LayerNorm A in its prologue here: every core can, given the
+/// storage buffers its bindings 1 to 12 take (9 and 10, RoPE's, as placeholders where
+/// it does not rotate).
+pub fn norm_fits(ctx: &crate::gpu::GpuContext) -> bool {
+    ctx.limits.max_storage_buffers_per_shader_stage >= 12
+}
 
 /// Options of [`matmul`].
 #[derive(Clone, Copy, Debug, Default)]
@@ -27,8 +66,8 @@ pub struct Matmul {
     /// Output dtype; `None` keeps `a`'s.
     pub out: Option<DType>,
     pub variant: Variant,
-    /// Added to `a` as it is read (a position embedding on the queries): `a`'s shape.
-    pub a_add: Option<TensorId>,
+    /// What the core does to `a` as it reads it.
+    pub prologue: Prologue,
 }
 
 /// EVA02's rotary embedding in [`linear_planes`]' epilogue (`shaders/matmul_rope.wgsl`,
@@ -51,26 +90,92 @@ pub fn rope_fits(ctx: &crate::gpu::GpuContext, v: Variant) -> bool {
     v != Variant::Plain && ctx.limits.max_storage_buffers_per_shader_stage >= 10
 }
 
-/// `add`: the dtype of the tensor added to A, if any; `vec4`: whether A and B are read
-/// four at a time ([`gemm::reads_vec4`]); `rope`: [`PlaneRope`] in the epilogue.
+/// How A is read, for [`source`]: the dtype of the tensor added to A, or of SwiGLU's
+/// gate, and of the row norm's weights, each if any.
+#[derive(Clone, Copy, Debug, Default)]
+struct ReadsA {
+    add: Option<DType>,
+    gate: Option<DType>,
+    norm: Option<DType>,
+}
+
+impl ReadsA {
+    fn of(pb: &PlanBuilder, p: &Prologue) -> Self {
+        match *p {
+            Prologue::None => Self::default(),
+            Prologue::Add(t, _) => ReadsA {
+                add: Some(pb.dtype(t)),
+                ..Self::default()
+            },
+            Prologue::Norm(n) => ReadsA {
+                gate: n.gate.map(|g| pb.dtype(g)),
+                norm: Some(pb.dtype(n.gamma)),
+                ..Self::default()
+            },
+        }
+    }
+}
+
+/// `reads`: how A is read; `vec4`: whether A and B are read four at a time
+/// ([`gemm::reads_vec4`]); `rope`: [`PlaneRope`] in the epilogue.
 fn source(
     v: Variant,
     trans_b: bool,
-    add: Option<DType>,
+    reads: ReadsA,
     (ta, tb, ty): (DType, DType, DType),
     vec4: (bool, bool),
     rope: bool,
 ) -> ShaderSource {
-    v.source("matmul", SHADER)
+    let src = v
+        .source("matmul", SHADER)
+        .part(if reads.norm.is_some() { NORM } else { NO_NORM })
         .part(if rope { ROPE } else { NO_ROPE })
         .bool("TRANS_B", trans_b)
         .bool("VEC_A", vec4.0)
         .bool("VEC_B", vec4.1)
-        .bool("HAS_ADD", add.is_some())
-        .alias("TADD", add.unwrap_or(ta).wgsl())
+        .bool("HAS_ADD", reads.add.is_some())
+        .bool("GATED", reads.gate.is_some())
+        .alias("TA2", reads.add.or(reads.gate).unwrap_or(ta).wgsl())
         .alias("TA", ta.wgsl())
         .alias("TB", tb.wgsl())
-        .alias("TY", ty.wgsl())
+        .alias("TY", ty.wgsl());
+    match reads.norm {
+        Some(tw) => src.alias("TW", tw.wgsl()),
+        None => src,
+    }
+}
+
+/// Bindings 6 on, after the epilogue's: the tensor added to A or SwiGLU's gate, A and B
+/// four at a time, RoPE's tables and the row norm's weights (as far as any is used).
+fn more_binds(
+    prologue: &Prologue,
+    (a, b): (TensorId, TensorId),
+    vec4: (bool, bool),
+    rope: Option<&PlaneRope>,
+) -> Vec<Bind> {
+    let a2 = match *prologue {
+        Prologue::Add(t, _) => Some(t),
+        Prologue::Norm(n) => n.gate,
+        Prologue::None => None,
+    };
+    let mut binds = vec![
+        a2.map_or(Bind::Unused, Bind::Read),
+        gemm::vec4_bind(a, vec4.0),
+        gemm::vec4_bind(b, vec4.1),
+    ];
+    let norm = match prologue {
+        Prologue::Norm(n) => Some(n),
+        _ => None,
+    };
+    match rope {
+        Some(r) => binds.extend([Bind::Read(r.cos), Bind::Read(r.sin)]),
+        None if norm.is_some() => binds.extend([Bind::Unused, Bind::Unused]),
+        None => {}
+    }
+    if let Some(n) = norm {
+        binds.extend([Bind::Read(n.gamma), Bind::Read(n.beta)]);
+    }
+    binds
 }
 
 /// Every variant [`matmul`] can create, for shader validation.
@@ -94,17 +199,43 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                 // An added A (either dtype) only in Linear layout, where the model uses it.
                 let adds = [None, Some(DType::F16), Some(DType::F32)];
                 for add in adds.into_iter().filter(|a| t || a.is_none()) {
+                    let reads = ReadsA {
+                        add,
+                        ..ReadsA::default()
+                    };
                     for &va in gemm::vec4_choices(v) {
                         for &vb in gemm::vec4_choices(v) {
-                            let src = source(v, t, add, (ta, tb, ty), (va, vb), false);
+                            let src = source(v, t, reads, (ta, tb, ty), (va, vb), false);
                             out.extend(gemm::with_every_epilogue(src));
                         }
                     }
                 }
                 // RoPE in EVA02's q, k, v: Linear layout, no embedding, tiled or coop.
                 if t && v != Variant::Plain {
-                    let src = source(v, t, None, (ta, tb, ty), (true, true), true);
+                    let src = source(v, t, ReadsA::default(), (ta, tb, ty), (true, true), true);
                     out.extend(gemm::with_every_epilogue(src));
+                }
+            }
+        }
+        // A row norm (SwiGLU-gated or not) in front of a Linear layer, with or without
+        // RoPE: f16 weights under an f16 or f32 stream, on every core (the cooperative
+        // one converts an f32 stream to f16 as it stages the normalised rows).
+        for ta in [DType::F16, DType::F32] {
+            for gate in [None, Some(ta)] {
+                let reads = ReadsA {
+                    gate,
+                    norm: Some(DType::F16),
+                    ..ReadsA::default()
+                };
+                for &va in gemm::vec4_choices(v) {
+                    for rope in [false, true]
+                        .into_iter()
+                        .filter(|r| !r || v != Variant::Plain)
+                    {
+                        let types = (ta, DType::F16, ta);
+                        let src = source(v, true, reads, types, (va, va), rope);
+                        out.extend(gemm::with_every_epilogue(src));
+                    }
                 }
             }
         }
@@ -169,36 +300,22 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let ep = &opt.epilogue;
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
-    check_add(pb, "matmul", a, opt.a_add)?;
+    let (add_below, eps) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
     let label = format!("matmul({}, {})", pb.short(a), pb.short(b));
     let c = pb.temp(&label, &out_shape, ty);
     let vec4 = reads_vec4(pb, opt.variant, (a, b), (n, k), opt.trans_b);
     let src = ep.define(source(
         opt.variant,
         opt.trans_b,
-        opt.a_add.map(|t| pb.dtype(t)),
+        ReadsA::of(pb, &opt.prologue),
         (pb.dtype(a), pb.dtype(b), ty),
         vec4,
         false,
     ));
-    let params = [
-        m,
-        n,
-        k,
-        m * k,
-        if batched { k * n } else { 0 },
-        m * n,
-        0,
-        batch,
-        0,
-        0,
-        0,
-        0,
-    ];
+    let b_bs = if batched { k * n } else { 0 };
+    let params = [m, n, k, m * k, b_bs, m * n, 0, add_below, 0, 0, 0, 0, eps];
     let mut binds = ep.binds(&params, a, b, c);
-    binds.push(opt.a_add.map_or(Bind::Unused, Bind::Read));
-    binds.push(gemm::vec4_bind(a, vec4.0));
-    binds.push(gemm::vec4_bind(b, vec4.1));
+    binds.extend(more_binds(&opt.prologue, (a, b), vec4, None));
     pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
     pb.count_flops(2 * batch * m * n * k);
     Ok(c)
@@ -208,14 +325,14 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
 /// weight file's P layers of one input stacked), in one dispatch: P outputs [M, N] of
 /// dtype `out`. They are views of one [P * Mp, N] tensor, Mp >= M the least row count
 /// at which every plane starts at an offset the adapter binds; `bias` is [P, N].
-/// `a_add`: `(t, n)`, a tensor of `a`'s shape that planes `p < n` read added
-/// (`a' = a + t`; the others `a' = a`), or none. `rope`: rotated as [`PlaneRope`] says,
-/// where [`rope_fits`] (an error elsewhere), and only without `a_add`.
+/// `prologue`: how `a` is read (`a'`); [`Prologue::Add`]'s `n` counts planes. `rope`:
+/// rotated as [`PlaneRope`] says, where [`rope_fits`] (an error elsewhere), and not with
+/// an added input.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_planes(
     pb: &mut PlanBuilder,
     a: TensorId,
-    a_add: Option<(TensorId, usize)>,
+    prologue: Prologue,
     w: TensorId,
     bias: Option<TensorId>,
     out: DType,
@@ -238,15 +355,10 @@ pub fn linear_planes(
             )));
         }
     }
-    let (add, added) = match a_add {
-        Some((t, n)) => (Some(t), n),
-        None => (None, 0),
-    };
-    check_add(pb, "linear_planes", a, add)?;
+    let (added, eps) = check_prologue(pb, "linear_planes", a, &prologue, planes)?;
+    let adds = matches!(prologue, Prologue::Add(..));
     let rope_params = match rope {
-        Some(r) => {
-            check_rope(pb, r, (m, n, planes), variant, add.is_some()).map_err(|e| bad(&e))?
-        }
+        Some(r) => check_rope(pb, r, (m, n, planes), variant, adds).map_err(|e| bad(&e))?,
         None => [0; 4],
     };
     let mp = pb.bindable_rows(m, n * out.size());
@@ -256,27 +368,16 @@ pub fn linear_planes(
         bias,
         ..Default::default()
     };
-    let add_dtype = add.map(|t| pb.dtype(t));
     let vec4 = reads_vec4(pb, variant, (a, w), (n, k), true);
     let types = (pb.dtype(a), pb.dtype(w), out);
-    let src = ep.define(source(
-        variant,
-        true,
-        add_dtype,
-        types,
-        vec4,
-        rope.is_some(),
-    ));
+    let reads = ReadsA::of(pb, &prologue);
+    let src = ep.define(source(variant, true, reads, types, vec4, rope.is_some()));
     // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
     let mut params = vec![m, n, k, 0, n * k, mp * n, n, added];
     params.extend(rope_params);
+    params.push(eps);
     let mut binds = ep.binds(&params, a, w, c);
-    binds.push(add.map_or(Bind::Unused, Bind::Read));
-    binds.push(gemm::vec4_bind(a, vec4.0));
-    binds.push(gemm::vec4_bind(w, vec4.1));
-    if let Some(r) = rope {
-        binds.extend([Bind::Read(r.cos), Bind::Read(r.sin)]);
-    }
+    binds.extend(more_binds(&prologue, (a, w), vec4, rope.as_ref()));
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
     pb.count_flops(2 * planes * m * n * k);
     (0..planes)
@@ -317,14 +418,41 @@ fn check_rope(
     Ok([r.planes, r.start, ts[0], head_dim])
 }
 
-/// Checks that `add`, if any, has `a`'s shape.
-fn check_add(pb: &PlanBuilder, op: &'static str, a: TensorId, add: Option<TensorId>) -> Result<()> {
-    match add {
-        Some(t) if pb.shape(t) != pb.shape(a) => Err(shape_err(
+/// Checks `p` against `a` [..., M, K] read in `batch` batches: a tensor added or a gate
+/// of `a`'s shape, norm weights [K] of one dtype. Returns the params `add_below` (the
+/// batches that read the added tensor) and `ln_eps` (as its bits).
+fn check_prologue(
+    pb: &PlanBuilder,
+    op: &'static str,
+    a: TensorId,
+    p: &Prologue,
+    batch: usize,
+) -> Result<(usize, usize)> {
+    let sa = pb.shape(a).to_vec();
+    let like_a = |what: &str, t: TensorId| match pb.shape(t) == sa.as_slice() {
+        true => Ok(()),
+        false => Err(shape_err(
             op,
-            format!("added {:?} must be a's {:?}", pb.shape(t), pb.shape(a)),
+            format!("{what} {:?} must be a's {sa:?}", pb.shape(t)),
         )),
-        _ => Ok(()),
+    };
+    match *p {
+        Prologue::None => Ok((0, 0)),
+        Prologue::Add(t, n) => like_a("added", t).map(|()| (n.min(batch), 0)),
+        Prologue::Norm(n) => {
+            if let Some(g) = n.gate {
+                like_a("gate", g)?;
+            }
+            let k = sa[sa.len() - 1];
+            let (sg, sb) = (pb.shape(n.gamma), pb.shape(n.beta));
+            if sg != [k] || sb != [k] || pb.dtype(n.gamma) != pb.dtype(n.beta) {
+                return Err(shape_err(
+                    op,
+                    format!("norm weights {sg:?} and {sb:?} must both be [{k}], one dtype"),
+                ));
+            }
+            Ok((0, n.eps.to_bits() as usize))
+        }
     }
 }
 
