@@ -24,14 +24,23 @@ pub fn norm_to<B: Backend>(
 
 /// A LayerNorm by its weights' names, in front of [`normed_linears_to`]'s layers:
 /// `{name}.weight` and `{name}.bias`, over `silu(x) * gate` where `gate` is given, written
-/// `out` on the GPU where it is not fused ([`NormIn`]).
-#[derive(Clone, Copy, Debug)]
+/// `out` on the GPU where it is not fused ([`NormIn`]). Copy whatever `T` is: it only
+/// borrows the gate.
+#[derive(Debug)]
 pub struct Norm<'a, T> {
     pub name: &'a str,
     pub eps: f32,
     pub gate: Option<&'a T>,
     pub out: Option<DType>,
 }
+
+impl<T> Clone for Norm<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for Norm<'_, T> {}
 
 impl<'a, T> Norm<'a, T> {
     /// The norm `name` of the input itself, written in the input's dtype.

@@ -18,7 +18,7 @@
 //! i layers. A query whose mask hides every key attends to all of them.
 
 use super::backend::Backend;
-use super::layers::{ffn, linear, mha, norm, Bias};
+use super::layers::{ffn, linear, mha, norm, normed_linear, Bias, Norm};
 use super::pixel_decoder::{embedding_row, ffn_specs, mha_specs, position, PixelOut};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
@@ -92,36 +92,28 @@ fn predict<B: Backend>(
     mask_features: &B::T,
     hide_at: Option<(usize, usize)>,
 ) -> Result<Prediction<B::T>> {
-    let h = norm(
+    // post_norm feeds the class head and the mask embedding's first layer; each GEMM
+    // normalises as it reads the query (the class head is dead work but at the last
+    // prediction, and is left out of the plan there).
+    let post_norm = format!("{PREFIX}.transformer_decoder.post_norm");
+    let n = Norm::named(&post_norm, c.decode.ln_eps);
+    let none = Activation::None;
+    let cls = format!("{PREFIX}.cls_embed");
+    let class = normed_linear(be, query, n, (&cls, Bias::Own), none, None)?;
+    let p = be.precision();
+    let out = Some(if p.mask_embed { DType::F32 } else { DType::F16 });
+    let embed = |i| format!("{PREFIX}.mask_embed.{i}");
+    let relu = Activation::Relu;
+    let m = normed_linear(
         be,
         query,
-        &format!("{PREFIX}.transformer_decoder.post_norm"),
-        c.decode.ln_eps,
-    )?;
-    let class = linear(
-        be,
-        &h,
-        &format!("{PREFIX}.cls_embed"),
-        Bias::Own,
-        Activation::None,
+        Norm { out, ..n },
+        (&embed(0), Bias::Own),
+        relu,
         None,
     )?;
-    let p = be.precision();
-    let mut m = precision::at(be, &h, p.mask_embed)?;
-    for (i, act) in [
-        (0, Activation::Relu),
-        (2, Activation::Relu),
-        (4, Activation::None),
-    ] {
-        m = linear(
-            be,
-            &m,
-            &format!("{PREFIX}.mask_embed.{i}"),
-            Bias::Own,
-            act,
-            None,
-        )?;
-    }
+    let m = linear(be, &m, &embed(2), Bias::Own, relu, None)?;
+    let m = linear(be, &m, &embed(4), Bias::Own, none, None)?;
     let fs = be.shape(mask_features);
     let flat = be.reshape(mask_features, &[fs[0], fs[1] * fs[2]])?;
     let q = be.shape(query)[0];
