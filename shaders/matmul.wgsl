@@ -4,7 +4,8 @@
 // (SwiGLU's product); then `normed` from the part that follows this file. After the bias,
 // `rotated` from the part after that. Parts:
 //   matmul_norm.wgsl (each row of A' LayerNorm-ed as it is read) or matmul_no_norm.wgsl;
-//   matmul_rope.wgsl (EVA02's RoPE of q and k) or matmul_no_rope.wgsl.
+//   matmul_rope.wgsl (EVA02's RoPE of q and k) or matmul_no_rope.wgsl;
+//   and, for a LayerNorm of each output row, matmul_rows_norm.wgsl's own kernel.
 // Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, GATED, VEC_A, VEC_B: bool; ACT: u32
 // (ACT_*); TA, TB, TY, TA2. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
 
@@ -92,8 +93,8 @@ fn load_b(batch: u32, k: u32, n: u32) -> f32 {
     return f32(b[batch * p.b_bs + k * p.n + n]);
 }
 
-fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
-    let i = batch * p.c_bs + m * p.n + n;
+// Output (m, n) from its accumulator: bias, rotation, activation, residual.
+fn epilogue(batch: u32, m: u32, n: u32, acc: f32, pair: f32) -> f32 {
     var v = acc;
     if (HAS_BIAS) {
         v += f32(bias[batch * p.bias_bs + n]);
@@ -101,7 +102,11 @@ fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
     v = rotated(batch, m, n, v, pair);
     v = activate(v, ACT);
     if (HAS_RES) {
-        v += f32(res[i]);
+        v += f32(res[batch * p.c_bs + m * p.n + n]);
     }
-    c[i] = TY(v);
+    return v;
+}
+
+fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
+    c[batch * p.c_bs + m * p.n + n] = TY(epilogue(batch, m, n, acc, pair));
 }

@@ -103,6 +103,19 @@ pub(crate) fn one_layer(layers: &[(String, Option<String>)]) -> Result<(&str, Op
     }
 }
 
+/// [`Backend::linear`] (`(bias, act, residual)`), then a LayerNorm of its output: what
+/// [`Backend::linear_normed`] does where the norm is not in the GEMM's epilogue.
+pub(crate) fn linear_then_norm<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    w: &B::T,
+    (bias, act, residual): (Option<&B::T>, Activation, Option<&B::T>),
+    (gamma, beta, eps): (&B::T, &B::T, f32),
+) -> Result<B::T> {
+    let y = be.linear(x, w, bias, act, residual, None)?;
+    be.layer_norm(&y, gamma, beta, eps, None)
+}
+
 /// Options of a convolution through the backend.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvSpec {
@@ -192,6 +205,21 @@ pub trait Backend {
                 self.linear(input, &w, b.as_ref(), Activation::None, None, out)
             })
             .collect()
+    }
+    /// [`Backend::linear`] (output dtype as there with no `out`), then the LayerNorm
+    /// `(gamma, beta, eps)` of its output: a post-norm block's residual branch and its
+    /// norm. The GPU plan normalises in the GEMM's epilogue where the rows are few
+    /// ([`crate::ops::matmul::OutNorm`]).
+    fn linear_normed(
+        &mut self,
+        x: &Self::T,
+        w: &Self::T,
+        bias: Option<&Self::T>,
+        act: Activation,
+        residual: Option<&Self::T>,
+        norm: (&Self::T, &Self::T, f32),
+    ) -> Result<Self::T> {
+        linear_then_norm(self, x, w, (bias, act, residual), norm)
     }
     /// `a @ b`, `b` [K, N].
     fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;

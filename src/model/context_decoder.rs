@@ -13,7 +13,7 @@
 //! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
 
 use super::backend::{After, Backend};
-use super::layers::{linear, linears_to, norm, normed_linear, normed_linears_to, Bias, Norm};
+use super::layers::{kv_projections, linear, norm, normed_linear, normed_linears_to, Bias, Norm};
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -49,15 +49,15 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
-/// `x + proj(attention(q_proj(h), k_proj(kv), v_proj(kv)))`, `h` the norm `n` of `x`;
-/// `kv`: `None` where it is `h` itself (self-attention). Projections of one input run as
-/// one GEMM, the norm fused into the one that reads `h`.
+/// `x + proj(attention(q_proj(h), k, v))`, `h` the norm `n` of `x`; `kv`: `None` for
+/// self-attention (k and v projected from `h` in the same GEMM as q, with the norm fused),
+/// else the keys and values already projected ([`kv_projections`]).
 fn attend<B: Backend>(
     be: &mut B,
     c: &Config,
     name: &str,
     n: Norm<'_, B::T>,
-    kv: Option<&B::T>,
+    kv: Option<(&B::T, &B::T)>,
     x: &B::T,
 ) -> Result<B::T> {
     let cd = &c.context;
@@ -73,9 +73,9 @@ fn attend<B: Backend>(
     );
     let mut p = match kv {
         None => normed_linears_to(be, x, n, &[q, k, v], After::Linears, None)?,
-        Some(kv) => {
+        Some((kp, vp)) => {
             let mut p = normed_linears_to(be, x, n, &[q], After::Linears, None)?;
-            p.extend(linears_to(be, kv, None, &[k, v], None)?);
+            p.extend([kp.clone(), vp.clone()]);
             p
         }
     };
@@ -140,8 +140,14 @@ pub fn forward<B: Backend>(
         none,
         None,
     )?;
-    for i in 0..c.context.layers {
-        let l = format!("{prefix}.decoder.{i}");
+    let layer = |i: usize| format!("{prefix}.decoder.{i}");
+    // Every layer's cross-attention keys and values at once: they all read `mem`.
+    let names: Vec<String> = (0..c.context.layers)
+        .map(|i| format!("{}.cross_attn", layer(i)))
+        .collect();
+    let mem_kv = kv_projections(be, &names, Bias::None, &mem, None)?;
+    for (i, (mk, mv)) in mem_kv.iter().enumerate() {
+        let l = layer(i);
         let (n1, n2, n3) = (
             format!("{l}.norm1"),
             format!("{l}.norm2"),
@@ -150,7 +156,7 @@ pub fn forward<B: Backend>(
         let sa = format!("{l}.self_attn");
         x = attend(be, c, &sa, Norm::named(&n1, eps), None, &x)?;
         let ca = format!("{l}.cross_attn");
-        x = attend(be, c, &ca, Norm::named(&n2, eps), Some(&mem), &x)?;
+        x = attend(be, c, &ca, Norm::named(&n2, eps), Some((mk, mv)), &x)?;
         let (fc, proj) = (format!("{l}.mlp.0"), format!("{l}.mlp.3"));
         let gelu = Activation::Gelu;
         let h = normed_linear(be, &x, Norm::named(&n3, eps), (&fc, Bias::Own), gelu, None)?;

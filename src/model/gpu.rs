@@ -5,7 +5,9 @@ use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
-use super::backend::{norm_first, one_layer, rope_first, After, Backend, ConvSpec, NormIn, Roped};
+use super::backend::{
+    linear_then_norm, norm_first, one_layer, rope_first, After, Backend, ConvSpec, NormIn, Roped,
+};
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
@@ -242,6 +244,27 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         Variant::for_operands(self.pb.ctx(), reads, self.pb.dtype(b)).for_rows(rows)
     }
 
+    /// [`Backend::linear`]'s GEMM, with `out_norm` after its epilogue if any: the output
+    /// is `out`, else the residual's dtype where there is one, else `x`'s.
+    fn linear_matmul(
+        &mut self,
+        x: TensorId,
+        w: TensorId,
+        epilogue: Epilogue,
+        out: Option<DType>,
+        out_norm: Option<matmul::OutNorm>,
+    ) -> Result<TensorId> {
+        let opt = matmul::Matmul {
+            trans_b: true,
+            epilogue,
+            out: out.or(epilogue.residual.map(|r| self.pb.dtype(r))),
+            variant: self.matmul_variant(x, self.pb.dtype(x), w),
+            prologue: Prologue::None,
+            out_norm,
+        };
+        matmul::matmul(&mut self.pb, x, w, &opt)
+    }
+
     /// Takes the weights' device copies from `shared` (uploading what it lacks), for
     /// plans that share one copy. `shared` must only ever hold tensors of one file.
     pub fn with_weights(mut self, shared: &Arc<GpuWeights>) -> Self {
@@ -429,20 +452,34 @@ impl Backend for GpuBackend<'_, '_> {
             act,
             residual: residual.copied(),
         };
-        let variant = self.matmul_variant(*x, self.pb.dtype(*x), *w);
-        let out = out.or(residual.map(|r| self.pb.dtype(*r)));
-        matmul::matmul(
-            &mut self.pb,
-            *x,
-            *w,
-            &matmul::Matmul {
-                trans_b: true,
-                epilogue,
-                out,
-                variant,
-                prologue: Prologue::None,
-            },
-        )
+        self.linear_matmul(*x, *w, epilogue, out, None)
+    }
+
+    fn linear_normed(
+        &mut self,
+        x: &TensorId,
+        w: &TensorId,
+        bias: Option<&TensorId>,
+        act: Activation,
+        residual: Option<&TensorId>,
+        (gamma, beta, eps): (&TensorId, &TensorId, f32),
+    ) -> Result<TensorId> {
+        let s = self.pb.shape(*x);
+        let rows = s[..s.len() - 1].iter().product();
+        if !matmul::out_norm_fits(self.pb.ctx(), rows, self.pb.shape(*w)[0]) {
+            return linear_then_norm(self, x, w, (bias, act, residual), (gamma, beta, eps));
+        }
+        let epilogue = Epilogue {
+            bias: bias.copied(),
+            act,
+            residual: residual.copied(),
+        };
+        let norm = matmul::OutNorm {
+            gamma: *gamma,
+            beta: *beta,
+            eps,
+        };
+        self.linear_matmul(*x, *w, epilogue, None, Some(norm))
     }
 
     fn linears(
@@ -516,6 +553,7 @@ impl Backend for GpuBackend<'_, '_> {
                     out: out.or(residual.map(|r| self.pb.dtype(*r))).or(Some(reads)),
                     variant: self.matmul_variant(*x, reads, w),
                     prologue,
+                    out_norm: None,
                 };
                 Ok(vec![matmul::matmul(&mut self.pb, *x, w, &opt)?])
             }

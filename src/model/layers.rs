@@ -131,6 +131,22 @@ pub fn linear<B: Backend>(
     be.linear(x, &w, b.as_ref(), act, residual, None)
 }
 
+/// [`linear`], then the LayerNorm `norm` (its weights' name and eps) of its output: a
+/// post-norm block's residual branch and its norm ([`Backend::linear_normed`]).
+pub fn linear_normed<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    (name, bias): (&str, Bias),
+    act: Activation,
+    residual: Option<&B::T>,
+    (norm, eps): (&str, f32),
+) -> Result<B::T> {
+    let w = be.weight(&format!("{name}.weight"))?;
+    let b = bias.of(name).map(|b| be.weight(&b)).transpose()?;
+    let (gamma, beta) = norm_weights(be, norm)?;
+    be.linear_normed(x, &w, b.as_ref(), act, residual, (&gamma, &beta, eps))
+}
+
 /// Linear layers `{name}` of one input, each with its bias, no activation or residual:
 /// [`Backend::linears`], which the GPU plan runs as one GEMM. `add`: `(a, n)`, added to
 /// `x` for the first `n` layers.
@@ -152,21 +168,44 @@ fn weight_names(layers: &[(&str, Bias)]) -> Vec<(String, Option<String>)> {
         .collect()
 }
 
-/// `residual + out_proj(attention(q_proj(q + q_add), k_proj(keys), v_proj(values)))`,
-/// PyTorch's `nn.MultiheadAttention` (its packed `in_proj` stored as
-/// `{name}.{q,k,v}_proj`, all with biases), scale head_dim^-0.5. `q_add`: the queries'
-/// position embedding, added as q_proj reads them. `kv`: `None` for self-attention, keys
-/// `q + q_add` and values `q`, all three projections one [`Backend::linears`];
-/// `Some((v, k_add))` for cross-attention, values `v` and keys `v + k_add`, k_proj and
-/// v_proj one [`Backend::linears`]. `mask`: see [`Backend::attention`].
+/// The keys and values of the attentions `names` (`{name}.k_proj`, `{name}.v_proj`, with
+/// biases `bias`) over one input, for all of them at once: k_proj of `v + k_add` (added as
+/// the GEMM reads `v`) and v_proj of `v`, as one [`Backend::linears`], which the GPU plan
+/// runs as one GEMM (layers of one input and shape). Returns `(k, v)` per name, in order:
+/// the cross-attentions of a decoder's layers that read the same memory.
+pub fn kv_projections<B: Backend>(
+    be: &mut B,
+    names: &[String],
+    bias: Bias,
+    v: &B::T,
+    k_add: Option<&B::T>,
+) -> Result<Vec<(B::T, B::T)>> {
+    let ks: Vec<String> = names.iter().map(|n| format!("{n}.k_proj")).collect();
+    let vs: Vec<String> = names.iter().map(|n| format!("{n}.v_proj")).collect();
+    let layers: Vec<(&str, Bias)> = ks.iter().chain(&vs).map(|n| (&n[..], bias)).collect();
+    let mut keys = linears_to(be, v, k_add.map(|a| (a, names.len())), &layers, None)?;
+    let values = keys.split_off(names.len());
+    Ok(keys.into_iter().zip(values).collect())
+}
+
+/// `residual + out_proj(attention(q_proj(q + q_add), k, v))`, PyTorch's
+/// `nn.MultiheadAttention` (its packed `in_proj` stored as `{name}.{q,k,v}_proj`, all with
+/// biases), scale head_dim^-0.5. `q_add`: the queries' position embedding, added as
+/// q_proj reads them. `kv`: `None` for self-attention, keys `q + q_add` and values `q`,
+/// all three projections one [`Backend::linears`]; `Some((k, v))` for cross-attention,
+/// the keys and values already projected ([`kv_projections`]). `mask`: see
+/// [`Backend::attention`]. Then the LayerNorm `norm` (name, eps) of the sum, as the
+/// post-norm decoders have it.
+#[allow(clippy::too_many_arguments)]
 pub fn mha<B: Backend>(
     be: &mut B,
     name: &str,
     (q, q_add): (&B::T, Option<&B::T>),
-    kv: Option<(&B::T, Option<&B::T>)>,
+    kv: Option<(&B::T, &B::T)>,
     heads: usize,
     mask: Option<&B::T>,
     residual: &B::T,
+    norm: (&str, f32),
 ) -> Result<B::T> {
     let (qn, kn, vn) = (
         format!("{name}.q_proj"),
@@ -178,33 +217,28 @@ pub fn mha<B: Backend>(
         (&kn[..], Bias::Own),
         (&vn[..], Bias::Own),
     );
-    let mut qkv = match kv {
-        Some((v, k_add)) => {
+    let (qp, kp, vp) = match kv {
+        Some((k, v)) => {
             let mut p = linears_to(be, q, q_add.map(|a| (a, 1)), &[q_l], None)?;
-            p.extend(linears_to(be, v, k_add.map(|a| (a, 1)), &[k_l, v_l], None)?);
-            p
+            (p.pop().expect("one projection"), k.clone(), v.clone())
         }
-        None => linears_to(be, q, q_add.map(|a| (a, 2)), &[q_l, k_l, v_l], None)?,
+        None => {
+            let p = linears_to(be, q, q_add.map(|a| (a, 2)), &[q_l, k_l, v_l], None)?;
+            let [qp, kp, vp]: [B::T; 3] = p.try_into().ok().expect("three projections");
+            (qp, kp, vp)
+        }
     };
-    let vp = qkv.pop().expect("three projections");
-    let kp = qkv.pop().expect("three projections");
-    let qp = qkv.pop().expect("three projections");
     let width = be.shape(&qp)[1];
     let scale = ((width / heads) as f32).powf(-0.5);
     let a = be.attention(&qp, &kp, &vp, heads, scale, mask)?;
-    linear(
-        be,
-        &a,
-        &format!("{name}.out_proj"),
-        Bias::Own,
-        Activation::None,
-        Some(residual),
-    )
+    let out = format!("{name}.out_proj");
+    let none = Activation::None;
+    linear_normed(be, &a, (&out, Bias::Own), none, Some(residual), norm)
 }
 
-/// mmcv's FFN with identity: `x + fc2(relu(fc1(x)))`, `{name}.layers.0.0` and
-/// `{name}.layers.1`.
-pub fn ffn<B: Backend>(be: &mut B, name: &str, x: &B::T) -> Result<B::T> {
+/// mmcv's FFN with identity, `x + fc2(relu(fc1(x)))` (`{name}.layers.0.0` and
+/// `{name}.layers.1`), then the LayerNorm `norm` (name, eps) of it.
+pub fn ffn<B: Backend>(be: &mut B, name: &str, x: &B::T, norm: (&str, f32)) -> Result<B::T> {
     let h = linear(
         be,
         x,
@@ -213,12 +247,6 @@ pub fn ffn<B: Backend>(be: &mut B, name: &str, x: &B::T) -> Result<B::T> {
         Activation::Relu,
         None,
     )?;
-    linear(
-        be,
-        &h,
-        &format!("{name}.layers.1"),
-        Bias::Own,
-        Activation::None,
-        Some(x),
-    )
+    let fc2 = format!("{name}.layers.1");
+    linear_normed(be, &h, (&fc2, Bias::Own), Activation::None, Some(x), norm)
 }

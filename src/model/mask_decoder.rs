@@ -18,7 +18,7 @@
 //! i layers. A query whose mask hides every key attends to all of them.
 
 use super::backend::Backend;
-use super::layers::{ffn, linear, mha, norm, normed_linear, Bias, Norm};
+use super::layers::{ffn, kv_projections, linear, mha, normed_linear, Bias, Norm};
 use super::pixel_decoder::{embedding_row, ffn_specs, mha_specs, position, PixelOut};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
@@ -180,22 +180,40 @@ pub fn forward<B: Backend>(
         be.dump(&format!("dec.{i}.mask"), &p.mask)
     };
     let hide_at = |i: usize| (i < d.decoder_layers).then(|| px.sizes[i % levels]);
+    let layer = |i: usize| format!("{PREFIX}.transformer_decoder.layers.{i}");
     let mut pred = predict(be, c, 0, &query, &px.mask_features, hide_at(0))?;
     dump(be, 0, &pred)?;
+    // Per level, the keys and values of every layer that attends to it (layers l,
+    // l + levels, ...), projected together where the level is first read.
+    let mut kv = Vec::with_capacity(levels);
     for i in 0..d.decoder_layers {
         let l = i % levels;
-        let ln = format!("{PREFIX}.transformer_decoder.layers.{i}");
+        let ln = layer(i);
+        if i < levels {
+            let names: Vec<String> = (l..d.decoder_layers)
+                .step_by(levels)
+                .map(|j| format!("{}.attentions.0", layer(j)))
+                .collect();
+            kv.push(kv_projections(
+                be,
+                &names,
+                Bias::Own,
+                &src[l],
+                Some(&pos[l]),
+            )?);
+        }
+        let (k, v) = &kv[l][i / levels];
         let hide = pred.hide.as_ref();
         query = mha(
             be,
             &format!("{ln}.attentions.0"),
             (&query, Some(&qpos)),
-            Some((&src[l], Some(&pos[l]))),
+            Some((k, v)),
             d.heads,
             hide,
             &query,
+            (&format!("{ln}.norms.0"), d.ln_eps),
         )?;
-        query = norm(be, &query, &format!("{ln}.norms.0"), d.ln_eps)?;
         query = mha(
             be,
             &format!("{ln}.attentions.1"),
@@ -204,10 +222,10 @@ pub fn forward<B: Backend>(
             d.heads,
             None,
             &query,
+            (&format!("{ln}.norms.1"), d.ln_eps),
         )?;
-        query = norm(be, &query, &format!("{ln}.norms.1"), d.ln_eps)?;
-        query = ffn(be, &format!("{ln}.ffns.0"), &query)?;
-        query = norm(be, &query, &format!("{ln}.norms.2"), d.ln_eps)?;
+        let norm2 = format!("{ln}.norms.2");
+        query = ffn(be, &format!("{ln}.ffns.0"), &query, (&norm2, d.ln_eps))?;
         pred = predict(be, c, i + 1, &query, &px.mask_features, hide_at(i + 1))?;
         dump(be, i + 1, &pred)?;
     }

@@ -16,7 +16,7 @@
 //! Maps are [C, H, W]; reference points are the tokens' own pixel centres on every level.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{ffn, linear, linears_to, mha, norm, norm_to, Bias};
+use super::layers::{ffn, kv_projections, linear, linears_to, mha, norm, norm_to, Bias};
 use super::position::sine_position;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -259,8 +259,14 @@ pub fn forward<B: Backend>(
     )?;
     let text_k = be.cast(&text_k, DType::F16)?;
     let text_pos = be.weight(&format!("{PREFIX}.text_pos_embed.weight"))?;
-    for l in 0..d.pixel_layers {
-        let ln = format!("{PREFIX}.encoder.layers.{l}");
+    let layer = |l: usize| format!("{PREFIX}.encoder.layers.{l}");
+    // Every layer's text keys and values at once: they all read the same text.
+    let names: Vec<String> = (0..d.pixel_layers)
+        .map(|l| format!("{}.attentions.1", layer(l)))
+        .collect();
+    let text_kv = kv_projections(be, &names, Bias::Own, &text_k, Some(&text_pos))?;
+    for (l, (tk, tv)) in text_kv.iter().enumerate() {
+        let ln = layer(l);
         let a0 = format!("{ln}.attentions.0");
         let lin = |be: &mut B, x: &B::T, n: &str, r: Option<&B::T>| {
             linear(be, x, &format!("{a0}.{n}"), Bias::Own, Activation::None, r)
@@ -287,14 +293,14 @@ pub fn forward<B: Backend>(
             be,
             &format!("{ln}.attentions.1"),
             (&query, Some(&pos)),
-            Some((&text_k, Some(&text_pos))),
+            Some((tk, tv)),
             d.heads,
             None,
             &query,
+            (&format!("{ln}.norms.1"), eps),
         )?;
-        query = norm(be, &query, &format!("{ln}.norms.1"), eps)?;
-        query = ffn(be, &format!("{ln}.ffns.0"), &query)?;
-        query = norm(be, &query, &format!("{ln}.norms.2"), eps)?;
+        let norm2 = format!("{ln}.norms.2");
+        query = ffn(be, &format!("{ln}.ffns.0"), &query, (&norm2, eps))?;
     }
     let f32_out = be.precision().pixel_out;
     let query = norm_to(

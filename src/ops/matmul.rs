@@ -21,6 +21,8 @@ const NO_NORM: &str = include_str!("../../shaders/matmul_no_norm.wgsl");
 /// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows the norm's part.
 const ROPE: &str = include_str!("../../shaders/matmul_rope.wgsl");
 const NO_ROPE: &str = include_str!("../../shaders/matmul_no_rope.wgsl");
+/// [`OutNorm`]'s kernel, after the parts above and `reduce.wgsl`.
+const ROWS_NORM: &str = include_str!("../../shaders/matmul_rows_norm.wgsl");
 
 /// What the GEMM does to A as it reads it, in f32.
 #[derive(Clone, Copy, Debug, Default)]
@@ -68,6 +70,34 @@ pub struct Matmul {
     pub variant: Variant,
     /// What the core does to `a` as it reads it.
     pub prologue: Prologue,
+    /// A LayerNorm of each output row after the epilogue ([`OutNorm`]), not with a
+    /// [`Prologue::Norm`].
+    pub out_norm: Option<OutNorm>,
+}
+
+/// A LayerNorm of each output row (its N elements) after [`matmul`]'s epilogue, a
+/// post-norm block's residual branch and its norm as one dispatch
+/// (`shaders/matmul_rows_norm.wgsl`, weights at bindings 11 and 12). Its own kernel
+/// computes whole rows a workgroup instead of the GEMM core's tiles, so it is for few rows
+/// ([`out_norm_fits`]); `gamma`, `beta`: [N], one dtype.
+#[derive(Clone, Copy, Debug)]
+pub struct OutNorm {
+    pub gamma: TensorId,
+    pub beta: TensorId,
+    pub eps: f32,
+}
+
+/// The widest row [`OutNorm`]'s kernel stages in workgroup memory (`RN_COLS`).
+pub const OUT_NORM_MAX_N: usize = 512;
+/// Rows a workgroup of [`OutNorm`]'s kernel computes (`RN_ROWS`).
+const OUT_NORM_ROWS: usize = 8;
+
+/// Whether [`matmul`] can LayerNorm its `m` x `n` output in the epilogue here and should:
+/// rows of at most `n` <= [`OUT_NORM_MAX_N`] columns, at most
+/// [`gemm::SKINNY_ROWS`] of them (its whole-row workgroups read B once per 8 rows where
+/// the tiled core reads it once per 64), and 12 storage buffers.
+pub fn out_norm_fits(ctx: &crate::gpu::GpuContext, m: usize, n: usize) -> bool {
+    norm_fits(ctx) && n <= OUT_NORM_MAX_N && m <= gemm::SKINNY_ROWS
 }
 
 /// EVA02's rotary embedding in [`linear_planes`]' epilogue (`shaders/matmul_rope.wgsl`,
@@ -152,6 +182,7 @@ fn more_binds(
     (a, b): (TensorId, TensorId),
     vec4: (bool, bool),
     rope: Option<&PlaneRope>,
+    out_norm: Option<&OutNorm>,
 ) -> Vec<Bind> {
     let a2 = match *prologue {
         Prologue::Add(t, _) => Some(t),
@@ -163,8 +194,10 @@ fn more_binds(
         gemm::vec4_bind(a, vec4.0),
         gemm::vec4_bind(b, vec4.1),
     ];
-    let norm = match prologue {
-        Prologue::Norm(n) => Some(n),
+    // Bindings 11 and 12: the row norm's weights, of A's rows or of the output's.
+    let norm = match (prologue, out_norm) {
+        (Prologue::Norm(n), _) => Some((n.gamma, n.beta)),
+        (_, Some(o)) => Some((o.gamma, o.beta)),
         _ => None,
     };
     match rope {
@@ -172,10 +205,20 @@ fn more_binds(
         None if norm.is_some() => binds.extend([Bind::Unused, Bind::Unused]),
         None => {}
     }
-    if let Some(n) = norm {
-        binds.extend([Bind::Read(n.gamma), Bind::Read(n.beta)]);
+    if let Some((gamma, beta)) = norm {
+        binds.extend([Bind::Read(gamma), Bind::Read(beta)]);
     }
     binds
+}
+
+/// [`OutNorm`]'s kernel on the operands `source` describes, with its weights of `tw`.
+fn rows_norm_source(src: ShaderSource, tw: DType) -> ShaderSource {
+    let mut src = src
+        .part(super::reduce_shader())
+        .part(ROWS_NORM)
+        .alias("TW", tw.wgsl());
+    src.entry = "matmul_rows_norm";
+    src
 }
 
 /// Every variant [`matmul`] can create, for shader validation.
@@ -240,6 +283,19 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             }
         }
     }
+    // The output row norm's kernel: Linear layout, f16 weights, an f16 or f32 stream.
+    for t in [DType::F16, DType::F32] {
+        let src = source(
+            Variant::Plain,
+            true,
+            ReadsA::default(),
+            (t, DType::F16, t),
+            (false, false),
+            false,
+        );
+        let variants = gemm::with_every_epilogue(src).into_iter();
+        out.extend(variants.map(|s| rows_norm_source(s, DType::F16)));
+    }
     out
 }
 
@@ -300,25 +356,56 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let ep = &opt.epilogue;
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
-    let (add_below, eps) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
+    let (add_below, mut eps) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
+    if let Some(o) = &opt.out_norm {
+        eps = check_out_norm(pb, o, n, &opt.prologue)?;
+    }
     let label = format!("matmul({}, {})", pb.short(a), pb.short(b));
     let c = pb.temp(&label, &out_shape, ty);
-    let vec4 = reads_vec4(pb, opt.variant, (a, b), (n, k), opt.trans_b);
-    let src = ep.define(source(
-        opt.variant,
+    // The output norm's kernel reads singly, as the plain core.
+    let variant = if opt.out_norm.is_some() {
+        Variant::Plain
+    } else {
+        opt.variant
+    };
+    let vec4 = reads_vec4(pb, variant, (a, b), (n, k), opt.trans_b);
+    let mut src = ep.define(source(
+        variant,
         opt.trans_b,
         ReadsA::of(pb, &opt.prologue),
         (pb.dtype(a), pb.dtype(b), ty),
         vec4,
         false,
     ));
+    let mut groups = variant.groups(m, n, batch);
+    if let Some(o) = &opt.out_norm {
+        src = rows_norm_source(src, pb.dtype(o.gamma));
+        groups = [1, m.div_ceil(OUT_NORM_ROWS) as u32, batch as u32];
+    }
     let b_bs = if batched { k * n } else { 0 };
     let params = [m, n, k, m * k, b_bs, m * n, 0, add_below, 0, 0, 0, 0, eps];
     let mut binds = ep.binds(&params, a, b, c);
-    binds.extend(more_binds(&opt.prologue, (a, b), vec4, None));
-    pb.dispatch(&label, src, binds, opt.variant.groups(m, n, batch))?;
+    let out_norm = opt.out_norm.as_ref();
+    binds.extend(more_binds(&opt.prologue, (a, b), vec4, None, out_norm));
+    pb.dispatch(&label, src, binds, groups)?;
     pb.count_flops(2 * batch * m * n * k);
     Ok(c)
+}
+
+/// Checks an [`OutNorm`] of an output of `n` columns read through `prologue`; returns
+/// its `ln_eps` param (as bits).
+fn check_out_norm(pb: &PlanBuilder, o: &OutNorm, n: usize, prologue: &Prologue) -> Result<usize> {
+    let (sg, sb) = (pb.shape(o.gamma), pb.shape(o.beta));
+    let why = if matches!(prologue, Prologue::Norm(_)) {
+        "a row norm of A and of the output together".to_string()
+    } else if n > OUT_NORM_MAX_N {
+        format!("an output norm over {n} columns (at most {OUT_NORM_MAX_N})")
+    } else if sg != [n] || sb != [n] || pb.dtype(o.gamma) != pb.dtype(o.beta) {
+        format!("output norm weights {sg:?} and {sb:?} (both [{n}], one dtype)")
+    } else {
+        return Ok(o.eps.to_bits() as usize);
+    };
+    Err(shape_err("matmul", format!("cannot run {why}")))
 }
 
 /// `a' @ w[p]^T + bias[p]` for every plane p of `w` [P, N, K] (Linear layout, as one
@@ -377,7 +464,7 @@ pub fn linear_planes(
     params.extend(rope_params);
     params.push(eps);
     let mut binds = ep.binds(&params, a, w, c);
-    binds.extend(more_binds(&prologue, (a, w), vec4, rope.as_ref()));
+    binds.extend(more_binds(&prologue, (a, w), vec4, rope.as_ref(), None));
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
     pb.count_flops(2 * planes * m * n * k);
     (0..planes)
@@ -497,3 +584,7 @@ pub fn matmul_ref(
 #[cfg(test)]
 #[path = "matmul_tests.rs"]
 mod tests;
+
+#[cfg(test)]
+#[path = "matmul_norm_tests.rs"]
+mod norm_tests;
