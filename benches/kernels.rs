@@ -24,7 +24,7 @@ use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
 use otdrive::ops::layer_norm::{layer_norm, layer_norm_with, swiglu_layer_norm};
 use otdrive::ops::layout::copy_of;
-use otdrive::ops::matmul::{linear_planes, matmul, Matmul, Prologue};
+use otdrive::ops::matmul::{linear_planes, matmul, Matmul, Prologue, RowNorm};
 use otdrive::ops::resize::{resize, Mode};
 use otdrive::ops::softmax::{softmax, softmax_with};
 use otdrive::ops::RowKernel;
@@ -42,6 +42,11 @@ struct Case {
 
 fn input(pb: &mut PlanBuilder, shape: &[usize]) -> TensorId {
     pb.input("x", shape, F16)
+}
+
+/// An f32 activation, as the backbones' residual streams and branches are.
+fn stream(pb: &mut PlanBuilder, shape: &[usize]) -> TensorId {
+    pb.input("x", shape, DType::F32)
 }
 
 fn weight(pb: &mut PlanBuilder, rng: &mut Rng, shape: &[usize]) -> TensorId {
@@ -116,6 +121,68 @@ fn gemm_cases() -> Vec<GemmCase> {
             build: |pb, r, v| {
                 let (x, w) = (input(pb, &[1025, 768]), weight(pb, r, &[3, 768, 768]));
                 linear_planes(pb, x, Prologue::None, w, None, F16, v, None).unwrap()[2]
+            },
+        },
+        // EVA02's norm2 -> w1, w2 on its f32 stream: the norm in the GEMM's prologue
+        // against the norm's own dispatch (f16 out) and then the GEMM.
+        GemmCase {
+            name: "normed w1w2 fused",
+            shape: "ln(1025x768) @ 2x (768x2048)",
+            flops: 2.0 * 1025.0 * 768.0 * 2.0 * 2048.0,
+            build: |pb, r, v| {
+                let (x, w) = (stream(pb, &[1025, 768]), weight(pb, r, &[2, 2048, 768]));
+                let g = weight(pb, r, &[768]);
+                let norm = Prologue::Norm(RowNorm {
+                    gamma: g,
+                    beta: g,
+                    eps: 1e-6,
+                    gate: None,
+                });
+                linear_planes(pb, x, norm, w, None, F16, v, None).unwrap()[1]
+            },
+        },
+        GemmCase {
+            name: "normed w1w2 apart",
+            shape: "ln(1025x768) @ 2x (768x2048)",
+            flops: 2.0 * 1025.0 * 768.0 * 2.0 * 2048.0,
+            build: |pb, r, v| {
+                let (x, w) = (stream(pb, &[1025, 768]), weight(pb, r, &[2, 2048, 768]));
+                let g = weight(pb, r, &[768]);
+                let h = layer_norm(pb, x, g, g, 1e-6, Some(F16)).unwrap();
+                linear_planes(pb, h, Prologue::None, w, None, F16, v, None).unwrap()[1]
+            },
+        },
+        // EVA02's ffn_ln -> w3: SwiGLU's product normalised as the GEMM reads it, against
+        // the gated norm's own dispatch and then the GEMM.
+        GemmCase {
+            name: "gated w3 fused",
+            shape: "ln(silu(g1) g2) @ 2048x768",
+            flops: 2.0 * 1025.0 * 2048.0 * 768.0,
+            build: |pb, r, v| {
+                let (g1, g2) = (stream(pb, &[1025, 2048]), stream(pb, &[1025, 2048]));
+                let (w, g) = (weight(pb, r, &[768, 2048]), weight(pb, r, &[2048]));
+                let opt = Matmul {
+                    prologue: Prologue::Norm(RowNorm {
+                        gamma: g,
+                        beta: g,
+                        eps: 1e-6,
+                        gate: Some(g2),
+                    }),
+                    ..mm(v)
+                };
+                matmul(pb, g1, w, &opt).unwrap()
+            },
+        },
+        GemmCase {
+            name: "gated w3 apart",
+            shape: "ln(silu(g1) g2) @ 2048x768",
+            flops: 2.0 * 1025.0 * 2048.0 * 768.0,
+            build: |pb, r, v| {
+                let (g1, g2) = (stream(pb, &[1025, 2048]), stream(pb, &[1025, 2048]));
+                let (w, g) = (weight(pb, r, &[768, 2048]), weight(pb, r, &[2048]));
+                let k = RowKernel::Auto;
+                let h = swiglu_layer_norm(pb, g1, g2, (g, g), 1e-6, Some(F16), k).unwrap();
+                matmul(pb, h, w, &mm(v)).unwrap()
             },
         },
         GemmCase {

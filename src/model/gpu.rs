@@ -516,7 +516,9 @@ impl Backend for GpuBackend<'_, '_> {
         after: After<'_, TensorId>,
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        if !matmul::norm_fits(self.pb.ctx()) {
+        let s = self.pb.shape(*x);
+        let rows = s[..s.len() - 1].iter().product();
+        if !matmul::norm_fits(self.pb.ctx()) || !matmul::norm_pays(rows) {
             return norm_first(self, x, norm, layers, after, out);
         }
         let prologue = Prologue::Norm(matmul::RowNorm {

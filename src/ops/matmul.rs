@@ -59,6 +59,20 @@ pub fn norm_fits(ctx: &crate::gpu::GpuContext) -> bool {
     ctx.limits.max_storage_buffers_per_shader_stage >= 12
 }
 
+/// Whether a row norm in the prologue of a GEMM with `m` rows saves more than it costs:
+/// every workgroup recomputes its rows' statistics, two more reads of its A rows for
+/// each 64 (tiled, coop) or 16 (plain) output columns, where the norm's own dispatch
+/// reads them three times and writes them once. That pays for few rows, where the rows
+/// are a few kilobytes and the dispatch saved is what costs: up to
+/// [`gemm::SKINNY_ROWS`]. At EVA02's 1025 rows it does not: on Mesa 22.3's lavapipe the
+/// fused norm2 -> w1, w2 (768 to 2 x 2048) took 4885 ms against 3900 ms for the norm
+/// then the GEMM, and the gated ffn_ln -> w3 2793 against 2013 (`cargo bench --bench
+/// kernels -- normed`, `-- gated`); on a GPU the re-reads of w1, w2's 3 MB of rows come
+/// to some 200 MB of cache traffic against one dispatch saved.
+pub fn norm_pays(m: usize) -> bool {
+    m <= gemm::SKINNY_ROWS
+}
+
 /// Options of [`matmul`].
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Matmul {
