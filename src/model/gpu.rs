@@ -239,9 +239,13 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
     /// (`a`'s own, or a norm's output fused into the GEMM): [`Variant::for_operands`]
     /// for its rows (every axis but the last).
     fn matmul_variant(&self, a: TensorId, reads: DType, b: TensorId) -> Variant {
-        let s = self.pb.shape(a);
-        let rows = s[..s.len() - 1].iter().product();
-        Variant::for_operands(self.pb.ctx(), reads, self.pb.dtype(b)).for_rows(rows)
+        Variant::for_operands(self.pb.ctx(), reads, self.pb.dtype(b)).for_rows(self.rows(a))
+    }
+
+    /// The rows of `x` as a GEMM operand: the product of every axis but the last.
+    fn rows(&self, x: TensorId) -> usize {
+        let s = self.pb.shape(x);
+        s[..s.len() - 1].iter().product()
     }
 
     /// [`Backend::linear`]'s GEMM, with `out_norm` after its epilogue if any: the output
@@ -464,9 +468,7 @@ impl Backend for GpuBackend<'_, '_> {
         residual: Option<&TensorId>,
         (gamma, beta, eps): (&TensorId, &TensorId, f32),
     ) -> Result<TensorId> {
-        let s = self.pb.shape(*x);
-        let rows = s[..s.len() - 1].iter().product();
-        if !matmul::out_norm_fits(self.pb.ctx(), rows, self.pb.shape(*w)[0]) {
+        if !matmul::out_norm_fits(self.pb.ctx(), self.rows(*x), self.pb.shape(*w)[0]) {
             return linear_then_norm(self, x, w, (bias, act, residual), (gamma, beta, eps));
         }
         let epilogue = Epilogue {
@@ -516,9 +518,7 @@ impl Backend for GpuBackend<'_, '_> {
         after: After<'_, TensorId>,
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        let s = self.pb.shape(*x);
-        let rows = s[..s.len() - 1].iter().product();
-        if !matmul::norm_fits(self.pb.ctx()) || !matmul::norm_pays(rows) {
+        if !matmul::norm_fits(self.pb.ctx()) || !matmul::norm_pays(self.rows(*x)) {
             return norm_first(self, x, norm, layers, after, out);
         }
         let prologue = Prologue::Norm(matmul::RowNorm {

@@ -85,7 +85,7 @@ pub struct Matmul {
     /// What the core does to `a` as it reads it.
     pub prologue: Prologue,
     /// A LayerNorm of each output row after the epilogue ([`OutNorm`]), not with a
-    /// [`Prologue::Norm`].
+    /// [`Prologue::Norm`]; it runs its own kernel, whatever `variant` says.
     pub out_norm: Option<OutNorm>,
 }
 
