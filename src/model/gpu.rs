@@ -1,18 +1,19 @@
 //! The GPU executor: the same network recorded into a plan, built once per config and
 //! input size; a frame writes the inputs, encodes the dispatches and submits once.
 
-use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use super::backend::{
     linear_then_norm, norm_first, one_layer, rope_first, After, Backend, ConvSpec, NormIn, Roped,
 };
+pub use super::gpu_model::GpuModel;
+use super::gpu_weights::stack_key;
+pub use super::gpu_weights::GpuWeights;
 use super::precision::Precision;
 use super::weights::Weights;
 use crate::error::{Error, Result};
-use crate::gpu::tensor::{GpuTensor, ReadBack};
-use crate::gpu::{GpuContext, Plan, PlanBuilder, TensorId};
+use crate::gpu::{GpuContext, PlanBuilder, TensorId};
 use crate::ops::activation::Activation;
 use crate::ops::cosine::CosineOpt;
 use crate::ops::d2nt::{self, Intrinsics, Version};
@@ -28,95 +29,6 @@ use crate::ops::{
     resize, rope, seg_map, sinkhorn, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
-
-/// A weight file's tensors on one device, uploaded (as f16) the first time a plan asks
-/// for each, and shared by every plan built with it: engines of one model on one
-/// device, one per camera, hold one copy of the weights.
-#[derive(Default)]
-pub struct GpuWeights {
-    uploaded: Mutex<HashMap<String, GpuTensor>>,
-}
-
-impl GpuWeights {
-    pub fn new() -> Arc<Self> {
-        Arc::default()
-    }
-
-    /// The device copy of `weights`' tensor `name`, uploaded now if it is not yet.
-    fn get(&self, ctx: &GpuContext, weights: &Weights, name: &str) -> Result<GpuTensor> {
-        self.get_or_upload(ctx, name, || Ok(Cow::Borrowed(weights.get(name)?)))
-    }
-
-    /// The tensors `names` of one shape stacked along a new first dim ([P, ...]), made
-    /// and uploaded the first time a plan asks; `None` stands for zeros of that shape
-    /// (a layer without a bias beside ones with). The parts are not uploaded alone.
-    fn stacked(
-        &self,
-        ctx: &GpuContext,
-        weights: &Weights,
-        names: &[Option<&str>],
-    ) -> Result<GpuTensor> {
-        let key = stack_key(names);
-        self.get_or_upload(ctx, &key, || {
-            let parts: Vec<Option<&HostTensor>> = names
-                .iter()
-                .map(|n| n.map(|n| weights.get(n)).transpose())
-                .collect::<Result<_>>()?;
-            let shape = parts
-                .iter()
-                .flatten()
-                .next()
-                .map(|t| t.shape.clone())
-                .ok_or_else(|| Error::Plan(format!("{key}: nothing to stack")))?;
-            let numel: usize = shape.iter().product();
-            let mut data = Vec::with_capacity(names.len() * numel);
-            for p in &parts {
-                match p {
-                    Some(t) if t.shape == shape => data.extend_from_slice(&t.data),
-                    Some(t) => {
-                        return Err(Error::Plan(format!(
-                            "{key}: {:?} does not stack with {shape:?}",
-                            t.shape
-                        )))
-                    }
-                    None => data.resize(data.len() + numel, 0.0),
-                }
-            }
-            let mut full = vec![names.len()];
-            full.extend_from_slice(&shape);
-            Ok(Cow::Owned(HostTensor::new(&full, data)))
-        })
-    }
-
-    /// The device copy under `key`, uploaded (as f16) from `make` if there is none yet:
-    /// a file's tensor as it is, or one made from several.
-    fn get_or_upload<'a>(
-        &self,
-        ctx: &GpuContext,
-        key: &str,
-        make: impl FnOnce() -> Result<Cow<'a, HostTensor>>,
-    ) -> Result<GpuTensor> {
-        let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(t) = map.get(key) {
-            return Ok(t.clone());
-        }
-        let t = GpuTensor::upload(ctx, key, &*make()?, DType::F16);
-        map.insert(key.to_string(), t.clone());
-        Ok(t)
-    }
-
-    /// Bytes of the tensors uploaded so far.
-    pub fn bytes(&self) -> u64 {
-        let map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
-        map.values().map(|t| t.bytes()).sum()
-    }
-}
-
-/// The name of a stack of weights: `stack(a, b, 0)`, `0` for a part of zeros.
-fn stack_key(names: &[Option<&str>]) -> String {
-    let parts: Vec<&str> = names.iter().map(|n| n.unwrap_or("0")).collect();
-    format!("stack({})", parts.join(", "))
-}
 
 /// Records the network into a [`PlanBuilder`]; weights are uploaded once, as f16,
 /// into the [`GpuWeights`] it was given (a fresh one by default).
@@ -248,25 +160,46 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         s[..s.len() - 1].iter().product()
     }
 
-    /// [`Backend::linear`]'s GEMM, with `out_norm` after its epilogue if any: the output
-    /// is `out`, else the residual's dtype where there is one, else `x`'s.
+    /// [`Backend::linear`]'s GEMM of `a` (the input, how the core reads it, and the dtype
+    /// it is read as), with `out_norm` after its epilogue if any: the output is `out`,
+    /// else the residual's dtype where there is one, else the dtype A is read as.
     fn linear_matmul(
         &mut self,
-        x: TensorId,
+        (x, prologue, reads): (TensorId, Prologue, DType),
         w: TensorId,
-        epilogue: Epilogue,
+        (bias, act, residual): (Option<&TensorId>, Activation, Option<&TensorId>),
         out: Option<DType>,
         out_norm: Option<matmul::OutNorm>,
     ) -> Result<TensorId> {
+        let out = out.or(residual.map(|r| self.pb.dtype(*r))).unwrap_or(reads);
         let opt = matmul::Matmul {
             trans_b: true,
-            epilogue,
-            out: out.or(epilogue.residual.map(|r| self.pb.dtype(r))),
-            variant: self.matmul_variant(x, self.pb.dtype(x), w),
-            prologue: Prologue::None,
+            epilogue: Epilogue {
+                bias: bias.copied(),
+                act,
+                residual: residual.copied(),
+            },
+            out: Some(out),
+            variant: self.matmul_variant(x, reads, w),
+            prologue,
             out_norm,
         };
         matmul::matmul(&mut self.pb, x, w, &opt)
+    }
+
+    /// [`Self::stacked_linears`] with `rope` on the first outputs: in the GEMM's epilogue
+    /// where it can, else by [`rope_first`].
+    fn roped_linears(
+        &mut self,
+        a: (&TensorId, Prologue, DType),
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+        rope: Roped<'_, TensorId>,
+    ) -> Result<Vec<TensorId>> {
+        match self.stacked_linears(a, layers, out, Some(rope))? {
+            (outs, true) => Ok(outs),
+            (outs, false) => rope_first(self, outs, rope),
+        }
     }
 
     /// Takes the weights' device copies from `shared` (uploading what it lacks), for
@@ -296,85 +229,6 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             inputs: self.inputs,
             dumps: self.dumps,
         })
-    }
-}
-
-/// A built network: its plan, input slots and dumped tensors.
-pub struct GpuModel {
-    pub plan: Plan,
-    inputs: Vec<(String, TensorId, HostTensor)>,
-    dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
-}
-
-impl GpuModel {
-    /// Writes the recorded inputs and runs one frame.
-    pub fn run(&self, ctx: &GpuContext) -> Result<()> {
-        self.write_inputs(ctx)?;
-        self.plan.run(ctx)
-    }
-
-    /// Uploads the current input values.
-    pub fn write_inputs(&self, ctx: &GpuContext) -> Result<()> {
-        for (_, id, value) in &self.inputs {
-            self.plan.write(ctx, *id, &value.data)?;
-        }
-        Ok(())
-    }
-
-    /// Replaces the value of the input `name` for the following runs; same shape only.
-    pub fn set_input(&mut self, name: &str, value: &HostTensor) -> Result<()> {
-        let (_, _, v) = self
-            .inputs
-            .iter_mut()
-            .find(|(n, _, _)| n == name)
-            .ok_or_else(|| Error::Plan(format!("the plan has no input `{name}`")))?;
-        if v.shape != value.shape {
-            return Err(Error::Plan(format!(
-                "input `{name}`: the plan was built for {:?}, got {:?}",
-                v.shape, value.shape
-            )));
-        }
-        v.data.clone_from(&value.data);
-        Ok(())
-    }
-
-    /// One dumped tensor, read back as f32 in its dump shape.
-    pub fn read_dump(&self, ctx: &GpuContext, name: &str) -> Result<HostTensor> {
-        let (id, shape) = self
-            .dumps
-            .get(name)
-            .ok_or_else(|| Error::Plan(format!("the plan dumps no `{name}`")))?;
-        Ok(HostTensor::new(shape, self.plan.read(ctx, *id)?.data))
-    }
-
-    /// A [`ReadBack`] of the dumps `names`, in their dump shapes, in that order.
-    pub fn read_back(&self, ctx: &GpuContext, names: &[&str]) -> Result<ReadBack> {
-        let tensors = names
-            .iter()
-            .map(|name| {
-                let (id, shape) = self
-                    .dumps
-                    .get(*name)
-                    .ok_or_else(|| Error::Plan(format!("the plan dumps no `{name}`")))?;
-                let mut t = self.plan.tensor(*id)?.clone();
-                t.shape.clone_from(shape); // the same elements, in the dump's shape
-                Ok(t)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Ok(ReadBack::new(ctx, tensors))
-    }
-
-    /// Every dumped tensor, read back as f32 in its dump shape.
-    pub fn read_dumps(&self, ctx: &GpuContext) -> Result<BTreeMap<String, HostTensor>> {
-        self.dumps
-            .iter()
-            .map(|(name, (id, shape))| {
-                Ok((
-                    name.clone(),
-                    HostTensor::new(shape, self.plan.read(ctx, *id)?.data),
-                ))
-            })
-            .collect()
     }
 }
 
@@ -451,12 +305,8 @@ impl Backend for GpuBackend<'_, '_> {
         residual: Option<&TensorId>,
         out: Option<DType>,
     ) -> Result<TensorId> {
-        let epilogue = Epilogue {
-            bias: bias.copied(),
-            act,
-            residual: residual.copied(),
-        };
-        self.linear_matmul(*x, *w, epilogue, out, None)
+        let a = (*x, Prologue::None, self.pb.dtype(*x));
+        self.linear_matmul(a, *w, (bias, act, residual), out, None)
     }
 
     fn linear_normed(
@@ -471,17 +321,13 @@ impl Backend for GpuBackend<'_, '_> {
         if !matmul::out_norm_fits(self.pb.ctx(), self.rows(*x), self.pb.shape(*w)[0]) {
             return linear_then_norm(self, x, w, (bias, act, residual), (gamma, beta, eps));
         }
-        let epilogue = Epilogue {
-            bias: bias.copied(),
-            act,
-            residual: residual.copied(),
-        };
         let norm = matmul::OutNorm {
             gamma: *gamma,
             beta: *beta,
             eps,
         };
-        self.linear_matmul(*x, *w, epilogue, None, Some(norm))
+        let a = (*x, Prologue::None, self.pb.dtype(*x));
+        self.linear_matmul(a, *w, (bias, act, residual), None, Some(norm))
     }
 
     fn linears(
@@ -503,11 +349,7 @@ impl Backend for GpuBackend<'_, '_> {
         out: Option<DType>,
         rope: Roped<'_, TensorId>,
     ) -> Result<Vec<TensorId>> {
-        let reads = (x, Prologue::None, self.pb.dtype(*x));
-        match self.stacked_linears(reads, layers, out, Some(rope))? {
-            (outs, true) => Ok(outs),
-            (outs, false) => rope_first(self, outs, rope),
-        }
+        self.roped_linears((x, Prologue::None, self.pb.dtype(*x)), layers, out, rope)
     }
 
     fn normed_linears(
@@ -530,34 +372,18 @@ impl Backend for GpuBackend<'_, '_> {
         // The GEMM reads what the norm would have written.
         let reads = norm.out.unwrap_or(self.pb.dtype(*x));
         let a = (x, prologue, reads);
+        // As Backend::linears: `out`, else what A is read as.
+        let planes_out = out.or(Some(reads));
         match after {
-            After::Linears => Ok(self
-                .stacked_linears(a, layers, out.or(Some(reads)), None)?
-                .0),
-            After::Roped(rope) => {
-                match self.stacked_linears(a, layers, out.or(Some(reads)), Some(rope))? {
-                    (outs, true) => Ok(outs),
-                    (outs, false) => rope_first(self, outs, rope),
-                }
-            }
+            After::Linears => Ok(self.stacked_linears(a, layers, planes_out, None)?.0),
+            After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
             After::Linear { act, residual } => {
                 let (w, b) = one_layer(layers)?;
                 let w = self.weight(w)?;
                 let bias = b.map(|b| self.weight(b)).transpose()?;
-                let opt = matmul::Matmul {
-                    trans_b: true,
-                    epilogue: Epilogue {
-                        bias,
-                        act,
-                        residual: residual.copied(),
-                    },
-                    // As Backend::linear: the residual's dtype, else the input's.
-                    out: out.or(residual.map(|r| self.pb.dtype(*r))).or(Some(reads)),
-                    variant: self.matmul_variant(*x, reads, w),
-                    prologue,
-                    out_norm: None,
-                };
-                Ok(vec![matmul::matmul(&mut self.pb, *x, w, &opt)?])
+                let a = (*x, prologue, reads);
+                let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
+                Ok(vec![y])
             }
         }
     }

@@ -15,6 +15,8 @@ pub mod frame;
 #[cfg(test)]
 pub(crate) mod golden_tests;
 pub mod gpu;
+mod gpu_model;
+mod gpu_weights;
 pub mod layers;
 pub mod mask_decoder;
 pub mod network;

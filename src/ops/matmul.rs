@@ -406,6 +406,11 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     Ok(c)
 }
 
+/// Whether a norm's `gamma` and `beta` are both [`len`] and of one dtype.
+fn norm_weights_fit(pb: &PlanBuilder, (gamma, beta): (TensorId, TensorId), len: usize) -> bool {
+    pb.shape(gamma) == [len] && pb.shape(beta) == [len] && pb.dtype(gamma) == pb.dtype(beta)
+}
+
 /// Checks an [`OutNorm`] of an output of `n` columns read through `prologue`; returns
 /// its `ln_eps` param (as bits).
 fn check_out_norm(pb: &PlanBuilder, o: &OutNorm, n: usize, prologue: &Prologue) -> Result<usize> {
@@ -414,7 +419,7 @@ fn check_out_norm(pb: &PlanBuilder, o: &OutNorm, n: usize, prologue: &Prologue) 
         "a row norm of A and of the output together".to_string()
     } else if n > OUT_NORM_MAX_N {
         format!("an output norm over {n} columns (at most {OUT_NORM_MAX_N})")
-    } else if sg != [n] || sb != [n] || pb.dtype(o.gamma) != pb.dtype(o.beta) {
+    } else if !norm_weights_fit(pb, (o.gamma, o.beta), n) {
         format!("output norm weights {sg:?} and {sb:?} (both [{n}], one dtype)")
     } else {
         return Ok(o.eps.to_bits() as usize);
@@ -546,7 +551,7 @@ fn check_prologue(
             }
             let k = sa[sa.len() - 1];
             let (sg, sb) = (pb.shape(n.gamma), pb.shape(n.beta));
-            if sg != [k] || sb != [k] || pb.dtype(n.gamma) != pb.dtype(n.beta) {
+            if !norm_weights_fit(pb, (n.gamma, n.beta), k) {
                 return Err(shape_err(
                     op,
                     format!("norm weights {sg:?} and {sb:?} must both be [{k}], one dtype"),

@@ -1,0 +1,101 @@
+//! The weights' device copies that GPU plans share ([`GpuWeights`]), and the stacks of
+//! several tensors a plan's fused GEMMs read.
+
+use std::borrow::Cow;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::weights::Weights;
+use crate::error::{Error, Result};
+use crate::gpu::tensor::GpuTensor;
+use crate::gpu::GpuContext;
+use crate::tensor::{DType, HostTensor};
+
+/// A weight file's tensors on one device, uploaded (as f16) the first time a plan asks
+/// for each, and shared by every plan built with it: engines of one model on one
+/// device, one per camera, hold one copy of the weights.
+#[derive(Default)]
+pub struct GpuWeights {
+    uploaded: Mutex<HashMap<String, GpuTensor>>,
+}
+
+impl GpuWeights {
+    pub fn new() -> Arc<Self> {
+        Arc::default()
+    }
+
+    /// The device copy of `weights`' tensor `name`, uploaded now if it is not yet.
+    pub(super) fn get(&self, ctx: &GpuContext, weights: &Weights, name: &str) -> Result<GpuTensor> {
+        self.get_or_upload(ctx, name, || Ok(Cow::Borrowed(weights.get(name)?)))
+    }
+
+    /// The tensors `names` of one shape stacked along a new first dim ([P, ...]), made
+    /// and uploaded the first time a plan asks; `None` stands for zeros of that shape
+    /// (a layer without a bias beside ones with). The parts are not uploaded alone.
+    pub(super) fn stacked(
+        &self,
+        ctx: &GpuContext,
+        weights: &Weights,
+        names: &[Option<&str>],
+    ) -> Result<GpuTensor> {
+        let key = stack_key(names);
+        self.get_or_upload(ctx, &key, || {
+            let parts: Vec<Option<&HostTensor>> = names
+                .iter()
+                .map(|n| n.map(|n| weights.get(n)).transpose())
+                .collect::<Result<_>>()?;
+            let shape = parts
+                .iter()
+                .flatten()
+                .next()
+                .map(|t| t.shape.clone())
+                .ok_or_else(|| Error::Plan(format!("{key}: nothing to stack")))?;
+            let numel: usize = shape.iter().product();
+            let mut data = Vec::with_capacity(names.len() * numel);
+            for p in &parts {
+                match p {
+                    Some(t) if t.shape == shape => data.extend_from_slice(&t.data),
+                    Some(t) => {
+                        return Err(Error::Plan(format!(
+                            "{key}: {:?} does not stack with {shape:?}",
+                            t.shape
+                        )))
+                    }
+                    None => data.resize(data.len() + numel, 0.0),
+                }
+            }
+            let mut full = vec![names.len()];
+            full.extend_from_slice(&shape);
+            Ok(Cow::Owned(HostTensor::new(&full, data)))
+        })
+    }
+
+    /// The device copy under `key`, uploaded (as f16) from `make` if there is none yet:
+    /// a file's tensor as it is, or one made from several.
+    fn get_or_upload<'a>(
+        &self,
+        ctx: &GpuContext,
+        key: &str,
+        make: impl FnOnce() -> Result<Cow<'a, HostTensor>>,
+    ) -> Result<GpuTensor> {
+        let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(t) = map.get(key) {
+            return Ok(t.clone());
+        }
+        let t = GpuTensor::upload(ctx, key, &*make()?, DType::F16);
+        map.insert(key.to_string(), t.clone());
+        Ok(t)
+    }
+
+    /// Bytes of the tensors uploaded so far.
+    pub fn bytes(&self) -> u64 {
+        let map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        map.values().map(|t| t.bytes()).sum()
+    }
+}
+
+/// The name of a stack of weights: `stack(a, b, 0)`, `0` for a part of zeros.
+pub(super) fn stack_key(names: &[Option<&str>]) -> String {
+    let parts: Vec<&str> = names.iter().map(|n| n.unwrap_or("0")).collect();
+    format!("stack({})", parts.join(", "))
+}
