@@ -6,6 +6,9 @@
 //   loc  = ref[q] + offsets[q, h, level, point] / (W_l, H_l)
 //   out[q, h] = sum_j w_j * bilinear(value_l[:, h], loc * (W_l, H_l) - 0.5)
 // Corners outside a level's map read zero.
+// The value and output bindings, and the access to four channels of them, come from a
+// part: deform_attn_scalar.wgsl (one element at a time, any dtype and alignment) or
+// deform_attn_f16x2.wgsl (f16 read and written as u32 pairs).
 
 const MAX_LEVELS: u32 = 4u;
 const VEC: u32 = HEAD_DIM / 4u;
@@ -19,15 +22,11 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> value: array<T>;     // [sum H_l W_l, heads * HEAD_DIM]
+// binding 1: value [sum H_l W_l, heads * HEAD_DIM], in the part
 @group(0) @binding(2) var<storage, read> offsets: array<T>;   // [nq, heads, levels, points, 2] (x, y)
 @group(0) @binding(3) var<storage, read> logits: array<T>;    // [nq, heads, levels * points]
 @group(0) @binding(4) var<storage, read> refs: array<f32>;    // [nq, 2] (x, y) in [0, 1]
-@group(0) @binding(5) var<storage, read_write> out: array<T>; // [nq, heads * HEAD_DIM]
-
-fn load4(i: u32) -> vec4<f32> {
-    return vec4<f32>(f32(value[i]), f32(value[i + 1u]), f32(value[i + 2u]), f32(value[i + 3u]));
-}
+// binding 5: out [nq, heads * HEAD_DIM], in the part
 
 @compute @workgroup_size(64)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -89,9 +88,6 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let ob = q * row_len + col;
     for (var v = 0u; v < VEC; v++) {
-        out[ob + 4u * v] = T(acc[v].x);
-        out[ob + 4u * v + 1u] = T(acc[v].y);
-        out[ob + 4u * v + 2u] = T(acc[v].z);
-        out[ob + 4u * v + 3u] = T(acc[v].w);
+        store4(ob + 4u * v, acc[v]);
     }
 }

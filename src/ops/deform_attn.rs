@@ -13,6 +13,13 @@
 //!
 //! Sampling location `ref + offset / (W_l, H_l)`, read like `grid_sample(bilinear, zeros,
 //! align_corners=False)`: pixel `loc * (W_l, H_l) - 0.5`, corners outside the map are 0.
+//!
+//! One invocation per query and head (`shaders/deform_attn.wgsl`). On a CPU adapter an
+//! f16 `value` is read as u32 words, two channels each (`deform_attn_f16x2.wgsl`, where
+//! it and the output start 16-byte aligned; see [`GpuContext::packs_f16_loads`]), else
+//! element by element (`deform_attn_scalar.wgsl`).
+//!
+//! [`GpuContext::packs_f16_loads`]: crate::gpu::GpuContext::packs_f16_loads
 
 use super::rows::for_each_row;
 use crate::error::{shape_err, Result};
@@ -20,6 +27,8 @@ use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/deform_attn.wgsl");
+const SCALAR: &str = include_str!("../../shaders/deform_attn_scalar.wgsl");
+const F16X2: &str = include_str!("../../shaders/deform_attn_f16x2.wgsl");
 
 /// Most levels the kernel takes.
 pub const MAX_LEVELS: usize = 4;
@@ -86,18 +95,27 @@ impl DeformAttn {
     }
 }
 
-fn source(head_dim: usize, t: DType) -> ShaderSource {
-    ShaderSource::new("deform_attn", "main", &[SHADER])
+/// `packed`: an f16 value read as u32 words.
+fn source(head_dim: usize, t: DType, packed: bool) -> ShaderSource {
+    let parts: &[&'static str] = match packed {
+        true => &[SHADER, super::f16_words_shader(), F16X2],
+        false => &[SHADER, SCALAR],
+    };
+    ShaderSource::new("deform_attn", "main", parts)
         .u32("HEAD_DIM", head_dim as u32)
         .alias("T", t.wgsl())
 }
 
-/// The variants the model uses (head dims 16 and 32), for shader validation.
+/// The variants at head dims 16, 32 and 64, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
-    [16, 32, 64]
-        .iter()
-        .flat_map(|&d| [source(d, DType::F16), source(d, DType::F32)])
-        .collect()
+    let mut v = Vec::new();
+    for d in [16, 32, 64] {
+        v.extend(
+            [(DType::F16, true), (DType::F16, false), (DType::F32, false)]
+                .map(|(t, packed)| source(d, t, packed)),
+        );
+    }
+    v
 }
 
 /// Records the deformable attention; see the module doc for the layouts.
@@ -108,6 +126,18 @@ pub fn deform_attn(
     logits: TensorId,
     refs: TensorId,
     opt: &DeformAttn,
+) -> Result<TensorId> {
+    let pack = pb.ctx().packs_f16_loads();
+    record(pb, [value, offsets, logits, refs], opt, pack)
+}
+
+/// [`deform_attn`]; `pack`: read an f16 value as u32 words where it is aligned (false:
+/// element by element).
+fn record(
+    pb: &mut PlanBuilder,
+    [value, offsets, logits, refs]: [TensorId; 4],
+    opt: &DeformAttn,
+    pack: bool,
 ) -> Result<TensorId> {
     let (nq, head_dim) = opt.check(
         pb.shape(value),
@@ -145,7 +175,8 @@ pub fn deform_attn(
         Bind::Write(out),
     ];
     let groups = grid_1d(pb.ctx(), ((nq * opt.heads) as u32).div_ceil(WG));
-    pb.dispatch(&label, source(head_dim, t), binds, groups)?;
+    let packed = pack && t == DType::F16 && pb.vec4_aligned(value) && pb.vec4_aligned(out);
+    pb.dispatch(&label, source(head_dim, t, packed), binds, groups)?;
     Ok(out)
 }
 

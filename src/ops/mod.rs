@@ -116,6 +116,14 @@ pub(crate) fn reduce_shader() -> &'static str {
     include_str!("../../shaders/reduce.wgsl")
 }
 
+/// The decode of f16 read two to a u32 word (`shaders/f16_words.wgsl`), a part for
+/// kernels that pack their f16 reads where [`GpuContext::packs_f16_loads`].
+///
+/// [`GpuContext::packs_f16_loads`]: crate::gpu::GpuContext::packs_f16_loads
+pub(crate) fn f16_words_shader() -> &'static str {
+    include_str!("../../shaders/f16_words.wgsl")
+}
+
 /// Every shader variant the ops can create; a test validates each one with naga.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
@@ -143,6 +151,47 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 
 #[cfg(test)]
 mod tests {
+    /// Every f16 bit pattern through `f16_words.wgsl`'s decode, against `half`'s
+    /// conversion: bit for bit (signed zeros and subnormals included), NaN for NaN.
+    #[test]
+    fn f16_words_decode_every_f16_exactly() {
+        use crate::gpu::{Bind, PlanBuilder, ShaderSource};
+        use crate::tensor::{DType, HostTensor};
+        const KERNEL: &str = "
+@group(0) @binding(0) var<storage, read> x: array<vec2<u32>>;
+@group(0) @binding(1) var<storage, read_write> y: array<vec4<f32>>;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) g: vec3<u32>) {
+    y[g.x] = f16x4_to_f32(x[g.x]);
+}";
+        let want: Vec<f32> = (0..=u16::MAX)
+            .map(|b| half::f16::from_bits(b).to_f32())
+            .collect();
+        let mut pb = PlanBuilder::new(crate::testing::gpu());
+        let x = pb.input("x", &[want.len()], DType::F16);
+        let y = pb.temp("y", &[want.len()], DType::F32);
+        let src = ShaderSource::new(
+            "f16_words_test",
+            "main",
+            &[super::f16_words_shader(), KERNEL],
+        );
+        let groups = [(want.len() / 4 / 64) as u32, 1, 1];
+        pb.dispatch("decode", src, vec![Bind::Read(x), Bind::Write(y)], groups)
+            .unwrap();
+        pb.keep(y);
+        let plan = pb.finish().unwrap();
+        let input = HostTensor::new(&[want.len()], want.clone());
+        let got = crate::testing::run_plan(&plan, &[(x, &input)], y);
+        for (bits, (g, w)) in got.data.iter().zip(&want).enumerate() {
+            let same = if w.is_nan() {
+                g.is_nan()
+            } else {
+                g.to_bits() == w.to_bits()
+            };
+            assert!(same, "f16 bits {bits:#06x}: decoded {g:e}, want {w:e}");
+        }
+    }
+
     #[test]
     fn every_shader_variant_validates_with_naga() {
         let variants = super::shader_variants();
