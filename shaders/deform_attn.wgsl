@@ -8,7 +8,7 @@
 // Corners outside a level's map read zero.
 // The value and output bindings, and the access to four channels of them, come from a
 // part: deform_attn_scalar.wgsl (one element at a time, any dtype and alignment) or
-// deform_attn_f16x2.wgsl (f16 read and written as u32 pairs).
+// deform_attn_vec4.wgsl (four at a time, with a read4 part).
 
 const MAX_LEVELS: u32 = 4u;
 const VEC: u32 = HEAD_DIM / 4u;

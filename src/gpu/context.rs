@@ -225,7 +225,7 @@ impl GpuContext {
     }
 
     /// Whether kernels that read f16 in bulk should read it two to a u32 word and decode
-    /// it (`shaders/f16_words.wgsl`): on CPU adapters. lavapipe loads a storage buffer
+    /// it (`ops::reads::Reads::F16Words`): on CPU adapters. lavapipe loads a storage buffer
     /// one component per invocation at a time, so the loads halve and the decode costs
     /// less: the deformable attention ran 1.9 times as fast on Mesa 22.3 and 1.2 times
     /// on Mesa 26 (`cargo bench --bench kernels deform`). GPUs convert f16 as they

@@ -14,13 +14,12 @@
 //! Sampling location `ref + offset / (W_l, H_l)`, read like `grid_sample(bilinear, zeros,
 //! align_corners=False)`: pixel `loc * (W_l, H_l) - 0.5`, corners outside the map are 0.
 //!
-//! One invocation per query and head (`shaders/deform_attn.wgsl`). On a CPU adapter an
-//! f16 `value` is read as u32 words, two channels each (`deform_attn_f16x2.wgsl`, where
-//! it and the output start 16-byte aligned; see [`GpuContext::packs_f16_loads`]), else
-//! element by element (`deform_attn_scalar.wgsl`).
-//!
-//! [`GpuContext::packs_f16_loads`]: crate::gpu::GpuContext::packs_f16_loads
+//! One invocation per query and head (`shaders/deform_attn.wgsl`). `value` is read and
+//! the output written four channels at a time where both start 16-byte aligned
+//! (`deform_attn_vec4.wgsl`, with the [`Reads`] of the adapter), else element by element
+//! (`deform_attn_scalar.wgsl`).
 
+use super::reads::Reads;
 use super::rows::for_each_row;
 use crate::error::{shape_err, Result};
 use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId};
@@ -28,7 +27,7 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/deform_attn.wgsl");
 const SCALAR: &str = include_str!("../../shaders/deform_attn_scalar.wgsl");
-const F16X2: &str = include_str!("../../shaders/deform_attn_f16x2.wgsl");
+const VEC4: &str = include_str!("../../shaders/deform_attn_vec4.wgsl");
 
 /// Most levels the kernel takes.
 pub const MAX_LEVELS: usize = 4;
@@ -95,25 +94,22 @@ impl DeformAttn {
     }
 }
 
-/// `packed`: an f16 value read as u32 words.
-fn source(head_dim: usize, t: DType, packed: bool) -> ShaderSource {
-    let parts: &[&'static str] = match packed {
-        true => &[SHADER, super::f16_words_shader(), F16X2],
-        false => &[SHADER, SCALAR],
-    };
-    ShaderSource::new("deform_attn", "main", parts)
-        .u32("HEAD_DIM", head_dim as u32)
-        .alias("T", t.wgsl())
+fn source(head_dim: usize, t: DType, reads: Reads) -> ShaderSource {
+    match reads.part() {
+        Some(part) => ShaderSource::new("deform_attn", "main", &[SHADER, part, VEC4]),
+        None => ShaderSource::new("deform_attn", "main", &[SHADER, SCALAR]),
+    }
+    .u32("HEAD_DIM", head_dim as u32)
+    .alias("T", t.wgsl())
 }
 
 /// The variants at head dims 16, 32 and 64, for shader validation.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     for d in [16, 32, 64] {
-        v.extend(
-            [(DType::F16, true), (DType::F16, false), (DType::F32, false)]
-                .map(|(t, packed)| source(d, t, packed)),
-        );
+        for t in [DType::F16, DType::F32] {
+            v.extend(Reads::choices(t).iter().map(|&r| source(d, t, r)));
+        }
     }
     v
 }
@@ -127,17 +123,15 @@ pub fn deform_attn(
     refs: TensorId,
     opt: &DeformAttn,
 ) -> Result<TensorId> {
-    let pack = pb.ctx().packs_f16_loads();
-    record(pb, [value, offsets, logits, refs], opt, pack)
+    record(pb, [value, offsets, logits, refs], opt, None)
 }
 
-/// [`deform_attn`]; `pack`: read an f16 value as u32 words where it is aligned (false:
-/// element by element).
+/// [`deform_attn`] with `reads` (`None`: [`Reads::pick`]'s).
 fn record(
     pb: &mut PlanBuilder,
     [value, offsets, logits, refs]: [TensorId; 4],
     opt: &DeformAttn,
-    pack: bool,
+    reads: Option<Reads>,
 ) -> Result<TensorId> {
     let (nq, head_dim) = opt.check(
         pb.shape(value),
@@ -175,8 +169,8 @@ fn record(
         Bind::Write(out),
     ];
     let groups = grid_1d(pb.ctx(), ((nq * opt.heads) as u32).div_ceil(WG));
-    let packed = pack && t == DType::F16 && pb.vec4_aligned(value) && pb.vec4_aligned(out);
-    pb.dispatch(&label, source(head_dim, t, packed), binds, groups)?;
+    let reads = reads.unwrap_or_else(|| Reads::pick(pb, t, head_dim, &[value, out]));
+    pb.dispatch(&label, source(head_dim, t, reads), binds, groups)?;
     Ok(out)
 }
 

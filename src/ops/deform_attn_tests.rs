@@ -15,8 +15,8 @@ fn inputs(opt: &DeformAttn, nq: usize, head_dim: usize, spread: f32, t: DType) -
     ]
 }
 
-/// `pack`: let an f16 value be read as u32 pairs (false: element by element).
-fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, pack: bool) -> HostTensor {
+/// `reads`: how the value is read (`None`: the adapter's choice).
+fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, reads: Option<Reads>) -> HostTensor {
     let mut pb = PlanBuilder::new(gpu());
     let ids = [
         pb.input("value", &x[0].shape, t),
@@ -24,7 +24,7 @@ fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, pack: bool) -> HostT
         pb.input("logits", &x[2].shape, t),
         pb.input("refs", &x[3].shape, DType::F32),
     ];
-    let out = record(&mut pb, ids, opt, pack).unwrap();
+    let out = record(&mut pb, ids, opt, reads).unwrap();
     pb.keep(out);
     let plan = pb.finish().unwrap();
     let feed: Vec<(TensorId, &HostTensor)> = ids.iter().copied().zip(x.iter()).collect();
@@ -70,9 +70,17 @@ fn cpu_reference_matches_torch_grid_sample_fixture() {
     let got = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
     // Both f32; the sums run in a different order.
     assert_close("deform_attn_ref vs torch", &got, &want, 1e-5, 1e-5);
-    // The GPU kernel in f32 on the same fixture.
-    let gpu_out = run_gpu(&opt, &x, DType::F32, true);
-    assert_close("deform_attn gpu f32 vs torch", &gpu_out, &want, 1e-5, 1e-5);
+    // The GPU kernel in f32 on the same fixture, with each of its reads.
+    for &r in Reads::choices(DType::F32) {
+        let gpu_out = run_gpu(&opt, &x, DType::F32, Some(r));
+        assert_close(
+            &format!("deform_attn gpu f32 {r:?} vs torch"),
+            &gpu_out,
+            &want,
+            1e-5,
+            1e-5,
+        );
+    }
 }
 
 #[test]
@@ -104,11 +112,11 @@ fn matches_reference_at_the_pixel_decoders_shapes() {
         let nq = nq.unwrap_or(opt.values());
         let x = inputs(&opt, nq, head_dim, 4.0, DType::F16);
         let want = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
-        for pack in [true, false] {
-            let got = run_gpu(&opt, &x, DType::F16, pack);
+        for &r in Reads::choices(DType::F16) {
+            let got = run_gpu(&opt, &x, DType::F16, Some(r));
             // f16 output of an f32 sum of a dozen f16 terms.
             assert_close(
-                &format!("deform_attn {:?} packed {pack}", opt.levels),
+                &format!("deform_attn {:?} {r:?}", opt.levels),
                 &got,
                 &want,
                 2e-3,
@@ -125,18 +133,17 @@ fn points_far_outside_every_map_give_zero() {
         points: 2,
         levels: vec![(4, 4), (2, 2)],
     };
-    // f16 reads packed, f32 element by element.
+    // Every read at both dtypes.
     for t in [DType::F16, DType::F32] {
         let mut x = inputs(&opt, 5, 8, 1.0, t);
         for v in x[1].data.iter_mut() {
             *v = 1e4 * v.signum();
         }
-        let got = run_gpu(&opt, &x, t, true);
-        assert!(
-            got.data.iter().all(|&v| v == 0.0),
-            "{t:?}: {:?}",
-            &got.data[..8]
-        );
+        for &r in Reads::choices(t) {
+            let got = run_gpu(&opt, &x, t, Some(r));
+            let zero = got.data.iter().all(|&v| v == 0.0);
+            assert!(zero, "{t:?} {r:?}: {:?}", &got.data[..8]);
+        }
     }
 }
 

@@ -17,6 +17,7 @@ pub mod layout;
 pub mod matmul;
 pub mod preprocess;
 pub mod probe;
+pub mod reads;
 pub mod resize;
 pub mod rope;
 pub mod rows;
@@ -116,14 +117,6 @@ pub(crate) fn reduce_shader() -> &'static str {
     include_str!("../../shaders/reduce.wgsl")
 }
 
-/// The decode of f16 read two to a u32 word (`shaders/f16_words.wgsl`), a part for
-/// kernels that pack their f16 reads where [`GpuContext::packs_f16_loads`].
-///
-/// [`GpuContext::packs_f16_loads`]: crate::gpu::GpuContext::packs_f16_loads
-pub(crate) fn f16_words_shader() -> &'static str {
-    include_str!("../../shaders/f16_words.wgsl")
-}
-
 /// Every shader variant the ops can create; a test validates each one with naga.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
@@ -151,18 +144,18 @@ pub fn shader_variants() -> Vec<ShaderSource> {
 
 #[cfg(test)]
 mod tests {
-    /// Every f16 bit pattern through `f16_words.wgsl`'s decode, against `half`'s
+    /// Every f16 bit pattern through `read4_f16_words.wgsl`'s decode, against `half`'s
     /// conversion: bit for bit (signed zeros and subnormals included), NaN for NaN.
     #[test]
     fn f16_words_decode_every_f16_exactly() {
         use crate::gpu::{Bind, PlanBuilder, ShaderSource};
         use crate::tensor::{DType, HostTensor};
         const KERNEL: &str = "
-@group(0) @binding(0) var<storage, read> x: array<vec2<u32>>;
+@group(0) @binding(0) var<storage, read> x: array<V4>;
 @group(0) @binding(1) var<storage, read_write> y: array<vec4<f32>>;
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) g: vec3<u32>) {
-    y[g.x] = f16x4_to_f32(x[g.x]);
+    y[g.x] = widen4(x[g.x]);
 }";
         let want: Vec<f32> = (0..=u16::MAX)
             .map(|b| half::f16::from_bits(b).to_f32())
@@ -173,7 +166,7 @@ fn main(@builtin(global_invocation_id) g: vec3<u32>) {
         let src = ShaderSource::new(
             "f16_words_test",
             "main",
-            &[super::f16_words_shader(), KERNEL],
+            &[super::reads::Reads::F16Words.part().unwrap(), KERNEL],
         );
         let groups = [(want.len() / 4 / 64) as u32, 1, 1];
         pb.dispatch("decode", src, vec![Bind::Read(x), Bind::Write(y)], groups)
