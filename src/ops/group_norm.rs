@@ -2,19 +2,31 @@
 //! optional fused activation (the FPN's GN + ReLU).
 //! - `x`: [C, H, W]. `gamma`, `beta`: [C]. C must divide by `groups`.
 //! - Statistics in f32 over each group's C/G channels and all pixels.
+//! - One workgroup per group (`shaders/group_norm.wgsl`), reading four elements at a
+//!   time ([`Reads`], `shaders/group_norm_vec4.wgsl`) where H W is a multiple of 4 and
+//!   every tensor starts 16-byte aligned.
 
 use super::activation::Activation;
+use super::reads::Reads;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/group_norm.wgsl");
+const VEC4_SHADER: &str = include_str!("../../shaders/group_norm_vec4.wgsl");
 
-fn source(t: DType, tw: DType, act: Activation) -> ShaderSource {
-    ShaderSource::new("group_norm", "main", &[super::reduce_shader(), SHADER])
-        .alias("T", t.wgsl())
-        .alias("TW", tw.wgsl())
-        .u32("ACT", act.code())
+fn source(t: DType, tw: DType, act: Activation, reads: Reads) -> ShaderSource {
+    match reads.part() {
+        Some(part) => ShaderSource::new(
+            "group_norm",
+            "main_vec4",
+            &[super::reduce_shader(), part, VEC4_SHADER],
+        ),
+        None => ShaderSource::new("group_norm", "main", &[super::reduce_shader(), SHADER]),
+    }
+    .alias("T", t.wgsl())
+    .alias("TW", tw.wgsl())
+    .u32("ACT", act.code())
 }
 
 /// Every variant [`group_norm`] can create, for shader validation.
@@ -27,8 +39,10 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             Activation::Silu,
             Activation::Relu,
         ] {
-            v.push(source(t, DType::F16, act));
-            v.push(source(t, DType::F32, act));
+            for &r in Reads::choices(t) {
+                v.push(source(t, DType::F16, act, r));
+                v.push(source(t, DType::F32, act, r));
+            }
         }
     }
     v
@@ -43,6 +57,19 @@ pub fn group_norm(
     groups: usize,
     eps: f32,
     act: Activation,
+) -> Result<TensorId> {
+    record(pb, x, (gamma, beta), groups, eps, act, None)
+}
+
+/// [`group_norm`] with `reads` (`None`: [`Reads::pick`]'s).
+fn record(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    (gamma, beta): (TensorId, TensorId),
+    groups: usize,
+    eps: f32,
+    act: Activation,
+    reads: Option<Reads>,
 ) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     if sx.len() != 3 || groups == 0 || !sx[0].is_multiple_of(groups) {
@@ -68,9 +95,11 @@ pub fn group_norm(
         Bind::Read(beta),
         Bind::Write(y),
     ];
+    let t = pb.dtype(x);
+    let reads = reads.unwrap_or_else(|| Reads::pick(pb, t, sx[1] * sx[2], &[x, y]));
     pb.dispatch(
         &label,
-        source(pb.dtype(x), pb.dtype(gamma), act),
+        source(t, pb.dtype(gamma), act, reads),
         binds,
         [groups as u32, 1, 1],
     )?;
@@ -115,25 +144,32 @@ mod tests {
             rng.tensor(&[shape[0]], 1.0, DType::F16),
             rng.tensor(&[shape[0]], 1.0, DType::F16),
         );
-        let mut pb = PlanBuilder::new(gpu());
-        let xi = pb.input("x", &shape, DType::F16);
-        let (gi, bi) = (
-            pb.constant("g", &g, DType::F16),
-            pb.constant("b", &b, DType::F16),
-        );
-        let y = group_norm(&mut pb, xi, gi, bi, groups, 1e-5, act).unwrap();
-        pb.keep(y);
-        let plan = pb.finish().unwrap();
-        let got = run_plan(&plan, &[(xi, &x)], y);
         let want = group_norm_ref(&x, &g, &b, groups, 1e-5, act);
-        // f16 output rounding; f32 statistics over up to 131072 values.
-        assert_close(
-            &format!("group_norm {shape:?} G{groups} {act:?}"),
-            &got,
-            &want,
-            2e-3,
-            2e-2,
-        );
+        // Singly everywhere; four at a time where H W allows.
+        let reads = match (shape[1] * shape[2]) % 4 {
+            0 => Reads::choices(DType::F16),
+            _ => &[Reads::Single][..],
+        };
+        for &r in reads {
+            let mut pb = PlanBuilder::new(gpu());
+            let xi = pb.input("x", &shape, DType::F16);
+            let (gi, bi) = (
+                pb.constant("g", &g, DType::F16),
+                pb.constant("b", &b, DType::F16),
+            );
+            let y = record(&mut pb, xi, (gi, bi), groups, 1e-5, act, Some(r)).unwrap();
+            pb.keep(y);
+            let plan = pb.finish().unwrap();
+            let got = run_plan(&plan, &[(xi, &x)], y);
+            // f16 output rounding; f32 statistics over up to 131072 values.
+            assert_close(
+                &format!("group_norm {shape:?} G{groups} {act:?} {r:?}"),
+                &got,
+                &want,
+                2e-3,
+                2e-2,
+            );
+        }
     }
 
     #[test]
@@ -141,6 +177,7 @@ mod tests {
         let mut rng = Rng::new(seed());
         check([6, 7, 9], 3, Activation::None, &mut rng);
         check([64, 5, 3], 32, Activation::Relu, &mut rng);
+        check([12, 3, 4], 3, Activation::Gelu, &mut rng); // four at a time, few of them
         check([256, 64, 64], 32, Activation::None, &mut rng); // input_convs at p2
         check([256, 128, 128], 32, Activation::Relu, &mut rng); // FPN output conv
     }
