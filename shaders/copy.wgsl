@@ -2,8 +2,8 @@
 // y[dst_off + r * dst_stride + c] = x[src_off + r * src_stride + c]          (plain)
 // y[dst_off + c * dst_stride + r] = x[src_off + r * src_stride + c]          (TRANSPOSE)
 // for r < rows, c < cols. One invocation per element. Defines: TRANSPOSE: bool, T: the
-// element type, or a vec4 of it where columns, strides and offsets are counted in fours
-// (layout.rs picks it where they all divide by 4).
+// element type, or four of them (vec4, or vec2<u32> for f16) where columns, strides and
+// offsets are counted in fours (layout.rs picks it where they all divide by 4).
 
 struct Params {
     rows: u32,

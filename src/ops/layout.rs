@@ -8,9 +8,12 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/copy.wgsl");
 
-/// `vec4`: elements move four at a time (`T` is `vec4` of the dtype).
+/// `vec4`: elements move four at a time (`T` is `vec4` of the dtype, or for f16 the two
+/// u32 words that hold four: the same 8 bytes, which lavapipe moves as two components
+/// instead of four, 1.5 to 1.7 times as fast on Mesa 22.3 and the same on Mesa 26).
 fn source(transpose: bool, t: DType, vec4: bool) -> ShaderSource {
     let ty = match vec4 {
+        true if t == DType::F16 => "vec2<u32>".to_string(),
         true => format!("vec4<{}>", t.wgsl()),
         false => t.wgsl().to_string(),
     };
