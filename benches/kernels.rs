@@ -371,6 +371,29 @@ fn cases() -> Vec<Case> {
                 swiglu_layer_norm(pb, x, gate, (g, g), 1e-6, None, RowKernel::Auto).unwrap()
             },
         },
+        // The backbones' norm1 and norm2: the f32 residual stream into the GEMM's f16.
+        Case {
+            name: "layer_norm stream",
+            shape: "1025x768 f32 -> f16",
+            flops: 0.0,
+            bytes: (4.0 + 2.0) * 1025.0 * 768.0,
+            build: |pb, r| {
+                let (x, g) = (stream(pb, &[1025, 768]), weight(pb, r, &[768]));
+                layer_norm(pb, x, g, g, 1e-6, Some(F16)).unwrap()
+            },
+        },
+        // ffn_ln with f32 branches (Precision::branches).
+        Case {
+            name: "swiglu layer_norm f32",
+            shape: "1025x2048 f32 -> f16",
+            flops: 0.0,
+            bytes: (2.0 * 4.0 + 2.0) * 1025.0 * 2048.0,
+            build: |pb, r| {
+                let (x, gate) = (stream(pb, &[1025, 2048]), stream(pb, &[1025, 2048]));
+                let g = weight(pb, r, &[2048]);
+                swiglu_layer_norm(pb, x, gate, (g, g), 1e-6, Some(F16), RowKernel::Auto).unwrap()
+            },
+        },
         // The pixel decoder's: 5376 queries on 3 levels, 8 heads x 32, 4 points, offsets
         // of a few pixels around each query's own pixel. Bytes: every input and the
         // output once (the bilinear reads of value hit each row several times).
