@@ -1,4 +1,6 @@
-// Elementwise ops over flat arrays, f32 math.
+// Elementwise ops over flat arrays, f32 math: the op, shared by the two kernels that
+// follow this file, elementwise_scalar.wgsl (one element an invocation) and
+// elementwise_vec4.wgsl (four).
 // Defines: OP (see ops/elementwise.rs), TA, TB, TY: element types of a, b, y.
 // b repeats over a: y[i] = f(a[i], b[i % nb]).
 
@@ -9,33 +11,20 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<TA>;        // [n]
-@group(0) @binding(2) var<storage, read> b: array<TB>;        // [nb]
-@group(0) @binding(3) var<storage, read_write> y: array<TY>;  // [n]
 
 // Unary ops (codes below 16) are common.wgsl's unary_op.
 const OP_ADD: u32 = 16u;
 const OP_MUL: u32 = 17u;
 const OP_SWIGLU: u32 = 18u;
 
-@compute @workgroup_size(256)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) lid: u32) {
-    let i = flat_group(wid, nwg) * 256u + lid;
-    if (i >= p.n) {
-        return;
+// y for a = x and b = v (v unused by unary ops).
+fn apply(x: f32, v: f32) -> f32 {
+    if (OP == OP_ADD) {
+        return x + v;
+    } else if (OP == OP_MUL) {
+        return x * v;
+    } else if (OP == OP_SWIGLU) {
+        return silu(x) * v;
     }
-    let x = f32(a[i]);
-    var r = unary_op(x, OP, p.scale);
-    if (OP >= OP_ADD) {
-        let v = f32(b[i % p.nb]);
-        if (OP == OP_ADD) {
-            r = x + v;
-        } else if (OP == OP_MUL) {
-            r = x * v;
-        } else {
-            r = silu(x) * v;
-        }
-    }
-    y[i] = TY(r);
+    return unary_op(x, OP, p.scale);
 }

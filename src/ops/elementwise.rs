@@ -4,13 +4,19 @@
 //! - unary: `x` any shape → `y` same shape, dtype chosen by the caller.
 //! - binary: `a` any shape, `b` of a trailing sub-shape of `a` (repeated over the leading
 //!   dims, e.g. a bias row) → `y` of `a`'s shape and dtype.
+//! - Four elements an invocation ([`Reads`], `shaders/elementwise_vec4.wgsl`) where `a`
+//!   and `b` share a dtype, both lengths divide by 4 and every tensor starts 16-byte
+//!   aligned; else one (`elementwise_scalar.wgsl`).
 
 use super::activation::{gelu, sigmoid, silu};
+use super::reads::Reads;
 use crate::error::{shape_err, Result};
 use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
 use crate::tensor::{numel, DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/elementwise.wgsl");
+const SCALAR: &str = include_str!("../../shaders/elementwise_scalar.wgsl");
+const VEC4: &str = include_str!("../../shaders/elementwise_vec4.wgsl");
 
 /// One-input ops.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -111,12 +117,17 @@ impl Binary {
     }
 }
 
-fn source(code: u32, ta: DType, tb: DType, ty: DType) -> ShaderSource {
-    ShaderSource::new("elementwise", "main", &[SHADER])
-        .u32("OP", code)
-        .alias("TA", ta.wgsl())
-        .alias("TB", tb.wgsl())
-        .alias("TY", ty.wgsl())
+/// `reads` four at a time only where `ta == tb`.
+fn source(code: u32, ta: DType, tb: DType, ty: DType, reads: Reads) -> ShaderSource {
+    match reads.part() {
+        Some(part) => ShaderSource::new("elementwise", "main_vec4", &[SHADER, part, VEC4]),
+        None => ShaderSource::new("elementwise", "main", &[SHADER, SCALAR]),
+    }
+    .u32("OP", code)
+    .alias("TA", ta.wgsl())
+    .alias("T", ta.wgsl()) // the read4 part's element type
+    .alias("TB", tb.wgsl())
+    .alias("TY", ty.wgsl())
 }
 
 /// Every variant the ops below can create, for shader validation.
@@ -129,54 +140,99 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             (DType::F32, DType::F16),
             (DType::F32, DType::F32),
         ] {
-            v.push(source(code, ta, ta, ty));
+            for &r in Reads::choices(ta) {
+                v.push(source(code, ta, ta, ty, r));
+            }
         }
     }
     // Mixed operands of the decoder's f32 steps: f32 memory + an f16 embedding, and an
     // f16 lateral + an f32 upsampled memory.
     let add = Binary::Add.code();
-    v.push(source(add, DType::F32, DType::F16, DType::F32));
-    v.push(source(add, DType::F16, DType::F32, DType::F16));
+    v.push(source(
+        add,
+        DType::F32,
+        DType::F16,
+        DType::F32,
+        Reads::Single,
+    ));
+    v.push(source(
+        add,
+        DType::F16,
+        DType::F32,
+        DType::F16,
+        Reads::Single,
+    ));
     v
 }
 
+/// Records op `code` of `a` (and `b`, when binary: `nb` > 0) into `y`, `n` and `nb`
+/// elements; four at a time where `a` and `b` share a dtype, `n` and `nb` divide by 4
+/// and every tensor is aligned, unless `single`.
 fn record(
-    b: &mut PlanBuilder,
+    pb: &mut PlanBuilder,
     label: &str,
-    src: ShaderSource,
-    binds: [Bind; 3],
-    n: usize,
-    nb: usize,
+    code: u32,
+    [a, b, y]: [TensorId; 3],
+    (n, nb): (usize, usize),
     scale: f32,
+    single: bool,
 ) -> Result<()> {
-    let groups = grid_1d(b.ctx(), (n as u32).div_ceil(WG_1D));
-    let [x, y, z] = binds;
+    let binary = nb > 0;
+    let (ta, ty) = (pb.dtype(a), pb.dtype(y));
+    let tb = if binary { pb.dtype(b) } else { ta };
+    let reads = match binary {
+        _ if single || ta != tb || !nb.is_multiple_of(4) => Reads::Single,
+        true => Reads::pick(pb, ta, n, &[a, b, y]),
+        false => Reads::pick(pb, ta, n, &[a, y]),
+    };
+    let per = if reads == Reads::Single { 1 } else { 4 };
+    let src = source(code, ta, tb, ty, reads);
+    let groups = grid_1d(pb.ctx(), ((n / per) as u32).div_ceil(WG_1D));
+    let (x, y, z) = (
+        Bind::Read(a),
+        if binary { Bind::Read(b) } else { Bind::Unused },
+        Bind::Write(y),
+    );
     let params = Bind::Params(vec![n as u32, nb as u32, scale.to_bits()]);
-    b.dispatch(label, src, vec![params, x, y, z], groups)
+    pb.dispatch(label, src, vec![params, x, y, z], groups)
 }
 
 /// `y = op(x)`, with `y` of dtype `out`.
 pub fn unary(b: &mut PlanBuilder, x: TensorId, op: Unary, out: DType) -> Result<TensorId> {
+    unary_reading(b, x, op, out, false)
+}
+
+/// [`unary`]; `single`: one element an invocation whatever the shape.
+fn unary_reading(
+    b: &mut PlanBuilder,
+    x: TensorId,
+    op: Unary,
+    out: DType,
+    single: bool,
+) -> Result<TensorId> {
     let shape = b.shape(x).to_vec();
     let n = numel(&shape);
     let label = format!("{op:?}({})", b.short(x));
     let y = b.temp(&label, &shape, out);
     let scale = if let Unary::Scale(s) = op { s } else { 1.0 };
-    let src = source(op.code(), b.dtype(x), b.dtype(x), out);
-    record(
-        b,
-        &label,
-        src,
-        [Bind::Read(x), Bind::Unused, Bind::Write(y)],
-        n,
-        0,
-        scale,
-    )?;
+    let ops = [x, x, y];
+    record(b, &label, op.code(), ops, (n, 0), scale, single)?;
     Ok(y)
 }
 
 /// `y = op(a, b)`, `b` repeated over `a`'s leading dims.
 pub fn binary(pb: &mut PlanBuilder, a: TensorId, b: TensorId, op: Binary) -> Result<TensorId> {
+    binary_reading(pb, a, b, op, false)
+}
+
+/// [`binary`]; `single`: one element an invocation whatever the shapes.
+fn binary_reading(
+    pb: &mut PlanBuilder,
+    a: TensorId,
+    b: TensorId,
+    op: Binary,
+    single: bool,
+) -> Result<TensorId> {
     let (sa, sb) = (pb.shape(a).to_vec(), pb.shape(b).to_vec());
     if sb.len() > sa.len() || sa[sa.len() - sb.len()..] != sb[..] || numel(&sb) == 0 {
         return Err(shape_err(
@@ -186,16 +242,8 @@ pub fn binary(pb: &mut PlanBuilder, a: TensorId, b: TensorId, op: Binary) -> Res
     }
     let label = format!("{op:?}({}, {})", pb.short(a), pb.short(b));
     let y = pb.temp(&label, &sa, pb.dtype(a));
-    let src = source(op.code(), pb.dtype(a), pb.dtype(b), pb.dtype(a));
-    record(
-        pb,
-        &label,
-        src,
-        [Bind::Read(a), Bind::Read(b), Bind::Write(y)],
-        numel(&sa),
-        numel(&sb),
-        1.0,
-    )?;
+    let sizes = (numel(&sa), numel(&sb));
+    record(pb, &label, op.code(), [a, b, y], sizes, 1.0, single)?;
     Ok(y)
 }
 
@@ -224,17 +272,38 @@ mod tests {
     // f16 output: one rounding of a value computed in f32, relative error <= 2^-11.
     const F16_REL: f64 = 1e-3;
 
+    /// `op` on every read the shape allows: one element an invocation, and four where
+    /// the length divides by 4.
     fn check_unary(op: Unary, shape: &[usize], out: DType, rng: &mut Rng) {
         let x = rng.tensor(shape, 3.0, DType::F16);
-        let mut b = PlanBuilder::new(gpu());
-        let xi = b.input("x", shape, DType::F16);
-        let y = unary(&mut b, xi, op, out).unwrap();
-        b.keep(y);
-        let plan = b.finish().unwrap();
-        let got = run_plan(&plan, &[(xi, &x)], y);
         let want = unary_ref(&x, op);
-        let abs = 1e-3 * 3.0 * 6.0; // f16 rounding at the largest |y| (about 6 sigma * 3)
-        assert_close(&format!("{op:?} {shape:?}"), &got, &want, F16_REL, abs);
+        for single in [false, true] {
+            let mut b = PlanBuilder::new(gpu());
+            let xi = b.input("x", shape, DType::F16);
+            let y = unary_reading(&mut b, xi, op, out, single).unwrap();
+            b.keep(y);
+            let plan = b.finish().unwrap();
+            let got = run_plan(&plan, &[(xi, &x)], y);
+            let abs = 1e-3 * 3.0 * 6.0; // f16 rounding at the largest |y| (about 6 sigma * 3)
+            let what = format!("{op:?} {shape:?} single {single}");
+            assert_close(&what, &got, &want, F16_REL, abs);
+        }
+    }
+
+    /// `op(a, b)` on every read the shapes allow, as [`check_unary`].
+    fn check_binary(op: Binary, a: &HostTensor, b: &HostTensor, tb: DType, abs: f64) {
+        let want = binary_ref(a, b, op);
+        for single in [false, true] {
+            let mut pb = PlanBuilder::new(gpu());
+            let ai = pb.input("a", &a.shape, DType::F16);
+            let bi = pb.input("b", &b.shape, tb);
+            let y = binary_reading(&mut pb, ai, bi, op, single).unwrap();
+            pb.keep(y);
+            let plan = pb.finish().unwrap();
+            let got = run_plan(&plan, &[(ai, a), (bi, b)], y);
+            let what = format!("{op:?} {:?} {:?} {tb:?} single {single}", a.shape, b.shape);
+            assert_close(&what, &got, &want, F16_REL, abs);
+        }
     }
 
     #[test]
@@ -263,46 +332,23 @@ mod tests {
             rng.tensor(&shape, 2.0, DType::F16),
             rng.tensor(&shape, 2.0, DType::F16),
         );
-        let mut b = PlanBuilder::new(gpu());
-        let (ai, gi) = (
-            b.input("a", &shape, DType::F16),
-            b.input("g", &shape, DType::F16),
-        );
-        let y = binary(&mut b, ai, gi, Binary::SwiGlu).unwrap();
-        b.keep(y);
-        let plan = b.finish().unwrap();
-        let got = run_plan(&plan, &[(ai, &a), (gi, &g)], y);
-        assert_close(
-            "swiglu",
-            &got,
-            &binary_ref(&a, &g, Binary::SwiGlu),
-            F16_REL,
-            0.1,
-        );
+        check_binary(Binary::SwiGlu, &a, &g, DType::F16, 0.1);
     }
 
     #[test]
     fn add_and_mul_broadcast_a_row() {
         let mut rng = Rng::new(seed());
         for op in [Binary::Add, Binary::Mul] {
-            let (a, r) = (
-                rng.tensor(&[33, 7, 5], 1.0, DType::F16),
-                rng.tensor(&[7, 5], 1.0, DType::F32),
-            );
-            let mut b = PlanBuilder::new(gpu());
-            let ai = b.input("a", &a.shape, DType::F16);
-            let ri = b.constant("row", &r, DType::F32);
-            let y = binary(&mut b, ai, ri, op).unwrap();
-            b.keep(y);
-            let plan = b.finish().unwrap();
-            let got = run_plan(&plan, &[(ai, &a)], y);
-            assert_close(
-                &format!("{op:?}"),
-                &got,
-                &binary_ref(&a, &r, op),
-                F16_REL,
-                0.02,
-            );
+            // An f32 row (read singly), and f16 rows of 28 (four at a time) and of 35.
+            for (row, t) in [
+                ([7, 5], DType::F32),
+                ([7, 4], DType::F16),
+                ([7, 5], DType::F16),
+            ] {
+                let a = rng.tensor(&[33, row[0], row[1]], 1.0, DType::F16);
+                let r = rng.tensor(&row, 1.0, t);
+                check_binary(op, &a, &r, t, 0.02);
+            }
         }
     }
 
