@@ -552,6 +552,9 @@ fn main() {
     let mut best: Option<(f64, String)> = None;
     let mut clock = Clock::Wall;
     let mut cores = vec![Variant::Plain, Variant::Tiled];
+    if Variant::tiled(&ctx) != Variant::Tiled {
+        cores.push(Variant::tiled(&ctx));
+    }
     cores.extend(ctx.coop.map(Variant::Coop));
     for c in gemm_cases() {
         for &v in &cores {

@@ -153,13 +153,32 @@ pub fn gemm_variants() -> Vec<crate::ops::gemm::Variant> {
     v
 }
 
-/// The fast GEMM cores, for the real model's shapes: tiled, and cooperative where present.
+/// The fast GEMM cores, for the real model's shapes: the tiled ones, and cooperative where
+/// present.
 pub fn fast_gemm_variants() -> Vec<crate::ops::gemm::Variant> {
     use crate::ops::gemm::Variant;
-    let mut v = vec![Variant::Tiled];
+    let mut v = tiled_gemm_variants();
     if let Some(c) = gpu().coop {
         v.push(Variant::Coop(c));
     }
+    v
+}
+
+/// The tiled GEMM cores this adapter runs: `Tiled`, and `TiledBroadcast` where its
+/// subgroups are 8 wide.
+pub fn tiled_gemm_variants() -> Vec<crate::ops::gemm::Variant> {
+    use crate::ops::gemm::Variant;
+    let mut v = vec![Variant::Tiled];
+    if Variant::tiled(gpu()) == Variant::TiledBroadcast {
+        v.push(Variant::TiledBroadcast);
+    }
+    v
+}
+
+/// The GEMM cores that take f32 operands: plain and the tiled ones.
+pub fn f32_gemm_variants() -> Vec<crate::ops::gemm::Variant> {
+    let mut v = vec![crate::ops::gemm::Variant::Plain];
+    v.extend(tiled_gemm_variants());
     v
 }
 

@@ -307,7 +307,7 @@ mod tests {
     fn f32_output_matches_reference_at_odd_shapes_and_the_mask_feature_conv() {
         // The decoder's f32 mask features: 1x1 256 -> 256 at 128x128, and an odd 3x3.
         let mut rng = Rng::new(seed());
-        for v in [Variant::Plain, Variant::Tiled] {
+        for v in crate::testing::f32_gemm_variants() {
             check(
                 v,
                 [5, 19, 23],
@@ -320,17 +320,19 @@ mod tests {
                 &mut rng,
             );
         }
-        check(
-            Variant::Tiled,
-            [256, 128, 128],
-            [256, 256, 1, 1],
-            1,
-            0,
-            Activation::None,
-            false,
-            DType::F32,
-            &mut rng,
-        );
+        for v in crate::testing::tiled_gemm_variants() {
+            check(
+                v,
+                [256, 128, 128],
+                [256, 256, 1, 1],
+                1,
+                0,
+                Activation::None,
+                false,
+                DType::F32,
+                &mut rng,
+            );
+        }
     }
 
     #[test]

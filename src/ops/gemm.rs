@@ -10,6 +10,9 @@ use crate::tensor::DType;
 pub(crate) const CORE: &str = include_str!("../../shaders/gemm.wgsl");
 /// The cooperative-matrix core, on top of [`CORE`]'s helpers.
 pub(crate) const COOP_CORE: &str = include_str!("../../shaders/gemm_coop.wgsl");
+/// The tiled core's reads of A: each invocation from the tile, or shared by broadcast.
+const A_TILE: &str = include_str!("../../shaders/gemm_a_tile.wgsl");
+const A_BROADCAST: &str = include_str!("../../shaders/gemm_a_broadcast.wgsl");
 
 /// Which GEMM core runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
@@ -20,6 +23,12 @@ pub enum Variant {
     /// workgroup memory.
     #[default]
     Tiled,
+    /// `Tiled`, with each 8-wide subgroup reading its row's A values once and sharing
+    /// them by broadcast (`shaders/gemm_a_broadcast.wgsl`): on adapters whose subgroups
+    /// are 8 wide ([`Variant::tiled`]). The 1025x768 @ 768x2048 GEMM ran 1.5 times as
+    /// fast on Mesa 22.3's lavapipe and 1.2 times on Mesa 26's
+    /// (`cargo bench --bench kernels "matmul tiled"`).
+    TiledBroadcast,
     /// 64x64 workgroup tiles on cooperative matrices of the adapter's shape: f16 operands
     /// through workgroup memory, f32 accumulators (`shaders/gemm_coop.wgsl`).
     Coop(CoopShape),
@@ -35,14 +44,24 @@ impl Variant {
     /// The fastest core the context has for f16 operands: cooperative where the adapter
     /// has a usable configuration (and `OTDRIVE_COOP` is not `off`), else tiled.
     pub fn best(ctx: &GpuContext) -> Variant {
-        ctx.coop.map_or(Variant::Tiled, Variant::Coop)
+        ctx.coop.map_or(Variant::tiled(ctx), Variant::Coop)
+    }
+
+    /// The tiled core for this context: `TiledBroadcast` where subgroups are exactly 8
+    /// wide, else `Tiled`.
+    pub fn tiled(ctx: &GpuContext) -> Variant {
+        let i = &ctx.info;
+        match ctx.has_subgroups() && i.subgroup_min_size == 8 && i.subgroup_max_size == 8 {
+            true => Variant::TiledBroadcast,
+            false => Variant::Tiled,
+        }
     }
 
     /// [`Variant::best`] for operands of `a` and `b`: f32 operands never go through the
     /// f16 tiles of the cooperative core.
     pub fn for_operands(ctx: &GpuContext, a: DType, b: DType) -> Variant {
         match Variant::best(ctx) {
-            Variant::Coop(_) if a != DType::F16 || b != DType::F16 => Variant::Tiled,
+            Variant::Coop(_) if a != DType::F16 || b != DType::F16 => Variant::tiled(ctx),
             v => v,
         }
     }
@@ -51,7 +70,7 @@ impl Variant {
     /// one up to [`SKINNY_ROWS`] rows.
     pub fn for_rows(self, m: usize) -> Variant {
         match self {
-            Variant::Tiled if m <= SKINNY_ROWS => Variant::Plain,
+            Variant::Tiled | Variant::TiledBroadcast if m <= SKINNY_ROWS => Variant::Plain,
             v => v,
         }
     }
@@ -61,6 +80,7 @@ impl Variant {
         match self {
             Variant::Plain => "plain".into(),
             Variant::Tiled => "tiled".into(),
+            Variant::TiledBroadcast => "tiled-bcast".into(),
             Variant::Coop(c) => format!("coop{}", c.size),
         }
     }
@@ -68,7 +88,7 @@ impl Variant {
     pub fn entry(self) -> &'static str {
         match self {
             Variant::Plain => "gemm_plain",
-            Variant::Tiled => "gemm_tiled",
+            Variant::Tiled | Variant::TiledBroadcast => "gemm_tiled",
             Variant::Coop(_) => "gemm_coop",
         }
     }
@@ -77,7 +97,7 @@ impl Variant {
     pub fn groups(self, m: usize, n: usize, batch: usize) -> [u32; 3] {
         let tile = match self {
             Variant::Plain => 16,
-            Variant::Tiled | Variant::Coop(_) => 64,
+            _ => 64,
         };
         [
             n.div_ceil(tile) as u32,
@@ -92,16 +112,19 @@ impl Variant {
             Variant::Coop(c) => c.define(ShaderSource::new(
                 name,
                 self.entry(),
-                &[kernel, CORE, COOP_CORE],
+                &[kernel, CORE, A_TILE, COOP_CORE],
             )),
-            _ => ShaderSource::new(name, self.entry(), &[kernel, CORE]),
+            Variant::TiledBroadcast => {
+                ShaderSource::new(name, self.entry(), &[kernel, CORE, A_BROADCAST])
+            }
+            _ => ShaderSource::new(name, self.entry(), &[kernel, CORE, A_TILE]),
         }
     }
 
     /// Every variant worth validating: plain, tiled, and cooperative at 8 and 16 with the
     /// subgroup sizes of lavapipe (8) and NVIDIA (32).
     pub fn all() -> Vec<Variant> {
-        let mut v = vec![Variant::Plain, Variant::Tiled];
+        let mut v = vec![Variant::Plain, Variant::Tiled, Variant::TiledBroadcast];
         for (size, subgroup) in [(8, 8), (16, 32)] {
             v.push(Variant::Coop(CoopShape { size, subgroup }));
         }
@@ -245,6 +268,8 @@ mod tests {
         assert_eq!(Variant::Tiled.for_rows(2), Variant::Plain);
         assert_eq!(Variant::Tiled.for_rows(SKINNY_ROWS), Variant::Plain);
         assert_eq!(Variant::Tiled.for_rows(SKINNY_ROWS + 1), Variant::Tiled);
+        let b = Variant::TiledBroadcast;
+        assert_eq!((b.for_rows(SKINNY_ROWS), b.for_rows(17)), (Variant::Plain, b));
         let coop = Variant::Coop(CoopShape {
             size: 8,
             subgroup: 8,

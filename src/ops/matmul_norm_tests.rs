@@ -165,7 +165,7 @@ fn check_normed(
         // tiled and plain cores: only the order of f32 sums differs from the reference
         // (statistics and products), about 1e-6 relative.
         let rel = match (ta, v) {
-            (DType::F32, Variant::Plain | Variant::Tiled) => 1e-5,
+            (DType::F32, Variant::Plain | Variant::Tiled | Variant::TiledBroadcast) => 1e-5,
             _ => REL,
         };
         let abs = if rel == REL { 2e-2 } else { 1e-4 };

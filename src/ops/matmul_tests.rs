@@ -2,7 +2,9 @@
 
 use super::*;
 use crate::ops::rope::{eva02_tables, rope_ref};
-use crate::testing::{assert_close, fast_gemm_variants, gpu, run_plan, seed, Rng};
+use crate::testing::{
+    assert_close, f32_gemm_variants, fast_gemm_variants, gpu, run_plan, seed, Rng,
+};
 
 /// Records, runs and compares one matmul with the reference at relative L2 `rel`.
 #[allow(clippy::too_many_arguments)]
@@ -167,7 +169,7 @@ fn f32_outputs_and_f32_b_match_reference_at_the_decoder_einsum() {
     ];
     for (m, k, n) in [(2, 256, 16384), (3, 37, 101)] {
         for (ta, tb) in cases {
-            for v in [Variant::Plain, Variant::Tiled] {
+            for v in f32_gemm_variants() {
                 let a = rng.tensor(&[m, k], 1.0, ta);
                 let b = rng.tensor(&[k, n], 1.0 / (k as f32).sqrt(), tb);
                 let mut pb = PlanBuilder::new(gpu());
