@@ -313,6 +313,13 @@ fn cases() -> Vec<Case> {
             bytes: 0.0,
             build: |pb, _| eva02_attention(pb, Kernel::Tiled),
         },
+        Case {
+            name: "attention tiled-bcast",
+            shape: "1025x1025, 12x64",
+            flops: attn(1025, 1025, 12, 64),
+            bytes: 0.0,
+            build: |pb, _| eva02_attention(pb, Kernel::TiledBroadcast),
+        },
         // Auto: the cooperative kernel where the adapter has one, else tiled (rows on
         // Mesa 26 and later's llvmpipe).
         Case {
@@ -585,9 +592,12 @@ fn main() {
         "copy_buffer_to_buffer", "50 MB", "-", "-", "-"
     );
     let mut copy_gbs: Option<f64> = None;
+    // The broadcast kernels need subgroups exactly 8 wide (as the tiled-bcast GEMM core).
+    let bcast = Variant::tiled(&ctx) == Variant::TiledBroadcast;
     for c in cases()
         .iter()
         .filter(|c| c.name == "copy" || filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
+        .filter(|c| bcast || !c.name.contains("bcast"))
     {
         let mut pb = PlanBuilder::new(&ctx);
         let out = (c.build)(&mut pb, &mut rng);

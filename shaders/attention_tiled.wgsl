@@ -9,7 +9,9 @@
 // same running max, so the partial sums agree); they are added once at the end.
 // Hidden keys (masked, or past nk) get the score HIDDEN and weight 0.
 // Grid: (ceil(nq / 64), heads, 1). HEAD_DIM: 32 or 64 (workgroup memory is 32 KiB at 64).
-// Uses load4_v, hidden and row_uses_mask from attention.wgsl.
+// Uses load4_v, hidden and row_uses_mask from attention.wgsl, and a rows8 part: where
+// 8-wide subgroups share them (rows8_broadcast.wgsl), the row-shared reads of Q and of
+// S and P go once per subgroup.
 const FT_ROWS: u32 = 64u;
 const FT_KEYS: u32 = 32u;
 const DV: u32 = HEAD_DIM / 32u;      // vec4 of O columns per invocation
@@ -34,6 +36,22 @@ fn k_at(j: u32, col: u32) -> f32 {
     return 0.0;
 }
 
+// Rows 8 ly .. 8 ly + 7 at element `at` of ft_q or ft_s (two vec4 from `at`), read by
+// every invocation or, with `share`, once per subgroup.
+fn q_rows(at: u32, lx: u32, share: bool) -> array<vec4<f32>, 2> {
+    if (share) {
+        return rows8_broadcast(ft_q[at + lx / 4u][lx % 4u]);
+    }
+    return array<vec4<f32>, 2>(ft_q[at], ft_q[at + 1u]);
+}
+
+fn s_rows(at: u32, lx: u32, share: bool) -> array<vec4<f32>, 2> {
+    if (share) {
+        return rows8_broadcast(ft_s[at + lx / 4u][lx % 4u]);
+    }
+    return array<vec4<f32>, 2>(ft_s[at], ft_s[at + 1u]);
+}
+
 // Invocation (lx, ly)'s block of S or P (s[r]: row 8 ly + r at keys 4 lx + 0..3) into
 // ft_s, transposed to its [key][query / 4] layout.
 fn store_block(s: array<vec4<f32>, 8>, lx: u32, ly: u32) {
@@ -50,6 +68,7 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
     let lx = lid.x;
     let ly = lid.y;
     let t = ly * 8u + lx;
+    let share = rows8_can_share(lid);
     let q0 = wid.x * FT_ROWS;
     let col0 = wid.y * HEAD_DIM;
     let width = p.heads * HEAD_DIM;
@@ -87,8 +106,9 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
         // S block: s[r] holds row 8 ly + r at keys 4 lx + 0..3.
         var s: array<vec4<f32>, 8>;
         for (var d = 0u; d < HEAD_DIM; d++) {
-            let qa = ft_q[d * 16u + 2u * ly];
-            let qb = ft_q[d * 16u + 2u * ly + 1u];
+            let qs = q_rows(d * 16u + 2u * ly, lx, share);
+            let qa = qs[0];
+            let qb = qs[1];
             let kk = ft_kv[d * 8u + lx];
             for (var r = 0u; r < 4u; r++) {
                 s[r] = fma(vec4<f32>(qa[r]), kk, s[r]);
@@ -109,8 +129,9 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
         var mx_lo = m_lo;
         var mx_hi = m_hi;
         for (var j = 0u; j < FT_KEYS; j++) {
-            mx_lo = max(mx_lo, ft_s[j * 16u + 2u * ly]);
-            mx_hi = max(mx_hi, ft_s[j * 16u + 2u * ly + 1u]);
+            let sj = s_rows(j * 16u + 2u * ly, lx, share);
+            mx_lo = max(mx_lo, sj[0]);
+            mx_hi = max(mx_hi, sj[1]);
         }
         for (var e = t; e < FT_KEYS * HD4; e += 64u) {
             let j = j0 + e / HD4;
@@ -146,8 +167,9 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
         workgroupBarrier();
         // O += P V.
         for (var j = 0u; j < FT_KEYS; j++) {
-            let pa = ft_s[j * 16u + 2u * ly];
-            let pb = ft_s[j * 16u + 2u * ly + 1u];
+            let pj = s_rows(j * 16u + 2u * ly, lx, share);
+            let pa = pj[0];
+            let pb = pj[1];
             for (var c = 0u; c < DV; c++) {
                 let vv = ft_kv[j * HD4 + lx * DV + c];
                 for (var r = 0u; r < 4u; r++) {

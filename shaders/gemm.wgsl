@@ -25,9 +25,8 @@
 //                                                // follows. Empty where A needs nothing
 //                                                // (matmul's row norm fills it).
 // The batch is workgroup_id.z. Accumulation is f32.
-// After this file comes one of two parts with the tiled core's reads of A from its tile
-// (a_can_share, a_column): gemm_a_tile.wgsl, or gemm_a_broadcast.wgsl where 8-wide
-// subgroups share them.
+// After this file comes rows8_none.wgsl, or rows8_broadcast.wgsl where the tiled core's
+// 8-wide subgroups share their rows' A values (Variant::TiledBroadcast).
 
 // Plain: one invocation per output element. Grid: (ceil(N/16), ceil(M/16), batch).
 @compute @workgroup_size(16, 16)
@@ -70,7 +69,7 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     let t = lid.y * 8u + lid.x;
     begin_rows(batch, m0, TILE_M, t, 64u);
     workgroupBarrier();
-    let share = a_can_share(lid);
+    let share = rows8_can_share(lid);
     var acc: array<vec4<f32>, 16>; // [row r][half h] = acc[2 r + h]
     for (var k0 = 0u; k0 < d.z; k0 += TILE_K) {
         if (VEC_A) {
@@ -87,7 +86,13 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
         }
         workgroupBarrier();
         for (var kk = 0u; kk < TILE_K; kk++) {
-            let a = a_column(kk, lid, share);
+            var a = array<vec4<f32>, 2>();
+            if (share) {
+                a = rows8_broadcast(tile_a[kk * 16u + 2u * lid.y + lid.x / 4u][lid.x % 4u]);
+            } else {
+                a = array<vec4<f32>, 2>(tile_a[kk * 16u + 2u * lid.y],
+                                        tile_a[kk * 16u + 2u * lid.y + 1u]);
+            }
             let a_lo = a[0];
             let a_hi = a[1];
             let b_lo = tile_b[kk * 16u + 2u * lid.x];

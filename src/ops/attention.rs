@@ -40,6 +40,11 @@ pub enum Kernel {
     /// workgroup, every key and score read from workgroup memory serving 8 products, as
     /// the tiled GEMM's register blocks do. Head dim 32 or 64.
     Tiled,
+    /// `Tiled`, with the reads that a row of 8 invocations shares (Q, and S and P) going
+    /// once per 8-wide subgroup and broadcast (`shaders/rows8_broadcast.wgsl`), which
+    /// `Auto` takes instead of `Tiled` where subgroups are exactly 8 wide
+    /// ([`gemm::shares_rows8`](super::gemm::shares_rows8)).
+    TiledBroadcast,
     Split,
     /// Flash attention on cooperative matrices (`shaders/attention_coop.wgsl`): CS
     /// queries per workgroup, keys and values streamed through workgroup memory as f16
@@ -92,11 +97,17 @@ fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types) -> ShaderSo
             "attn_coop",
             &[reduce_shader(), SHADER, COOP_SHADER],
         )),
-        Kernel::Tiled => ShaderSource::new(
-            "attention",
-            "attn_tiled",
-            &[reduce_shader(), SHADER, TILED_SHADER],
-        ),
+        Kernel::Tiled | Kernel::TiledBroadcast => {
+            let rows8 = match kernel {
+                Kernel::TiledBroadcast => super::gemm::ROWS8_BROADCAST,
+                _ => super::gemm::ROWS8_NONE,
+            };
+            ShaderSource::new(
+                "attention",
+                "attn_tiled",
+                &[reduce_shader(), SHADER, TILED_SHADER, rows8],
+            )
+        }
         _ => ShaderSource::new("attention", "attn_rows", &[reduce_shader(), SHADER]),
     };
     src.u32("HEAD_DIM", head_dim as u32)
@@ -121,6 +132,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                             v.push(source(kernel, hd, mask, t));
                             if tiled_bytes(hd).is_some() && kernel == Kernel::Rows {
                                 v.push(source(Kernel::Tiled, hd, mask, t));
+                                v.push(source(Kernel::TiledBroadcast, hd, mask, t));
                             }
                         }
                     }
@@ -173,6 +185,14 @@ fn rows_preferred(pb: &PlanBuilder) -> bool {
     pb.ctx().mesa_version().is_some_and(|v| v >= (26, 0))
 }
 
+/// The tiled kernel for this adapter: `TiledBroadcast` where subgroups are 8 wide.
+fn tiled(pb: &PlanBuilder) -> Kernel {
+    match super::gemm::shares_rows8(pb.ctx()) {
+        true => Kernel::TiledBroadcast,
+        false => Kernel::Tiled,
+    }
+}
+
 /// The kernel `kernel` resolves to for `nq` queries at `head_dim`, or why it cannot run.
 fn pick(
     pb: &PlanBuilder,
@@ -184,7 +204,7 @@ fn pick(
         Kernel::Auto if nq <= SPLIT_MAX_QUERIES => Kernel::Split,
         Kernel::Auto => match pb.ctx().coop {
             Some(c) if coop_fits(c, head_dim) => Kernel::Coop(c),
-            _ if tiled_fits(pb, head_dim) && !rows_preferred(pb) => Kernel::Tiled,
+            _ if tiled_fits(pb, head_dim) && !rows_preferred(pb) => tiled(pb),
             _ => Kernel::Rows,
         },
         Kernel::Coop(c) if !coop_fits(c, head_dim) => {
@@ -193,7 +213,10 @@ fn pick(
                 c.size
             ))
         }
-        Kernel::Tiled if !tiled_fits(pb, head_dim) => {
+        Kernel::TiledBroadcast if !super::gemm::shares_rows8(pb.ctx()) => {
+            return Err("the broadcast tiled kernel needs subgroups exactly 8 wide".into())
+        }
+        Kernel::Tiled | Kernel::TiledBroadcast if !tiled_fits(pb, head_dim) => {
             return Err(match tiled_bytes(head_dim) {
                 None => "the tiled kernel covers head_dim 32 and 64 only".into(),
                 Some(b) => format!(

@@ -125,11 +125,15 @@ fn f32_queries_and_masks_match_reference() {
 }
 
 /// Every kernel the shared context can run at this head dim: rows, split, tiled where it
-/// covers it and coop where the adapter has it.
+/// covers it (and its broadcast form where subgroups are 8 wide) and coop where the
+/// adapter has it.
 fn kernels(head_dim: usize) -> Vec<Kernel> {
     let mut k = vec![Kernel::Rows, Kernel::Split];
     if tiled_fits(&PlanBuilder::new(gpu()), head_dim) {
         k.push(Kernel::Tiled);
+        if crate::ops::gemm::shares_rows8(gpu()) {
+            k.push(Kernel::TiledBroadcast);
+        }
     }
     k.extend(gpu().coop.map(Kernel::Coop));
     k

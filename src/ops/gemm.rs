@@ -10,9 +10,11 @@ use crate::tensor::DType;
 pub(crate) const CORE: &str = include_str!("../../shaders/gemm.wgsl");
 /// The cooperative-matrix core, on top of [`CORE`]'s helpers.
 pub(crate) const COOP_CORE: &str = include_str!("../../shaders/gemm_coop.wgsl");
-/// The tiled core's reads of A: each invocation from the tile, or shared by broadcast.
-const A_TILE: &str = include_str!("../../shaders/gemm_a_tile.wgsl");
-const A_BROADCAST: &str = include_str!("../../shaders/gemm_a_broadcast.wgsl");
+/// Rows of an 8x8 kernel's tile read once per 8-wide subgroup and broadcast
+/// (`TiledBroadcast`, and the tiled attention on such adapters), or read by every
+/// invocation.
+pub(crate) const ROWS8_BROADCAST: &str = include_str!("../../shaders/rows8_broadcast.wgsl");
+pub(crate) const ROWS8_NONE: &str = include_str!("../../shaders/rows8_none.wgsl");
 
 /// Which GEMM core runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
@@ -24,7 +26,7 @@ pub enum Variant {
     #[default]
     Tiled,
     /// `Tiled`, with each 8-wide subgroup reading its row's A values once and sharing
-    /// them by broadcast (`shaders/gemm_a_broadcast.wgsl`): on adapters whose subgroups
+    /// them by broadcast (`shaders/rows8_broadcast.wgsl`): on adapters whose subgroups
     /// are 8 wide ([`Variant::tiled`]). The 1025x768 @ 768x2048 GEMM ran 1.5 times as
     /// fast on Mesa 22.3's lavapipe and 1.2 times on Mesa 26's
     /// (`cargo bench --bench kernels "matmul tiled"`).
@@ -48,10 +50,9 @@ impl Variant {
     }
 
     /// The tiled core for this context: `TiledBroadcast` where subgroups are exactly 8
-    /// wide, else `Tiled`.
+    /// wide ([`shares_rows8`]), else `Tiled`.
     pub fn tiled(ctx: &GpuContext) -> Variant {
-        let i = &ctx.info;
-        match ctx.has_subgroups() && i.subgroup_min_size == 8 && i.subgroup_max_size == 8 {
+        match shares_rows8(ctx) {
             true => Variant::TiledBroadcast,
             false => Variant::Tiled,
         }
@@ -112,12 +113,12 @@ impl Variant {
             Variant::Coop(c) => c.define(ShaderSource::new(
                 name,
                 self.entry(),
-                &[kernel, CORE, A_TILE, COOP_CORE],
+                &[kernel, CORE, ROWS8_NONE, COOP_CORE],
             )),
             Variant::TiledBroadcast => {
-                ShaderSource::new(name, self.entry(), &[kernel, CORE, A_BROADCAST])
+                ShaderSource::new(name, self.entry(), &[kernel, CORE, ROWS8_BROADCAST])
             }
-            _ => ShaderSource::new(name, self.entry(), &[kernel, CORE, A_TILE]),
+            _ => ShaderSource::new(name, self.entry(), &[kernel, CORE, ROWS8_NONE]),
         }
     }
 
@@ -130,6 +131,14 @@ impl Variant {
         }
         v
     }
+}
+
+/// Whether 8x8 kernels share their rows' values through subgroups
+/// (`shaders/rows8_broadcast.wgsl`): where subgroups are exactly 8 wide. lavapipe's are;
+/// GPUs read a value that a whole row of invocations shares as one load already.
+pub(crate) fn shares_rows8(ctx: &GpuContext) -> bool {
+    let i = &ctx.info;
+    ctx.has_subgroups() && i.subgroup_min_size == 8 && i.subgroup_max_size == 8
 }
 
 /// Whether the tiled or cooperative core reads `t`, an operand whose contiguous dim (K,
@@ -269,7 +278,10 @@ mod tests {
         assert_eq!(Variant::Tiled.for_rows(SKINNY_ROWS), Variant::Plain);
         assert_eq!(Variant::Tiled.for_rows(SKINNY_ROWS + 1), Variant::Tiled);
         let b = Variant::TiledBroadcast;
-        assert_eq!((b.for_rows(SKINNY_ROWS), b.for_rows(17)), (Variant::Plain, b));
+        assert_eq!(
+            (b.for_rows(SKINNY_ROWS), b.for_rows(17)),
+            (Variant::Plain, b)
+        );
         let coop = Variant::Coop(CoopShape {
             size: 8,
             subgroup: 8,
