@@ -65,3 +65,8 @@ fn unary_op(x: f32, op: u32, scale: f32) -> f32 {
 fn flat_group(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
+
+// The sum of a vec4's four lanes, pairwise.
+fn sum4(v: vec4<f32>) -> f32 {
+    return (v.x + v.y) + (v.z + v.w);
+}

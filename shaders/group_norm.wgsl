@@ -1,5 +1,7 @@
 // GroupNorm on a [C, HW] map; one workgroup of 256 per group of C/G channels; statistics
-// in f32; optional fused activation. Defines: T (x, y), TW (gamma, beta), ACT: u32.
+// in f32; optional fused activation. This file holds what the two kernels share;
+// group_norm_scalar.wgsl (one element at a time) or group_norm_vec4.wgsl (four) follows
+// with x and y and the kernel. Defines: T (x, y), TW (gamma, beta), ACT: u32.
 
 struct Params {
     channels: u32,
@@ -9,31 +11,5 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<T>;         // [C, HW]
 @group(0) @binding(2) var<storage, read> gamma: array<TW>;    // [C]
 @group(0) @binding(3) var<storage, read> beta: array<TW>;     // [C]
-@group(0) @binding(4) var<storage, read_write> y: array<T>;   // [C, HW]
-
-@compute @workgroup_size(256)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
-    let g = wid.x;
-    let per = p.channels / p.groups;
-    let n = per * p.hw;
-    let base = g * n;
-    var s = 0.0;
-    for (var i = lid; i < n; i += 256u) {
-        s += f32(x[base + i]);
-    }
-    let mean = wg_sum(s, lid) / f32(n);
-    var q = 0.0;
-    for (var i = lid; i < n; i += 256u) {
-        let d = f32(x[base + i]) - mean;
-        q += d * d;
-    }
-    let inv = inverseSqrt(wg_sum(q, lid) / f32(n) + p.eps);
-    for (var i = lid; i < n; i += 256u) {
-        let c = g * per + i / p.hw;
-        let v = (f32(x[base + i]) - mean) * inv * f32(gamma[c]) + f32(beta[c]);
-        y[base + i] = T(activate(v, ACT));
-    }
-}

@@ -1,25 +1,10 @@
-// group_norm.wgsl four elements at a time: x through a read4 part (V4, widen4), y as
-// vec4, one gamma and beta per four (HW a multiple of 4, so the four share a channel).
-// Every tensor starts 16-byte aligned (group_norm.rs checks). Same statistics, in f32,
-// two passes; one workgroup of 256 per group.
-// Defines: T (x, y), TW (gamma, beta), ACT: u32.
+// group_norm.wgsl's kernel four elements at a time: x through a read4 part (V4, widen4),
+// y as vec4, one gamma and beta per four (HW a multiple of 4, so the four share a
+// channel). Every tensor starts 16-byte aligned (group_norm.rs checks). Same statistics,
+// in f32, two passes.
 
-struct Params {
-    channels: u32,
-    hw: u32,
-    groups: u32,
-    eps: f32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<V4>;            // [C, HW / 4]
-@group(0) @binding(2) var<storage, read> gamma: array<TW>;        // [C]
-@group(0) @binding(3) var<storage, read> beta: array<TW>;         // [C]
 @group(0) @binding(4) var<storage, read_write> y: array<vec4<T>>; // [C, HW / 4]
-
-fn sum4(v: vec4<f32>) -> f32 {
-    return (v.x + v.y) + (v.z + v.w);
-}
 
 @compute @workgroup_size(256)
 fn main_vec4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

@@ -33,10 +33,6 @@ fn load_x4(i: u32) -> vec4<f32> {
     return a;
 }
 
-fn sum4(v: vec4<f32>) -> f32 {
-    return (v.x + v.y) + (v.z + v.w);
-}
-
 @compute @workgroup_size(64)
 fn main_rows4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
               @builtin(subgroup_id) sid: u32, @builtin(num_subgroups) nsg: u32,

@@ -27,8 +27,8 @@ pub enum Variant {
     Tiled,
     /// `Tiled`, with each 8-wide subgroup reading its row's A values once and sharing
     /// them by broadcast (`shaders/rows8_broadcast.wgsl`): on adapters whose subgroups
-    /// are 8 wide ([`Variant::tiled`]). The 1025x768 @ 768x2048 GEMM ran 1.5 times as
-    /// fast on Mesa 22.3's lavapipe and 1.2 times on Mesa 26's
+    /// are 8 wide ([`Variant::tiled`]). The 1025x768 @ 768x2048 GEMM ran 1.45 times as
+    /// fast on Mesa 22.3's lavapipe and 1.15 times on Mesa 26's
     /// (`cargo bench --bench kernels "matmul tiled"`).
     TiledBroadcast,
     /// 64x64 workgroup tiles on cooperative matrices of the adapter's shape: f16 operands
@@ -122,8 +122,8 @@ impl Variant {
         }
     }
 
-    /// Every variant worth validating: plain, tiled, and cooperative at 8 and 16 with the
-    /// subgroup sizes of lavapipe (8) and NVIDIA (32).
+    /// Every variant worth validating: plain, both tiled forms, and cooperative at 8 and
+    /// 16 with the subgroup sizes of lavapipe (8) and NVIDIA (32).
     pub fn all() -> Vec<Variant> {
         let mut v = vec![Variant::Plain, Variant::Tiled, Variant::TiledBroadcast];
         for (size, subgroup) in [(8, 8), (16, 32)] {

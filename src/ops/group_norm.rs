@@ -4,7 +4,7 @@
 //! - Statistics in f32 over each group's C/G channels and all pixels.
 //! - One workgroup per group (`shaders/group_norm.wgsl`), reading four elements at a
 //!   time ([`Reads`], `shaders/group_norm_vec4.wgsl`) where H W is a multiple of 4 and
-//!   every tensor starts 16-byte aligned.
+//!   every tensor starts 16-byte aligned, else one (`group_norm_scalar.wgsl`).
 
 use super::activation::Activation;
 use super::reads::Reads;
@@ -13,6 +13,7 @@ use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/group_norm.wgsl");
+const SCALAR_SHADER: &str = include_str!("../../shaders/group_norm_scalar.wgsl");
 const VEC4_SHADER: &str = include_str!("../../shaders/group_norm_vec4.wgsl");
 
 fn source(t: DType, tw: DType, act: Activation, reads: Reads) -> ShaderSource {
@@ -20,9 +21,13 @@ fn source(t: DType, tw: DType, act: Activation, reads: Reads) -> ShaderSource {
         Some(part) => ShaderSource::new(
             "group_norm",
             "main_vec4",
-            &[super::reduce_shader(), part, VEC4_SHADER],
+            &[super::reduce_shader(), SHADER, part, VEC4_SHADER],
         ),
-        None => ShaderSource::new("group_norm", "main", &[super::reduce_shader(), SHADER]),
+        None => ShaderSource::new(
+            "group_norm",
+            "main",
+            &[super::reduce_shader(), SHADER, SCALAR_SHADER],
+        ),
     }
     .alias("T", t.wgsl())
     .alias("TW", tw.wgsl())
