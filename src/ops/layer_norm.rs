@@ -6,11 +6,8 @@
 //!   dtype), computed as the rows are read: EVA02's MLP norm without its input in memory.
 //! - Two kernels ([`RowKernel`]): `Workgroup` (`shaders/layer_norm.wgsl`, the fallback)
 //!   and `Subgroup` (`shaders/layer_norm_subgroup.wgsl`), which `Auto` picks where the
-//!   adapter has subgroups. Where dim is a multiple of 4 and every tensor is 16-byte
-//!   aligned, `Subgroup` reads four elements at a time ([`Reads`]) and holds the row in
-//!   registers, so that it reads it once (`shaders/layer_norm_rows4.wgsl`).
+//!   adapter has subgroups.
 
-use super::reads::Reads;
 use super::RowKernel;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
@@ -18,54 +15,10 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
 const SUBGROUP_SHADER: &str = include_str!("../../shaders/layer_norm_subgroup.wgsl");
-const ROWS4_SHADER: &str = include_str!("../../shaders/layer_norm_rows4.wgsl");
 
-/// Most vec4 an invocation of the held-row kernel keeps: 1 KiB of f32, dim 2048 at
-/// lavapipe's 8 lanes.
-const MAX_HELD: usize = 64;
-
-/// Rows per subgroup of the held-row kernel, which reads gamma and beta once for them.
-const HELD_ROWS: u32 = 8;
-
-/// How the subgroup kernel reads its rows.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Rows {
-    /// One element at a time, on each of the three passes.
-    Single,
-    /// Four at a time with these reads, the row held in this many vec4 per invocation.
-    Held(Reads, u32),
-}
-
-impl Rows {
-    /// Held where `reads` are four at a time and a row fits in [`MAX_HELD`] vec4 per
-    /// invocation at the adapter's least subgroup size.
-    fn pick(pb: &PlanBuilder, reads: Reads, dim: usize) -> Rows {
-        let lanes = (pb.ctx().info.subgroup_min_size as usize).max(1);
-        let held = (dim / 4).div_ceil(lanes);
-        match reads {
-            Reads::Single => Rows::Single,
-            _ if held > MAX_HELD => Rows::Single,
-            r => Rows::Held(r, held as u32),
-        }
-    }
-}
-
-fn source(
-    kernel: RowKernel,
-    rows: Rows,
-    gated: bool,
-    t: DType,
-    tw: DType,
-    ty: DType,
-) -> ShaderSource {
-    let src = match (kernel, rows) {
-        (RowKernel::Subgroup, Rows::Held(reads, held)) => {
-            let part = reads.part().expect("held rows are read four at a time");
-            ShaderSource::new("layer_norm", "main_rows4", &[part, ROWS4_SHADER])
-                .u32("CACHE", held)
-                .u32("ROWS", HELD_ROWS)
-        }
-        (RowKernel::Subgroup, Rows::Single) => ShaderSource::new(
+fn source(kernel: RowKernel, gated: bool, t: DType, tw: DType, ty: DType) -> ShaderSource {
+    let src = match kernel {
+        RowKernel::Subgroup => ShaderSource::new(
             "layer_norm",
             "main_sg",
             &[super::reduce_shader(), SHADER, SUBGROUP_SHADER],
@@ -82,19 +35,12 @@ fn source(
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
     let mut v = Vec::new();
-    for t in ts {
-        let mut ways = vec![
-            (RowKernel::Workgroup, Rows::Single),
-            (RowKernel::Subgroup, Rows::Single),
-        ];
-        for &r in &Reads::choices(t)[1..] {
-            ways.push((RowKernel::Subgroup, Rows::Held(r, 24)));
-        }
-        for (kernel, rows) in ways {
+    for kernel in [RowKernel::Workgroup, RowKernel::Subgroup] {
+        for t in ts {
             for w in ts {
                 for y in ts {
                     for gated in [false, true] {
-                        v.push(source(kernel, rows, gated, t, w, y));
+                        v.push(source(kernel, gated, t, w, y));
                     }
                 }
             }
@@ -125,7 +71,7 @@ pub fn layer_norm_with(
     out: Option<DType>,
     kernel: RowKernel,
 ) -> Result<TensorId> {
-    record(pb, x, None, (gamma, beta), eps, out, (kernel, None))
+    record(pb, x, None, (gamma, beta), eps, out, kernel)
 }
 
 /// [`layer_norm`] of `silu(x) * gate` on `kernel`; `gate` of `x`'s shape and dtype.
@@ -150,10 +96,9 @@ pub fn swiglu_layer_norm(
             ),
         ));
     }
-    record(pb, x, Some(gate), (gamma, beta), eps, out, (kernel, None))
+    record(pb, x, Some(gate), (gamma, beta), eps, out, kernel)
 }
 
-/// The norm on `kernel`, whose subgroup form reads with `reads` (`None`: [`Reads::pick`]'s).
 fn record(
     pb: &mut PlanBuilder,
     x: TensorId,
@@ -161,7 +106,7 @@ fn record(
     (gamma, beta): (TensorId, TensorId),
     eps: f32,
     out: Option<DType>,
-    (kernel, reads): (RowKernel, Option<Reads>),
+    kernel: RowKernel,
 ) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let dim = *sx
@@ -185,25 +130,8 @@ fn record(
         gate.map_or(Bind::Unused, Bind::Read),
     ];
     let kernel = kernel.resolve(pb.ctx(), "layer_norm")?;
-    let streamed = [Some(x), gate, Some(y), Some(gamma), Some(beta)];
-    let streamed: Vec<TensorId> = streamed.into_iter().flatten().collect();
-    let reads = reads.unwrap_or_else(|| Reads::pick(pb, pb.dtype(x), dim, &streamed));
-    let rows_read = match kernel {
-        RowKernel::Subgroup => Rows::pick(pb, reads, dim),
-        _ => Rows::Single,
-    };
-    let src = source(
-        kernel,
-        rows_read,
-        gate.is_some(),
-        pb.dtype(x),
-        pb.dtype(gamma),
-        ty,
-    );
-    let groups = match rows_read {
-        Rows::Held(..) => kernel.groups(pb.ctx(), rows.div_ceil(HELD_ROWS as usize)),
-        Rows::Single => kernel.groups(pb.ctx(), rows),
-    };
+    let groups = kernel.groups(pb.ctx(), rows);
+    let src = source(kernel, gate.is_some(), pb.dtype(x), pb.dtype(gamma), ty);
     pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
 }
@@ -240,37 +168,14 @@ mod tests {
     }
 
     /// x of dtype `tx` (values f16-exact where f16), output `ty`, against the reference,
-    /// on every kernel and every way it reads.
+    /// on every kernel.
     fn check_types(shape: &[usize], eps: f32, tx: DType, ty: DType, rng: &mut Rng) {
-        for way in ways(tx, *shape.last().unwrap()) {
-            check_kernel(shape, eps, tx, ty, way, rng);
-        }
-    }
-
-    /// Every kernel with every read it takes at this dtype and dim: the workgroup kernel
-    /// reads singly; the subgroup one singly, and four at a time where dim allows.
-    fn ways(t: DType, dim: usize) -> Vec<(RowKernel, Option<Reads>)> {
-        let mut v = Vec::new();
         for k in RowKernel::available(gpu()) {
-            match k {
-                RowKernel::Subgroup if dim.is_multiple_of(4) => {
-                    v.extend(Reads::choices(t).iter().map(|&r| (k, Some(r))))
-                }
-                RowKernel::Subgroup => v.push((k, Some(Reads::Single))),
-                _ => v.push((k, None)),
-            }
+            check_kernel(shape, eps, tx, ty, k, rng);
         }
-        v
     }
 
-    fn check_kernel(
-        shape: &[usize],
-        eps: f32,
-        tx: DType,
-        ty: DType,
-        way: (RowKernel, Option<Reads>),
-        rng: &mut Rng,
-    ) {
+    fn check_kernel(shape: &[usize], eps: f32, tx: DType, ty: DType, k: RowKernel, rng: &mut Rng) {
         let dim = *shape.last().unwrap();
         // An offset mean checks that the variance is taken about the mean.
         let mut x = rng.tensor(shape, 2.0, tx);
@@ -286,11 +191,11 @@ mod tests {
             pb.constant("g", &g, DType::F16),
             pb.constant("b", &b, DType::F16),
         );
-        let y = record(&mut pb, xi, None, (gi, bi), eps, Some(ty), way).unwrap();
+        let y = layer_norm_with(&mut pb, xi, gi, bi, eps, Some(ty), k).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
-        let what = format!("layer_norm {way:?} {shape:?} {tx:?} -> {ty:?}");
+        let what = format!("layer_norm {k:?} {shape:?} {tx:?} -> {ty:?}");
         let want = layer_norm_ref(&x, &g, &b, eps);
         if ty == DType::F16 {
             // f16 output rounding of O(3) values; f32 statistics.
@@ -332,13 +237,13 @@ mod tests {
         // branches' f32 precision); and an odd shape, on every kernel.
         use crate::ops::elementwise::Binary;
         let mut rng = Rng::new(seed());
-        for (shape, t) in [
-            (&[3usize, 7, 37][..], DType::F16),
-            (&[1025, 2048], DType::F16),
-            (&[1025, 2048], DType::F32),
-        ] {
-            let dim = *shape.last().unwrap();
-            for way in ways(t, dim) {
+        for k in RowKernel::available(gpu()) {
+            for (shape, t) in [
+                (&[3usize, 7, 37][..], DType::F16),
+                (&[1025, 2048], DType::F16),
+                (&[1025, 2048], DType::F32),
+            ] {
+                let dim = *shape.last().unwrap();
                 let (x, gate) = (rng.tensor(shape, 2.0, t), rng.tensor(shape, 2.0, t));
                 let (g, b) = (
                     rng.tensor(&[dim], 1.0, DType::F16),
@@ -350,7 +255,7 @@ mod tests {
                     pb.constant("g", &g, DType::F16),
                     pb.constant("b", &b, DType::F16),
                 );
-                let y = record(&mut pb, xi, Some(gi), gb, 1e-6, Some(DType::F16), way).unwrap();
+                let y = swiglu_layer_norm(&mut pb, xi, gi, gb, 1e-6, Some(DType::F16), k).unwrap();
                 pb.keep(y);
                 let plan = pb.finish().unwrap();
                 let got = run_plan(&plan, &[(xi, &x), (gi, &gate)], y);
@@ -363,7 +268,7 @@ mod tests {
                 let want = layer_norm_ref(&HostTensor::new(shape, swiglu), &g, &b, 1e-6);
                 // As the plain norm into f16: f16 output rounding of O(3) values; the
                 // product is f32 on both sides (exp's last bits aside).
-                let what = format!("swiglu_layer_norm {way:?} {shape:?} {t:?}");
+                let what = format!("swiglu_layer_norm {k:?} {shape:?} {t:?}");
                 assert_close(&what, &got, &want, 2e-3, 2e-2);
             }
         }
