@@ -7,19 +7,30 @@ use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/copy.wgsl");
+const CONCAT: &str = include_str!("../../shaders/concat.wgsl");
+/// Parts one dispatch of [`concat_rows`] stacks (concat.wgsl's x0 to x3).
+const CONCAT_PARTS: usize = 4;
 
 /// `vec4`: elements move four at a time (`T` is `vec4` of the dtype, or for f16 the two
 /// u32 words that hold four: the same 8 bytes, which lavapipe moves as two components
 /// instead of four, 1.5 to 1.7 times as fast on Mesa 22.3 and the same on Mesa 26).
 fn source(transpose: bool, t: DType, vec4: bool) -> ShaderSource {
-    let ty = match vec4 {
+    ShaderSource::new("copy", "main", &[SHADER])
+        .bool("TRANSPOSE", transpose)
+        .alias("T", &element(t, vec4))
+}
+
+/// The element copy.wgsl and concat.wgsl move: one of `t`, or four (see [`source`]).
+fn element(t: DType, vec4: bool) -> String {
+    match vec4 {
         true if t == DType::F16 => "vec2<u32>".to_string(),
         true => format!("vec4<{}>", t.wgsl()),
         false => t.wgsl().to_string(),
-    };
-    ShaderSource::new("copy", "main", &[SHADER])
-        .bool("TRANSPOSE", transpose)
-        .alias("T", &ty)
+    }
+}
+
+fn concat_source(t: DType, vec4: bool) -> ShaderSource {
+    ShaderSource::new("concat", "main", &[CONCAT]).alias("T", &element(t, vec4))
 }
 
 /// Every variant the ops below create, for shader validation.
@@ -29,6 +40,8 @@ pub fn shader_variants() -> Vec<ShaderSource> {
         v.push(source(true, t, false));
         v.push(source(false, t, false));
         v.push(source(false, t, true));
+        v.push(concat_source(t, false));
+        v.push(concat_source(t, true));
     }
     v
 }
@@ -142,7 +155,8 @@ pub fn copy_of(pb: &mut PlanBuilder, x: TensorId) -> Result<TensorId> {
     Ok(y)
 }
 
-/// The rows of every part, stacked: [sum rows, C].
+/// The rows of every part, stacked: [sum rows, C]; one dispatch per four parts
+/// (`shaders/concat.wgsl`).
 pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId> {
     let dims: Vec<(usize, usize)> = parts
         .iter()
@@ -170,20 +184,31 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
             .join(", ")
     );
     let y = pb.temp(&label, &[total, cols], pb.dtype(parts[0]));
-    let mut at = 0;
-    for (&p, &(rows, _)) in parts.iter().zip(&dims) {
-        copy(
-            pb,
-            &label,
-            p,
-            y,
-            rows,
-            cols,
-            (cols, 0),
-            (cols, at * cols),
-            false,
-        )?;
-        at += rows;
+    // Four parts a dispatch, four elements an invocation where every part allows.
+    let mut row0 = 0;
+    for (group, dims) in parts.chunks(CONCAT_PARTS).zip(dims.chunks(CONCAT_PARTS)) {
+        let vec4 = cols.is_multiple_of(4)
+            && pb.vec4_aligned(y)
+            && group.iter().all(|&p| pb.vec4_aligned(p));
+        let unit = if vec4 { 4 } else { 1 };
+        let rows: usize = dims.iter().map(|d| d.0).sum();
+        // Each part's first row, counted from the group's; `rows` for absent parts.
+        let mut firsts = [rows as u32; CONCAT_PARTS];
+        let mut at = 0;
+        for (i, d) in dims.iter().enumerate() {
+            firsts[i] = at as u32;
+            at += d.0;
+        }
+        let mut params = vec![(cols / unit) as u32, rows as u32, row0 as u32];
+        params.extend(&firsts[1..]);
+        let mut binds = vec![Bind::Params(params)];
+        binds.extend(
+            (0..CONCAT_PARTS).map(|i| group.get(i).map_or(Bind::Unused, |&p| Bind::Read(p))),
+        );
+        binds.push(Bind::Write(y));
+        let groups = grid_1d(pb.ctx(), ((rows * cols / unit) as u32).div_ceil(WG_1D));
+        pb.dispatch(&label, concat_source(pb.dtype(y), vec4), binds, groups)?;
+        row0 += rows;
     }
     Ok(y)
 }
@@ -270,6 +295,34 @@ mod tests {
                 "slice_rows + transpose"
             );
             assert!(same(&got_back, &tokens), "transposing back");
+        }
+    }
+
+    #[test]
+    fn concat_of_many_parts_copies_exactly() {
+        // The pixel decoder's three levels (rows of 256, four at a time), and six parts
+        // of odd rows and 7 columns (one at a time), over two dispatches.
+        let mut rng = Rng::new(seed());
+        for (rows, c) in [(&[3600, 900, 240][..], 256), (&[5, 1, 9, 2, 13, 3][..], 7)] {
+            let parts: Vec<HostTensor> = rows
+                .iter()
+                .map(|&r| rng.tensor(&[r, c], 1.0, DType::F16))
+                .collect();
+            let mut pb = PlanBuilder::new(gpu());
+            let ids: Vec<TensorId> = parts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| pb.input(&format!("part{i}"), &p.shape, DType::F16))
+                .collect();
+            let all = concat_rows(&mut pb, &ids).unwrap();
+            assert_eq!(pb.len(), rows.len().div_ceil(CONCAT_PARTS));
+            pb.keep(all);
+            let plan = pb.finish().unwrap();
+            let inputs: Vec<(TensorId, &HostTensor)> = ids.iter().copied().zip(&parts).collect();
+            let got = run_plan(&plan, &inputs, all);
+            let want = concat_rows_ref(&parts.iter().collect::<Vec<_>>());
+            assert_eq!(got.shape, want.shape);
+            assert!(got.data == want.data, "concat of {rows:?} x {c}");
         }
     }
 
