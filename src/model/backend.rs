@@ -116,6 +116,54 @@ pub(crate) fn linear_then_norm<B: Backend + ?Sized>(
     be.layer_norm(&y, gamma, beta, eps, None)
 }
 
+/// One layer of [`Backend::mlp`]: its weight's and optional bias's names, and its
+/// activation.
+pub type MlpLayer = (String, Option<String>, Activation);
+
+/// [`Backend::mlp`]'s chain one layer at a time: the first through
+/// [`Backend::normed_linears`] where there is `norm_in`, the last through
+/// [`Backend::linear_normed`] where there is `norm_out`, the others [`Backend::linear`].
+pub(crate) fn layer_by_layer<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    norm_in: Option<NormIn<'_, B::T>>,
+    layers: &[MlpLayer],
+    residual: Option<&B::T>,
+    norm_out: Option<(&B::T, &B::T, f32)>,
+) -> Result<B::T> {
+    let (mut h, mut norm_in): (Option<B::T>, _) = (None, norm_in);
+    for (i, (w, b, act)) in layers.iter().enumerate() {
+        let last = i + 1 == layers.len();
+        let residual = residual.filter(|_| last);
+        let input = h.as_ref().unwrap_or(x);
+        // The first layer takes the norm.
+        let y = match norm_in.take() {
+            Some(n) => {
+                let after = After::Linear {
+                    act: *act,
+                    residual,
+                };
+                let one = [(w.clone(), b.clone())];
+                let y = be.normed_linears(x, n, &one, after, None)?.remove(0);
+                match norm_out.filter(|_| last) {
+                    Some((g, beta, eps)) => be.layer_norm(&y, g, beta, eps, None)?,
+                    None => y,
+                }
+            }
+            None => {
+                let w = be.weight(w)?;
+                let b = b.as_ref().map(|b| be.weight(b)).transpose()?;
+                match norm_out.filter(|_| last) {
+                    Some(n) => be.linear_normed(input, &w, b.as_ref(), *act, residual, n)?,
+                    None => be.linear(input, &w, b.as_ref(), *act, residual, None)?,
+                }
+            }
+        };
+        h = Some(y);
+    }
+    h.ok_or_else(|| crate::error::Error::Plan("an MLP of no layers".into()))
+}
+
 /// Options of a convolution through the backend.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvSpec {
@@ -220,6 +268,21 @@ pub trait Backend {
         norm: (&Self::T, &Self::T, f32),
     ) -> Result<Self::T> {
         linear_then_norm(self, x, w, (bias, act, residual), norm)
+    }
+    /// A chain of Linear layers on `x` ([`MlpLayer`]s), the first reading `norm_in` of
+    /// `x`, the last adding `residual` and followed by the LayerNorm `norm_out`
+    /// `(gamma, beta, eps)`: the decoders' MLPs and FFNs. Each output (on the GPU) is of
+    /// the dtype [`Backend::normed_linears`] and [`Backend::linear`] would write. The GPU plan runs few rows as one dispatch
+    /// ([`crate::ops::mlp_rows`]); by default the layers run one by one.
+    fn mlp(
+        &mut self,
+        x: &Self::T,
+        norm_in: Option<NormIn<'_, Self::T>>,
+        layers: &[MlpLayer],
+        residual: Option<&Self::T>,
+        norm_out: Option<(&Self::T, &Self::T, f32)>,
+    ) -> Result<Self::T> {
+        layer_by_layer(self, x, norm_in, layers, residual, norm_out)
     }
     /// `a @ b`, `b` [K, N].
     fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;

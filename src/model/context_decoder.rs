@@ -13,7 +13,9 @@
 //! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
 
 use super::backend::{After, Backend};
-use super::layers::{kv_projections, linear, norm, normed_linear, normed_linears_to, Bias, Norm};
+use super::layers::{
+    kv_projections, linear, mlp, norm, normed_linear, normed_linears_to, Bias, Norm,
+};
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
 use crate::error::Result;
@@ -159,8 +161,8 @@ pub fn forward<B: Backend>(
         x = attend(be, c, &ca, Norm::named(&n2, eps), Some((mk, mv)), &x)?;
         let (fc, proj) = (format!("{l}.mlp.0"), format!("{l}.mlp.3"));
         let gelu = Activation::Gelu;
-        let h = normed_linear(be, &x, Norm::named(&n3, eps), (&fc, Bias::Own), gelu, None)?;
-        x = linear(be, &h, &proj, Bias::Own, none, Some(&x))?;
+        let layers = [(&fc[..], Bias::Own, gelu), (&proj[..], Bias::Own, none)];
+        x = mlp(be, &x, Some(Norm::named(&n3, eps)), &layers, Some(&x), None)?;
     }
     normed_linear(be, &x, Norm::named(&o0, eps), (&o1, Bias::Own), none, None)
 }

@@ -5,7 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    linear_then_norm, norm_first, one_layer, rope_first, After, Backend, ConvSpec, NormIn, Roped,
+    layer_by_layer, linear_then_norm, norm_first, one_layer, rope_first, After, Backend, ConvSpec,
+    MlpLayer, NormIn, Roped,
 };
 pub use super::gpu_model::GpuModel;
 use super::gpu_weights::stack_key;
@@ -26,7 +27,7 @@ use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
     attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
-    resize, rope, seg_map, sinkhorn, soft_union, softmax,
+    mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -386,6 +387,50 @@ impl Backend for GpuBackend<'_, '_> {
                 Ok(vec![y])
             }
         }
+    }
+
+    fn mlp(
+        &mut self,
+        x: &TensorId,
+        norm_in: Option<NormIn<'_, TensorId>>,
+        layers: &[MlpLayer],
+        residual: Option<&TensorId>,
+        norm_out: Option<(&TensorId, &TensorId, f32)>,
+    ) -> Result<TensorId> {
+        // The dtype each layer's own GEMM would write: the norm's where the first reads
+        // one, else x's; the chain runs as one dispatch only where that is every layer's
+        // and the residual's.
+        let out = norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(*x));
+        let mut widths = vec![*self.pb.shape(*x).last().unwrap_or(&0)];
+        for (w, _, _) in layers {
+            widths.push(self.weights.get(w)?.shape[0]);
+        }
+        let one = self.pb.shape(*x).len() == 2
+            && norm_in.is_none_or(|n| n.gate.is_none())
+            && (norm_in.is_none() || norm_out.is_none())
+            && residual.is_none_or(|r| self.pb.dtype(*r) == out)
+            && mlp_rows::fits(self.pb.ctx(), self.rows(*x), &widths);
+        if !one {
+            return layer_by_layer(self, x, norm_in, layers, residual, norm_out);
+        }
+        let mut mlp = mlp_rows::RowMlp {
+            residual: residual.copied(),
+            out: Some(out),
+            ..Default::default()
+        };
+        for (w, b, act) in layers {
+            let bias = b.as_ref().map(|b| self.weight(b)).transpose()?;
+            let w = self.weight(w)?;
+            mlp.layers.push(mlp_rows::RowLayer { w, bias, act: *act });
+        }
+        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
+            gamma: *gamma,
+            beta: *beta,
+            eps,
+        };
+        mlp.norm_in = norm_in.map(|n| norm(n.gamma, n.beta, n.eps));
+        mlp.norm_out = norm_out.map(|(g, b, eps)| norm(g, b, eps));
+        mlp_rows::mlp_rows(&mut self.pb, *x, &mlp)
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {

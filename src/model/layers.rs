@@ -1,6 +1,6 @@
 //! Named layers on top of [`Backend`]: a LayerNorm or Linear found by its weights' names.
 
-use super::backend::{After, Backend, NormIn};
+use super::backend::{After, Backend, MlpLayer, NormIn};
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::tensor::DType;
@@ -239,14 +239,40 @@ pub fn mha<B: Backend>(
 /// mmcv's FFN with identity, `x + fc2(relu(fc1(x)))` (`{name}.layers.0.0` and
 /// `{name}.layers.1`), then the LayerNorm `norm` (name, eps) of it.
 pub fn ffn<B: Backend>(be: &mut B, name: &str, x: &B::T, norm: (&str, f32)) -> Result<B::T> {
-    let h = linear(
-        be,
-        x,
-        &format!("{name}.layers.0.0"),
-        Bias::Own,
-        Activation::Relu,
-        None,
-    )?;
-    let fc2 = format!("{name}.layers.1");
-    linear_normed(be, &h, (&fc2, Bias::Own), Activation::None, Some(x), norm)
+    let (fc1, fc2) = (format!("{name}.layers.0.0"), format!("{name}.layers.1"));
+    let layers = [
+        (&fc1[..], Bias::Own, Activation::Relu),
+        (&fc2[..], Bias::Own, Activation::None),
+    ];
+    mlp(be, x, None, &layers, Some(x), Some(norm))
+}
+
+/// [`Backend::mlp`] by names: layers `{name}` with their biases and activations, the
+/// norm `norm_in` of `x` first (its `gate` must be none), the last layer plus `residual`,
+/// then the LayerNorm `norm_out` (name, eps).
+pub fn mlp<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    norm_in: Option<Norm<'_, B::T>>,
+    layers: &[(&str, Bias, Activation)],
+    residual: Option<&B::T>,
+    norm_out: Option<(&str, f32)>,
+) -> Result<B::T> {
+    let named: Vec<MlpLayer> = layers
+        .iter()
+        .map(|&(name, bias, act)| (format!("{name}.weight"), bias.of(name), act))
+        .collect();
+    let weights_in = norm_in.map(|n| norm_weights(be, n.name)).transpose()?;
+    let weights_out = norm_out.map(|(n, _)| norm_weights(be, n)).transpose()?;
+    let norm_in = norm_in.zip(weights_in.as_ref()).map(|(n, (g, b))| NormIn {
+        gamma: g,
+        beta: b,
+        eps: n.eps,
+        gate: n.gate,
+        out: n.out,
+    });
+    let norm_out = norm_out
+        .zip(weights_out.as_ref())
+        .map(|((_, eps), (g, b))| (g, b, eps));
+    be.mlp(x, norm_in, &named, residual, norm_out)
 }

@@ -18,7 +18,7 @@
 //! i layers. A query whose mask hides every key attends to all of them.
 
 use super::backend::Backend;
-use super::layers::{ffn, kv_projections, linear, mha, normed_linear, Bias, Norm};
+use super::layers::{ffn, kv_projections, linear, mha, mlp, normed_linear, Bias, Norm};
 use super::pixel_decoder::{embedding_row, ffn_specs, mha_specs, position, PixelOut};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
@@ -104,16 +104,13 @@ fn predict<B: Backend>(
     let out = Some(if p.mask_embed { DType::F32 } else { DType::F16 });
     let embed = |i| format!("{PREFIX}.mask_embed.{i}");
     let relu = Activation::Relu;
-    let m = normed_linear(
-        be,
-        query,
-        Norm { out, ..n },
-        (&embed(0), Bias::Own),
-        relu,
-        None,
-    )?;
-    let m = linear(be, &m, &embed(2), Bias::Own, relu, None)?;
-    let m = linear(be, &m, &embed(4), Bias::Own, none, None)?;
+    let (e0, e2, e4) = (embed(0), embed(2), embed(4));
+    let layers = [
+        (&e0[..], Bias::Own, relu),
+        (&e2[..], Bias::Own, relu),
+        (&e4[..], Bias::Own, none),
+    ];
+    let m = mlp(be, query, Some(Norm { out, ..n }), &layers, None, None)?;
     let fs = be.shape(mask_features);
     let flat = be.reshape(mask_features, &[fs[0], fs[1] * fs[2]])?;
     let q = be.shape(query)[0];

@@ -15,6 +15,7 @@ pub mod group_norm;
 pub mod layer_norm;
 pub mod layout;
 pub mod matmul;
+pub mod mlp_rows;
 pub mod preprocess;
 pub mod probe;
 pub mod reads;
@@ -122,6 +123,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     v.extend(elementwise::shader_variants());
     v.extend(matmul::shader_variants());
+    v.extend(mlp_rows::shader_variants());
     v.extend(conv2d::shader_variants());
     v.extend(conv_transpose::shader_variants());
     v.extend(layer_norm::shader_variants());
