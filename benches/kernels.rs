@@ -24,7 +24,7 @@ use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
 use otdrive::ops::layer_norm::{layer_norm, layer_norm_with, swiglu_layer_norm};
 use otdrive::ops::layout::copy_of;
-use otdrive::ops::matmul::{linear_planes, matmul, Matmul, Prologue, RowNorm};
+use otdrive::ops::matmul::{linear_planes, matmul, matmul_with_stats, Matmul, Prologue, RowNorm};
 use otdrive::ops::resize::{resize, Mode};
 use otdrive::ops::softmax::{softmax, softmax_with};
 use otdrive::ops::RowKernel;
@@ -68,6 +68,45 @@ struct GemmCase {
     shape: &'static str,
     flops: f64,
     build: fn(&mut PlanBuilder, &mut Rng, Variant) -> TensorId,
+}
+
+/// EVA02's `x + proj(a)` (f32 stream, tiled core) and then `w1, w2` of its norm, with the
+/// norm from the projection's row partials (`partials`) or as its own dispatch (f32 out,
+/// as `Precision::gemm_in` has it).
+fn stream_then_norm(pb: &mut PlanBuilder, r: &mut Rng, partials: bool) -> TensorId {
+    let v = Variant::tiled(pb.ctx());
+    let (a, x) = (stream(pb, &[1025, 768]), stream(pb, &[1025, 768]));
+    let (wp, w12, g) = (
+        weight(pb, r, &[768, 768]),
+        weight(pb, r, &[2, 2048, 768]),
+        weight(pb, r, &[768]),
+    );
+    let opt = Matmul {
+        epilogue: Epilogue {
+            residual: Some(x),
+            ..Default::default()
+        },
+        out: Some(DType::F32),
+        ..mm(v)
+    };
+    let norm = |partials| {
+        Prologue::Norm(RowNorm {
+            gamma: g,
+            beta: g,
+            eps: 1e-6,
+            gate: None,
+            partials,
+        })
+    };
+    let (h, prologue) = if partials {
+        let (y, stats) = matmul_with_stats(pb, a, wp, &opt).unwrap();
+        (y, norm(Some(stats)))
+    } else {
+        let y = matmul(pb, a, wp, &opt).unwrap();
+        let h = layer_norm(pb, y, g, g, 1e-6, Some(DType::F32)).unwrap();
+        (h, Prologue::None)
+    };
+    linear_planes(pb, h, prologue, w12, None, DType::F32, v, None).unwrap()[1]
 }
 
 /// The network's largest GEMMs, and the other shapes its cores run.
@@ -137,6 +176,7 @@ fn gemm_cases() -> Vec<GemmCase> {
                     beta: g,
                     eps: 1e-6,
                     gate: None,
+                    partials: None,
                 });
                 linear_planes(pb, x, norm, w, None, F16, v, None).unwrap()[1]
             },
@@ -167,6 +207,7 @@ fn gemm_cases() -> Vec<GemmCase> {
                         beta: g,
                         eps: 1e-6,
                         gate: Some(g2),
+                        partials: None,
                     }),
                     ..mm(v)
                 };
@@ -298,6 +339,23 @@ fn cases() -> Vec<Case> {
                 let x = input(pb, &[12300, 1025]);
                 copy_of(pb, x).unwrap()
             },
+        },
+        // EVA02's attention projection onto its f32 stream and then norm2 -> w1, w2, as the
+        // plain path's plan runs them: the projection leaving its rows' partial statistics
+        // and the norm in w1, w2's prologue, against the norm's own dispatch between them.
+        Case {
+            name: "stream norm partials",
+            shape: "proj, ln @ 2x (768x2048)",
+            flops: 2.0 * 1025.0 * 768.0 * (768.0 + 2.0 * 2048.0),
+            bytes: 0.0,
+            build: |pb, r| stream_then_norm(pb, r, true),
+        },
+        Case {
+            name: "stream norm apart",
+            shape: "proj, ln @ 2x (768x2048)",
+            flops: 2.0 * 1025.0 * 768.0 * (768.0 + 2.0 * 2048.0),
+            bytes: 0.0,
+            build: |pb, r| stream_then_norm(pb, r, false),
         },
         Case {
             name: "attention rows",

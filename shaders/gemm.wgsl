@@ -24,6 +24,13 @@
 //                                                // rows <= 64); a workgroup barrier
 //                                                // follows. Empty where A needs nothing
 //                                                // (matmul's row norm fills it).
+//   fn end_tile(batch: u32, m0: u32, n0: u32, lid: vec3<u32>, acc: array<vec4<f32>, 16>)
+//                                                // the tiled core's end: every invocation
+//                                                // calls it once after its stores, with its
+//                                                // accumulators (as the core holds them),
+//                                                // for the 64x64 block at (m0, n0). Empty
+//                                                // but where matmul writes its rows'
+//                                                // statistics (matmul_stats.wgsl).
 // The batch is workgroup_id.z. Accumulation is f32.
 // After this file comes rows8_none.wgsl, or rows8_broadcast.wgsl where the tiled core's
 // 8-wide subgroups share their rows' A values (Variant::TiledBroadcast).
@@ -112,6 +119,7 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
         store_row(batch, m + r, n, acc[2u * r], d);
         store_row(batch, m + r, n + 4u, acc[2u * r + 1u], d);
     }
+    end_tile(batch, m0, n0, lid, acc);
 }
 
 // Tile fills, scalar: each invocation writes four vec4 of the tile, 4 consecutive m (or

@@ -7,7 +7,7 @@
 //!   block `feature_block` before any norm, [G*G, width], which feeds the pyramid.
 
 use super::backend::{After, Backend, ConvSpec, Roped};
-use super::layers::{linear, norm_to, normed_linear, normed_linears_to, Bias, Norm};
+use super::layers::{normed_linear, normed_linears_to, Bias, Norm};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -185,21 +185,13 @@ pub fn forward<B: Backend>(
             feature = Some(f);
         }
     }
-    let x = norm_to(
-        be,
-        &x,
-        &format!("{prefix}.norm"),
-        b.ln_eps,
-        Some(DType::F16),
-    )?;
-    let x = linear(
-        be,
-        &x,
-        &format!("{prefix}.head"),
-        Bias::Own,
-        Activation::None,
-        None,
-    )?;
+    // `norm` (f16 out where it is written) feeds `head` alone.
+    let (norm, head) = (format!("{prefix}.norm"), format!("{prefix}.head"));
+    let n16 = Norm {
+        out: Some(DType::F16),
+        ..Norm::named(&norm, b.ln_eps)
+    };
+    let x = normed_linear(be, &x, n16, (&head, Bias::Own), Activation::None, None)?;
     let cls = be.slice_rows(&x, 0, 1)?;
     let tokens = be.slice_rows(&x, 1, n)?;
     be.dump_as(&format!("{branch}.cls"), &cls, &[b.embed_dim])?;

@@ -38,6 +38,8 @@ pub struct GpuBackend<'c, 'w> {
     weights: &'w Weights,
     shared: Arc<GpuWeights>,
     uploaded: HashMap<String, TensorId>,
+    /// The partial row statistics a GEMM left beside its output ([`matmul::matmul_with_stats`]).
+    row_partials: HashMap<TensorId, TensorId>,
     inputs: Vec<(String, TensorId, HostTensor)>,
     dumps: BTreeMap<String, (TensorId, Vec<usize>)>,
     /// The dumps to record; `None`: every one the model makes.
@@ -52,6 +54,7 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             weights,
             shared: GpuWeights::new(),
             uploaded: HashMap::new(),
+            row_partials: HashMap::new(),
             inputs: Vec::new(),
             dumps: BTreeMap::new(),
             dump_only: None,
@@ -185,6 +188,17 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
             prologue,
             out_norm,
         };
+        // An f32 residual stream of many rows (the backbones') is what later norms read:
+        // its GEMM leaves them their statistics where its core can.
+        let stream = residual.is_some() && out == DType::F32 && out_norm.is_none();
+        if stream
+            && !matmul::norm_pays(self.rows(x))
+            && matmul::stats_fit(self.pb.ctx(), opt.variant)
+        {
+            let (y, stats) = matmul::matmul_with_stats(&mut self.pb, x, w, &opt)?;
+            self.row_partials.insert(y, stats);
+            return Ok(y);
+        }
         matmul::matmul(&mut self.pb, x, w, &opt)
     }
 
@@ -361,7 +375,16 @@ impl Backend for GpuBackend<'_, '_> {
         after: After<'_, TensorId>,
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        if !matmul::norm_fits(self.pb.ctx()) || !matmul::norm_pays(self.rows(*x)) {
+        // The norm goes into the GEMM where its rows are few, or where the GEMM that
+        // wrote them left their statistics (then no pass over them comes first).
+        let partials = self
+            .row_partials
+            .get(x)
+            .copied()
+            .filter(|_| norm.gate.is_none());
+        if !matmul::norm_fits(self.pb.ctx())
+            || !(matmul::norm_pays(self.rows(*x)) || partials.is_some())
+        {
             return norm_first(self, x, norm, layers, after, out);
         }
         let prologue = Prologue::Norm(matmul::RowNorm {
@@ -369,6 +392,7 @@ impl Backend for GpuBackend<'_, '_> {
             beta: *norm.beta,
             eps: norm.eps,
             gate: norm.gate.copied(),
+            partials,
         });
         // The GEMM reads what the norm would have written.
         let reads = norm.out.unwrap_or(self.pb.dtype(*x));

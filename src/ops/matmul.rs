@@ -14,16 +14,27 @@ use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType, HostTensor};
 
+#[path = "matmul_norm.rs"]
+mod norm;
+use norm::{check_out_norm, check_row_norm, rows_norm_source, OUT_NORM_ROWS};
+pub use norm::{
+    norm_fits, norm_pays, out_norm_fits, stats_fit, OutNorm, RowNorm, OUT_NORM_MAX_N, STATS_COLS,
+};
+
 const SHADER: &str = include_str!("../../shaders/matmul.wgsl");
 /// The prologue's row norm ([`RowNorm`]), or none: one of these follows [`SHADER`].
 const NORM: &str = include_str!("../../shaders/matmul_norm.wgsl");
 const NO_NORM: &str = include_str!("../../shaders/matmul_no_norm.wgsl");
+/// Where the norm's statistics come from: one of these follows [`NORM`].
+const NORM_ROWS: &str = include_str!("../../shaders/matmul_norm_rows.wgsl");
+const NORM_PARTIALS: &str = include_str!("../../shaders/matmul_norm_partials.wgsl");
+/// The tiled core's end: the output rows' partial statistics ([`matmul_with_stats`]), or
+/// nothing: one of these follows the rotation's part.
+const STATS: &str = include_str!("../../shaders/matmul_stats.wgsl");
+const NO_STATS: &str = include_str!("../../shaders/matmul_no_stats.wgsl");
 /// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows the norm's part.
 const ROPE: &str = include_str!("../../shaders/matmul_rope.wgsl");
 const NO_ROPE: &str = include_str!("../../shaders/matmul_no_rope.wgsl");
-/// [`OutNorm`]'s kernel, after the parts above and `reduce.wgsl`.
-const ROWS_NORM: &str = include_str!("../../shaders/matmul_rows_norm.wgsl");
-
 /// What the GEMM does to A as it reads it, in f32.
 #[derive(Clone, Copy, Debug, Default)]
 pub enum Prologue {
@@ -35,42 +46,6 @@ pub enum Prologue {
     Add(TensorId, usize),
     /// Each row of A LayerNorm-ed ([`RowNorm`]).
     Norm(RowNorm),
-}
-
-/// A LayerNorm over each row of A (its K elements) in the GEMM's prologue
-/// (`shaders/matmul_norm.wgsl`, weights at bindings 11 and 12), so that the norm's
-/// output never goes to memory: `layer_norm(A)`, or with `gate` (A's shape)
-/// `layer_norm(silu(A) * gate)`, as [`super::layer_norm::layer_norm_ref`] and
-/// [`super::layer_norm::swiglu_layer_norm`] compute them. `gamma`, `beta`: [K], one dtype.
-/// Every workgroup computes its own rows' statistics: the rows are read twice more per
-/// 64 (or 16) output columns, against the norm's one write and one read of them.
-#[derive(Clone, Copy, Debug)]
-pub struct RowNorm {
-    pub gamma: TensorId,
-    pub beta: TensorId,
-    pub eps: f32,
-    pub gate: Option<TensorId>,
-}
-
-/// Whether a matmul can LayerNorm A in its prologue here: every core can, given the
-/// storage buffers its bindings 1 to 12 take (9 and 10, RoPE's, as placeholders where
-/// it does not rotate).
-pub fn norm_fits(ctx: &crate::gpu::GpuContext) -> bool {
-    ctx.limits.max_storage_buffers_per_shader_stage >= 12
-}
-
-/// Whether a row norm in the prologue of a GEMM with `m` rows saves more than it costs:
-/// every workgroup recomputes its rows' statistics, two more reads of its A rows for
-/// each 64 (tiled, coop) or 16 (plain) output columns, where the norm's own dispatch
-/// reads them three times and writes them once. That pays for few rows, where the rows
-/// are a few kilobytes and the dispatch saved is what costs: up to
-/// [`gemm::SKINNY_ROWS`]. At EVA02's 1025 rows it does not: on Mesa 22.3's lavapipe the
-/// fused norm2 -> w1, w2 (768 to 2 x 2048) took 4885 ms against 3900 ms for the norm
-/// then the GEMM, and the gated ffn_ln -> w3 2793 against 2013 (`cargo bench --bench
-/// kernels -- normed`, `-- gated`); on a GPU the re-reads of w1, w2's 3 MB of rows come
-/// to some 200 MB of cache traffic against one dispatch saved.
-pub fn norm_pays(m: usize) -> bool {
-    m <= gemm::SKINNY_ROWS
 }
 
 /// Options of [`matmul`].
@@ -87,31 +62,6 @@ pub struct Matmul {
     /// A LayerNorm of each output row after the epilogue ([`OutNorm`]), not with a
     /// [`Prologue::Norm`]; it runs its own kernel, whatever `variant` says.
     pub out_norm: Option<OutNorm>,
-}
-
-/// A LayerNorm of each output row (its N elements) after [`matmul`]'s epilogue, a
-/// post-norm block's residual branch and its norm as one dispatch
-/// (`shaders/matmul_rows_norm.wgsl`, weights at bindings 11 and 12). Its own kernel
-/// computes whole rows a workgroup instead of the GEMM core's tiles, so it is for few rows
-/// ([`out_norm_fits`]); `gamma`, `beta`: [N], one dtype.
-#[derive(Clone, Copy, Debug)]
-pub struct OutNorm {
-    pub gamma: TensorId,
-    pub beta: TensorId,
-    pub eps: f32,
-}
-
-/// The widest row [`OutNorm`]'s kernel stages in workgroup memory (`RN_COLS`).
-pub const OUT_NORM_MAX_N: usize = 512;
-/// Rows a workgroup of [`OutNorm`]'s kernel computes (`RN_ROWS`).
-const OUT_NORM_ROWS: usize = 8;
-
-/// Whether [`matmul`] can LayerNorm its `m` x `n` output in the epilogue here and should:
-/// rows of at most `n` <= [`OUT_NORM_MAX_N`] columns, at most
-/// [`gemm::SKINNY_ROWS`] of them (its whole-row workgroups read B once per 8 rows where
-/// the tiled core reads it once per 64), and 12 storage buffers.
-pub fn out_norm_fits(ctx: &crate::gpu::GpuContext, m: usize, n: usize) -> bool {
-    norm_fits(ctx) && n <= OUT_NORM_MAX_N && m <= gemm::SKINNY_ROWS
 }
 
 /// EVA02's rotary embedding in [`linear_planes`]' epilogue (`shaders/matmul_rope.wgsl`,
@@ -135,12 +85,14 @@ pub fn rope_fits(ctx: &crate::gpu::GpuContext, v: Variant) -> bool {
 }
 
 /// How A is read, for [`source`]: the dtype of the tensor added to A, or of SwiGLU's
-/// gate, and of the row norm's weights, each if any.
+/// gate, and of the row norm's weights, each if any; whether the norm's statistics come
+/// from partials.
 #[derive(Clone, Copy, Debug, Default)]
 struct ReadsA {
     add: Option<DType>,
     gate: Option<DType>,
     norm: Option<DType>,
+    partials: bool,
 }
 
 impl ReadsA {
@@ -154,6 +106,7 @@ impl ReadsA {
             Prologue::Norm(n) => ReadsA {
                 gate: n.gate.map(|g| pb.dtype(g)),
                 norm: Some(pb.dtype(n.gamma)),
+                partials: n.partials.is_some(),
                 ..Self::default()
             },
         }
@@ -161,7 +114,8 @@ impl ReadsA {
 }
 
 /// `reads`: how A is read; `vec4`: whether A and B are read four at a time
-/// ([`gemm::reads_vec4`]); `rope`: [`PlaneRope`] in the epilogue.
+/// ([`gemm::reads_vec4`]); `rope`: [`PlaneRope`] in the epilogue; `stats`: the output
+/// rows' partial statistics after it.
 fn source(
     v: Variant,
     trans_b: bool,
@@ -169,11 +123,17 @@ fn source(
     (ta, tb, ty): (DType, DType, DType),
     vec4: (bool, bool),
     rope: bool,
+    stats: bool,
 ) -> ShaderSource {
-    let src = v
-        .source("matmul", SHADER)
-        .part(if reads.norm.is_some() { NORM } else { NO_NORM })
+    let mut src = v.source("matmul", SHADER);
+    src = match (reads.norm, reads.partials) {
+        (None, _) => src.part(NO_NORM),
+        (Some(_), false) => src.part(NORM).part(NORM_ROWS),
+        (Some(_), true) => src.part(NORM).part(NORM_PARTIALS),
+    };
+    let src = src
         .part(if rope { ROPE } else { NO_ROPE })
+        .part(if stats { STATS } else { NO_STATS })
         .bool("TRANS_B", trans_b)
         .bool("VEC_A", vec4.0)
         .bool("VEC_B", vec4.1)
@@ -190,49 +150,54 @@ fn source(
 }
 
 /// Bindings 6 on, after the epilogue's: the tensor added to A or SwiGLU's gate, A and B
-/// four at a time, RoPE's tables and the row norm's weights (as far as any is used).
+/// four at a time, RoPE's tables, the row norm's weights, the output rows' partial
+/// statistics (`stats`) and the norm's partials (as far as any is used).
 fn more_binds(
     prologue: &Prologue,
     (a, b): (TensorId, TensorId),
     vec4: (bool, bool),
     rope: Option<&PlaneRope>,
     out_norm: Option<&OutNorm>,
+    stats: Option<TensorId>,
 ) -> Vec<Bind> {
-    let a2 = match *prologue {
-        Prologue::Add(t, _) => Some(t),
-        Prologue::Norm(n) => n.gate,
-        Prologue::None => None,
+    let (a2, partials) = match *prologue {
+        Prologue::Add(t, _) => (Some(t), None),
+        Prologue::Norm(n) => (n.gate, n.partials),
+        Prologue::None => (None, None),
     };
     let mut binds = vec![
         a2.map_or(Bind::Unused, Bind::Read),
         gemm::vec4_bind(a, vec4.0),
         gemm::vec4_bind(b, vec4.1),
     ];
+    // Binding `i` is `bind`, after placeholders for any unused ones before it.
+    let mut put = |i: usize, bind: Bind| {
+        while binds.len() < i - 6 {
+            binds.push(Bind::Unused);
+        }
+        binds.push(bind);
+    };
+    if let Some(r) = rope {
+        put(9, Bind::Read(r.cos));
+        put(10, Bind::Read(r.sin));
+    }
     // Bindings 11 and 12: the row norm's weights, of A's rows or of the output's.
     let norm = match (prologue, out_norm) {
         (Prologue::Norm(n), _) => Some((n.gamma, n.beta)),
         (_, Some(o)) => Some((o.gamma, o.beta)),
         _ => None,
     };
-    match rope {
-        Some(r) => binds.extend([Bind::Read(r.cos), Bind::Read(r.sin)]),
-        None if norm.is_some() => binds.extend([Bind::Unused, Bind::Unused]),
-        None => {}
-    }
     if let Some((gamma, beta)) = norm {
-        binds.extend([Bind::Read(gamma), Bind::Read(beta)]);
+        put(11, Bind::Read(gamma));
+        put(12, Bind::Read(beta));
+    }
+    if let Some(t) = stats {
+        put(13, Bind::Write(t));
+    }
+    if let Some(t) = partials {
+        put(14, Bind::Read(t));
     }
     binds
-}
-
-/// [`OutNorm`]'s kernel on the operands `source` describes, with its weights of `tw`.
-fn rows_norm_source(src: ShaderSource, tw: DType) -> ShaderSource {
-    let mut src = src
-        .part(super::reduce_shader())
-        .part(ROWS_NORM)
-        .alias("TW", tw.wgsl());
-    src.entry = "matmul_rows_norm";
-    src
 }
 
 /// Every variant [`matmul`] can create, for shader validation.
@@ -262,14 +227,22 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                     };
                     for &va in gemm::vec4_choices(v) {
                         for &vb in gemm::vec4_choices(v) {
-                            let src = source(v, t, reads, (ta, tb, ty), (va, vb), false);
+                            let src = source(v, t, reads, (ta, tb, ty), (va, vb), false, false);
                             out.extend(gemm::with_every_epilogue(src));
                         }
                     }
                 }
                 // RoPE in EVA02's q, k, v: Linear layout, no embedding, tiled or coop.
                 if t && v != Variant::Plain {
-                    let src = source(v, t, ReadsA::default(), (ta, tb, ty), (true, true), true);
+                    let src = source(
+                        v,
+                        t,
+                        ReadsA::default(),
+                        (ta, tb, ty),
+                        (true, true),
+                        true,
+                        false,
+                    );
                     out.extend(gemm::with_every_epilogue(src));
                 }
             }
@@ -290,8 +263,18 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                         .filter(|r| !r || v != Variant::Plain)
                     {
                         let types = (ta, DType::F16, ta);
-                        let src = source(v, true, reads, types, (va, va), rope);
+                        let src = source(v, true, reads, types, (va, va), rope, false);
                         out.extend(gemm::with_every_epilogue(src));
+                        // The same norm from partials (no gate), as EVA02's f32 stream
+                        // feeds it.
+                        if gate.is_none() {
+                            let reads = ReadsA {
+                                partials: true,
+                                ..reads
+                            };
+                            let src = source(v, true, reads, types, (va, va), rope, false);
+                            out.extend(gemm::with_every_epilogue(src));
+                        }
                     }
                 }
             }
@@ -306,9 +289,19 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             (t, DType::F16, t),
             (false, false),
             false,
+            false,
         );
         let variants = gemm::with_every_epilogue(src).into_iter();
         out.extend(variants.map(|s| rows_norm_source(s, DType::F16)));
+    }
+    // Partial row statistics of a residual Linear's output (EVA02's f32 stream, under f16
+    // or f32 activations) on both tiled cores.
+    for v in [Variant::Tiled, Variant::TiledBroadcast] {
+        for ta in [DType::F16, DType::F32] {
+            let types = (ta, DType::F16, DType::F32);
+            let src = source(v, true, ReadsA::default(), types, (true, true), false, true);
+            out.extend(gemm::with_every_epilogue(src));
+        }
     }
     out
 }
@@ -362,6 +355,32 @@ fn dims(
 
 /// Records `act(a @ b + bias) + residual`. See the module doc for shapes.
 pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> Result<TensorId> {
+    record(pb, a, b, opt, false).map(|(c, _)| c)
+}
+
+/// [`matmul`], also writing the partial LayerNorm statistics of every output row: for each
+/// [`STATS_COLS`]-column tile, the (mean, M2) of the stored values, [rows, tiles, 2] f32
+/// with `rows` the output's rows (batch included). A [`RowNorm`] with these `partials`
+/// normalises the output's rows as a later GEMM reads them, with no pass over them first.
+/// Runs where [`stats_fit`], without an [`OutNorm`].
+pub fn matmul_with_stats(
+    pb: &mut PlanBuilder,
+    a: TensorId,
+    b: TensorId,
+    opt: &Matmul,
+) -> Result<(TensorId, TensorId)> {
+    let (c, stats) = record(pb, a, b, opt, true)?;
+    Ok((c, stats.expect("asked for")))
+}
+
+/// [`matmul`], with the output rows' partial statistics where `stats`.
+fn record(
+    pb: &mut PlanBuilder,
+    a: TensorId,
+    b: TensorId,
+    opt: &Matmul,
+    stats: bool,
+) -> Result<(TensorId, Option<TensorId>)> {
     let (sa, sb) = (pb.shape(a).to_vec(), pb.shape(b).to_vec());
     let (batch, m, n, k, batched) =
         dims(&sa, &sb, opt.trans_b).map_err(|e| shape_err("matmul", e))?;
@@ -374,8 +393,25 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     if let Some(o) = &opt.out_norm {
         eps = check_out_norm(pb, o, n, &opt.prologue)?;
     }
+    if stats && (opt.out_norm.is_some() || !stats_fit(pb.ctx(), opt.variant)) {
+        return Err(shape_err(
+            "matmul",
+            format!(
+                "row statistics need a tiled core and no output norm (got {:?})",
+                opt.variant
+            ),
+        ));
+    }
     let label = format!("matmul({}, {})", pb.short(a), pb.short(b));
     let c = pb.temp(&label, &out_shape, ty);
+    let stats = stats.then(|| {
+        let tiles = n.div_ceil(STATS_COLS);
+        pb.temp(
+            &format!("stats({label})"),
+            &[batch * m, tiles, 2],
+            DType::F32,
+        )
+    });
     // The output norm's kernel reads singly, as the plain core.
     let variant = if opt.out_norm.is_some() {
         Variant::Plain
@@ -390,6 +426,7 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
         (pb.dtype(a), pb.dtype(b), ty),
         vec4,
         false,
+        stats.is_some(),
     ));
     let mut groups = variant.groups(m, n, batch);
     if let Some(o) = &opt.out_norm {
@@ -400,31 +437,17 @@ pub fn matmul(pb: &mut PlanBuilder, a: TensorId, b: TensorId, opt: &Matmul) -> R
     let params = [m, n, k, m * k, b_bs, m * n, 0, add_below, 0, 0, 0, 0, eps];
     let mut binds = ep.binds(&params, a, b, c);
     let out_norm = opt.out_norm.as_ref();
-    binds.extend(more_binds(&opt.prologue, (a, b), vec4, None, out_norm));
+    binds.extend(more_binds(
+        &opt.prologue,
+        (a, b),
+        vec4,
+        None,
+        out_norm,
+        stats,
+    ));
     pb.dispatch(&label, src, binds, groups)?;
     pb.count_flops(2 * batch * m * n * k);
-    Ok(c)
-}
-
-/// Whether a norm's `gamma` and `beta` are both [`len`] and of one dtype.
-fn norm_weights_fit(pb: &PlanBuilder, (gamma, beta): (TensorId, TensorId), len: usize) -> bool {
-    pb.shape(gamma) == [len] && pb.shape(beta) == [len] && pb.dtype(gamma) == pb.dtype(beta)
-}
-
-/// Checks an [`OutNorm`] of an output of `n` columns read through `prologue`; returns
-/// its `ln_eps` param (as bits).
-fn check_out_norm(pb: &PlanBuilder, o: &OutNorm, n: usize, prologue: &Prologue) -> Result<usize> {
-    let (sg, sb) = (pb.shape(o.gamma), pb.shape(o.beta));
-    let why = if matches!(prologue, Prologue::Norm(_)) {
-        "a row norm of A and of the output together".to_string()
-    } else if n > OUT_NORM_MAX_N {
-        format!("an output norm over {n} columns (at most {OUT_NORM_MAX_N})")
-    } else if !norm_weights_fit(pb, (o.gamma, o.beta), n) {
-        format!("output norm weights {sg:?} and {sb:?} (both [{n}], one dtype)")
-    } else {
-        return Ok(o.eps.to_bits() as usize);
-    };
-    Err(shape_err("matmul", format!("cannot run {why}")))
+    Ok((c, stats))
 }
 
 /// `a' @ w[p]^T + bias[p]` for every plane p of `w` [P, N, K] (Linear layout, as one
@@ -477,13 +500,28 @@ pub fn linear_planes(
     let vec4 = reads_vec4(pb, variant, (a, w), (n, k), true);
     let types = (pb.dtype(a), pb.dtype(w), out);
     let reads = ReadsA::of(pb, &prologue);
-    let src = ep.define(source(variant, true, reads, types, vec4, rope.is_some()));
+    let src = ep.define(source(
+        variant,
+        true,
+        reads,
+        types,
+        vec4,
+        rope.is_some(),
+        false,
+    ));
     // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
     let mut params = vec![m, n, k, 0, n * k, mp * n, n, added];
     params.extend(rope_params);
     params.push(eps);
     let mut binds = ep.binds(&params, a, w, c);
-    binds.extend(more_binds(&prologue, (a, w), vec4, rope.as_ref(), None));
+    binds.extend(more_binds(
+        &prologue,
+        (a, w),
+        vec4,
+        rope.as_ref(),
+        None,
+        None,
+    ));
     pb.dispatch(&label, src, binds, variant.groups(m, n, planes))?;
     pb.count_flops(2 * planes * m * n * k);
     (0..planes)
@@ -549,14 +587,7 @@ fn check_prologue(
             if let Some(g) = n.gate {
                 like_a("gate", g)?;
             }
-            let k = sa[sa.len() - 1];
-            let (sg, sb) = (pb.shape(n.gamma), pb.shape(n.beta));
-            if !norm_weights_fit(pb, (n.gamma, n.beta), k) {
-                return Err(shape_err(
-                    op,
-                    format!("norm weights {sg:?} and {sb:?} must both be [{k}], one dtype"),
-                ));
-            }
+            check_row_norm(pb, op, &sa, &n)?;
             Ok((0, n.eps.to_bits() as usize))
         }
     }
@@ -607,3 +638,7 @@ mod tests;
 #[cfg(test)]
 #[path = "matmul_norm_tests.rs"]
 mod norm_tests;
+
+#[cfg(test)]
+#[path = "matmul_stats_tests.rs"]
+mod stats_tests;

@@ -71,6 +71,7 @@ fn check_normed(
         beta: bti,
         eps,
         gate: gi,
+        partials: None,
     });
     let wi = pb.constant("w", &w, DType::F16);
     let ri = matches!(after, AfterNorm::Single).then(|| pb.input("res", &ys, ta));
@@ -231,6 +232,7 @@ fn a_row_norm_rejects_weights_or_a_gate_of_the_wrong_shape() {
             beta: g6,
             eps: 1e-6,
             gate,
+            partials: None,
         })
     };
     for (p, wanted) in [
@@ -342,6 +344,7 @@ fn an_output_row_norm_refuses_wide_rows_and_a_norm_of_a_as_well() {
         beta: g8,
         eps: 1e-5,
         gate: None,
+        partials: None,
     });
     let cases = [
         (wide, Prologue::None, out_norm(gw), "513 columns"),
