@@ -30,11 +30,20 @@ fn normed(m: u32, k: u32, v: f32) -> f32 {
     return (v - s.x) * s.y * f32(ln_gamma[k]) + f32(ln_beta[k]);
 }
 
+// gamma and beta at k..k + 4 as last read: the tiled core's fills call normed4 for four
+// rows at one k in a row, and one read serves them (llvmpipe reads a component at a time).
+var<private> weights_k: u32 = 0xffffffffu;
+var<private> gamma4: vec4<f32>;
+var<private> beta4: vec4<f32>;
+
 fn normed4(m: u32, k: u32, v: vec4<f32>) -> vec4<f32> {
     let s = row_stats[m % 64u];
-    let g = vec4<f32>(f32(ln_gamma[k]), f32(ln_gamma[k + 1u]), f32(ln_gamma[k + 2u]),
-        f32(ln_gamma[k + 3u]));
-    let b = vec4<f32>(f32(ln_beta[k]), f32(ln_beta[k + 1u]), f32(ln_beta[k + 2u]),
-        f32(ln_beta[k + 3u]));
-    return (v - s.x) * s.y * g + b;
+    if (k != weights_k) {
+        weights_k = k;
+        gamma4 = vec4<f32>(f32(ln_gamma[k]), f32(ln_gamma[k + 1u]), f32(ln_gamma[k + 2u]),
+            f32(ln_gamma[k + 3u]));
+        beta4 = vec4<f32>(f32(ln_beta[k]), f32(ln_beta[k + 1u]), f32(ln_beta[k + 2u]),
+            f32(ln_beta[k + 3u]));
+    }
+    return (v - s.x) * s.y * gamma4 + beta4;
 }

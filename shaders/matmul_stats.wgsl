@@ -11,28 +11,41 @@
 var<workgroup> tile_sums: array<f32, 512>;  // [row of the block][lx]
 var<workgroup> tile_means: array<f32, 64>;  // [row of the block]
 
+// The stored value of output (m, n), 0 out of range.
+fn stored(batch: u32, m: u32, n: u32, acc: f32, pair: f32, d: vec3<u32>) -> f32 {
+    if (m < d.x && n < d.y) {
+        return f32(TY(epilogue(batch, m, n, acc, pair)));
+    }
+    return 0.0;
+}
+
 fn end_tile(batch: u32, m0: u32, n0: u32, lid: vec3<u32>, acc: array<vec4<f32>, 16>) {
     let d = dims();
-    // The stored values of this invocation's 8x8 block (acc[2 r + h] holds row 8 ly + r,
-    // columns 8 lx + 4 h ..), 0 out of range; `inside` says which columns count.
-    var y = acc;
+    // The stored values of this invocation's 8x8 block, four columns at a time (acc[2 r +
+    // h] holds row 8 ly + r, columns 8 lx + 4 h ..), 0 out of range; `inside[h]` marks
+    // the columns in range. Components by name, not by index: llvmpipe spills arrays it
+    // indexes by a variable.
+    var y: array<vec4<f32>, 16>;
+    var inside: array<vec4<bool>, 2>;
+    for (var h = 0u; h < 2u; h++) {
+        let n = n0 + 8u * lid.x + 4u * h;
+        inside[h] = vec4<u32>(n, n + 1u, n + 2u, n + 3u) < vec4<u32>(d.y);
+    }
     for (var r = 0u; r < 8u; r++) {
         let m = m0 + 8u * lid.y + r;
-        for (var i = 0u; i < 8u; i++) {
-            let n = n0 + 8u * lid.x + i;
-            let a = acc[2u * r + i / 4u];
-            var v = 0.0;
-            if (m < d.x && n < d.y) {
-                v = f32(TY(epilogue(batch, m, n, a[i % 4u], a[(i % 4u) ^ 1u])));
-            }
-            y[2u * r + i / 4u][i % 4u] = v;
+        for (var h = 0u; h < 2u; h++) {
+            let n = n0 + 8u * lid.x + 4u * h;
+            let a = acc[2u * r + h];
+            y[2u * r + h] = vec4<f32>(stored(batch, m, n, a.x, a.y, d),
+                                      stored(batch, m, n + 1u, a.y, a.x, d),
+                                      stored(batch, m, n + 2u, a.z, a.w, d),
+                                      stored(batch, m, n + 3u, a.w, a.z, d));
         }
     }
     let t = lid.y * 8u + lid.x;
     let cols = min(64u, d.y - n0);
     for (var r = 0u; r < 8u; r++) {
-        let v = y[2u * r] + y[2u * r + 1u];
-        tile_sums[(8u * lid.y + r) * 8u + lid.x] = v.x + v.y + v.z + v.w;
+        tile_sums[(8u * lid.y + r) * 8u + lid.x] = dot(y[2u * r] + y[2u * r + 1u], vec4<f32>(1.0));
     }
     workgroupBarrier();
     var sum = 0.0;
@@ -43,15 +56,10 @@ fn end_tile(batch: u32, m0: u32, n0: u32, lid: vec3<u32>, acc: array<vec4<f32>, 
     tile_means[t] = mean;
     workgroupBarrier();
     for (var r = 0u; r < 8u; r++) {
-        let mu = tile_means[8u * lid.y + r];
-        var q = 0.0;
-        for (var i = 0u; i < 8u; i++) {
-            if (n0 + 8u * lid.x + i < d.y) {
-                let e = y[2u * r + i / 4u][i % 4u] - mu;
-                q += e * e;
-            }
-        }
-        tile_sums[(8u * lid.y + r) * 8u + lid.x] = q;
+        let mu = vec4<f32>(tile_means[8u * lid.y + r]);
+        let lo = select(vec4<f32>(), y[2u * r] - mu, inside[0]);
+        let hi = select(vec4<f32>(), y[2u * r + 1u] - mu, inside[1]);
+        tile_sums[(8u * lid.y + r) * 8u + lid.x] = dot(lo, lo) + dot(hi, hi);
     }
     workgroupBarrier();
     var m2 = 0.0;
