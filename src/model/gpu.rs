@@ -4,12 +4,10 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use super::backend::{
-    layer_by_layer, linear_then_norm, norm_first, one_layer, rope_first, After, Backend, ConvSpec,
-    MlpLayer, NormIn, Roped,
-};
+use super::backend::{linear_then_norm, After, Backend, ConvSpec, MlpLayer, NormIn, Roped};
 pub use super::gpu_model::GpuModel;
-use super::gpu_weights::stack_key;
+#[path = "gpu_linear.rs"]
+mod linear;
 pub use super::gpu_weights::GpuWeights;
 use super::precision::Precision;
 use super::weights::Weights;
@@ -27,7 +25,7 @@ use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
     attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
-    mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
+    resize, rope, seg_map, sinkhorn, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -62,159 +60,15 @@ impl<'c, 'w> GpuBackend<'c, 'w> {
         }
     }
 
-    /// The weights `names` stacked ([`GpuWeights::stacked`]) as a constant of the plan
-    /// [P, ...]; one weight is its own upload, viewed as [1, ...].
-    fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
-        if let [Some(name)] = names[..] {
-            let w = self.weight(name)?;
-            let mut shape = vec![1];
-            shape.extend_from_slice(self.pb.shape(w));
-            return Ok(self.pb.view(&stack_key(&names), w, &shape));
-        }
-        let t = self.shared.stacked(self.pb.ctx(), self.weights, &names)?;
-        Ok(self.pb.import(&stack_key(&names), t))
-    }
-
-    /// [`Backend::linears`]: layers of one shape as one [`matmul::linear_planes`], reading
-    /// `x` through `prologue` ([`Prologue::Add`]'s count is of layers) as a GEMM operand
-    /// of dtype `reads` (for the choice of core). With `rope`, rotates in that GEMM's
-    /// epilogue where it can; returns the outputs and whether they were rotated.
-    fn stacked_linears(
-        &mut self,
-        (x, prologue, reads): (&TensorId, Prologue, DType),
-        layers: &[(String, Option<String>)],
-        out: Option<DType>,
-        rope: Option<Roped<'_, TensorId>>,
-    ) -> Result<(Vec<TensorId>, bool)> {
-        let out = out.unwrap_or(self.pb.dtype(*x));
-        let shapes = layers
-            .iter()
-            .map(|(w, _)| Ok(self.weights.get(w)?.shape.clone()))
-            .collect::<Result<Vec<_>>>()?;
-        // Layers of one shape stack into one GEMM; others run one GEMM each.
-        let groups: Vec<&[(String, Option<String>)]> = if shapes.iter().all(|s| s == &shapes[0]) {
-            vec![layers]
-        } else {
-            layers.chunks(1).collect()
-        };
-        let mut outs = Vec::with_capacity(layers.len());
-        let mut rotated = false;
-        for group in groups {
-            // Of this group's layers, those among the first `n` read the added input.
-            let prologue = match prologue {
-                Prologue::Add(a, n) => match n.saturating_sub(outs.len()).min(group.len()) {
-                    0 => Prologue::None,
-                    n => Prologue::Add(a, n),
-                },
-                p => p,
-            };
-            let ws: Vec<Option<&str>> = group.iter().map(|(w, _)| Some(w.as_str())).collect();
-            let bs: Vec<Option<&str>> = group.iter().map(|(_, b)| b.as_deref()).collect();
-            let w = self.stacked_import(ws)?;
-            let b = match bs.iter().any(|b| b.is_some()) {
-                true => Some(self.stacked_import(bs)?),
-                false => None,
-            };
-            let variant = self.matmul_variant(*x, reads, w);
-            // The rotation goes into the first group's epilogue where that group holds
-            // the rotated layers and its core can ([`matmul::rope_fits`]).
-            let plane_rope = rope
-                .filter(|r| {
-                    outs.is_empty()
-                        && r.planes <= group.len()
-                        && matmul::rope_fits(self.pb.ctx(), variant)
-                })
-                .map(|r| matmul::PlaneRope {
-                    cos: *r.cos,
-                    sin: *r.sin,
-                    planes: r.planes,
-                    start: r.start,
-                    heads: r.heads,
-                });
-            rotated |= plane_rope.is_some();
-            outs.extend(matmul::linear_planes(
-                &mut self.pb,
-                *x,
-                prologue,
-                w,
-                b,
-                out,
-                variant,
-                plane_rope,
-            )?);
-        }
-        Ok((outs, rotated))
-    }
-
     /// The GEMM core for operands `a` and `b` on this context.
     fn gemm_variant(&self, a: TensorId, b: TensorId) -> Variant {
         Variant::for_operands(self.pb.ctx(), self.pb.dtype(a), self.pb.dtype(b))
-    }
-
-    /// The GEMM core of a matmul or Linear layer with input `a` read as dtype `reads`
-    /// (`a`'s own, or a norm's output fused into the GEMM): [`Variant::for_operands`]
-    /// for its rows (every axis but the last).
-    fn matmul_variant(&self, a: TensorId, reads: DType, b: TensorId) -> Variant {
-        Variant::for_operands(self.pb.ctx(), reads, self.pb.dtype(b)).for_rows(self.rows(a))
     }
 
     /// The rows of `x` as a GEMM operand: the product of every axis but the last.
     fn rows(&self, x: TensorId) -> usize {
         let s = self.pb.shape(x);
         s[..s.len() - 1].iter().product()
-    }
-
-    /// [`Backend::linear`]'s GEMM of `a` (the input, how the core reads it, and the dtype
-    /// it is read as), with `out_norm` after its epilogue if any: the output is `out`,
-    /// else the residual's dtype where there is one, else the dtype A is read as.
-    fn linear_matmul(
-        &mut self,
-        (x, prologue, reads): (TensorId, Prologue, DType),
-        w: TensorId,
-        (bias, act, residual): (Option<&TensorId>, Activation, Option<&TensorId>),
-        out: Option<DType>,
-        out_norm: Option<matmul::OutNorm>,
-    ) -> Result<TensorId> {
-        let out = out.or(residual.map(|r| self.pb.dtype(*r))).unwrap_or(reads);
-        let opt = matmul::Matmul {
-            trans_b: true,
-            epilogue: Epilogue {
-                bias: bias.copied(),
-                act,
-                residual: residual.copied(),
-            },
-            out: Some(out),
-            variant: self.matmul_variant(x, reads, w),
-            prologue,
-            out_norm,
-        };
-        // An f32 residual stream of many rows (the backbones') is what later norms read:
-        // its GEMM leaves them their statistics where its core can.
-        let stream = residual.is_some() && out == DType::F32 && out_norm.is_none();
-        if stream
-            && !matmul::norm_pays(self.rows(x))
-            && matmul::stats_fit(self.pb.ctx(), opt.variant)
-        {
-            let (y, stats) = matmul::matmul_with_stats(&mut self.pb, x, w, &opt)?;
-            self.row_partials.insert(y, stats);
-            return Ok(y);
-        }
-        matmul::matmul(&mut self.pb, x, w, &opt)
-    }
-
-    /// [`Self::stacked_linears`] with `rope` on the first outputs: in the GEMM's epilogue
-    /// where it can, else by [`rope_first`].
-    fn roped_linears(
-        &mut self,
-        a: (&TensorId, Prologue, DType),
-        layers: &[(String, Option<String>)],
-        out: Option<DType>,
-        rope: Roped<'_, TensorId>,
-    ) -> Result<Vec<TensorId>> {
-        match self.stacked_linears(a, layers, out, Some(rope))? {
-            (outs, true) => Ok(outs),
-            (outs, false) => rope_first(self, outs, rope),
-        }
     }
 
     /// Takes the weights' device copies from `shared` (uploading what it lacks), for
@@ -375,42 +229,7 @@ impl Backend for GpuBackend<'_, '_> {
         after: After<'_, TensorId>,
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        // The norm goes into the GEMM where its rows are few, or where the GEMM that
-        // wrote them left their statistics (then no pass over them comes first).
-        let partials = self
-            .row_partials
-            .get(x)
-            .copied()
-            .filter(|_| norm.gate.is_none());
-        if !matmul::norm_fits(self.pb.ctx())
-            || !(matmul::norm_pays(self.rows(*x)) || partials.is_some())
-        {
-            return norm_first(self, x, norm, layers, after, out);
-        }
-        let prologue = Prologue::Norm(matmul::RowNorm {
-            gamma: *norm.gamma,
-            beta: *norm.beta,
-            eps: norm.eps,
-            gate: norm.gate.copied(),
-            partials,
-        });
-        // The GEMM reads what the norm would have written.
-        let reads = norm.out.unwrap_or(self.pb.dtype(*x));
-        let a = (x, prologue, reads);
-        // As Backend::linears: `out`, else what A is read as.
-        let planes_out = out.or(Some(reads));
-        match after {
-            After::Linears => Ok(self.stacked_linears(a, layers, planes_out, None)?.0),
-            After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
-            After::Linear { act, residual } => {
-                let (w, b) = one_layer(layers)?;
-                let w = self.weight(w)?;
-                let bias = b.map(|b| self.weight(b)).transpose()?;
-                let a = (*x, prologue, reads);
-                let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
-                Ok(vec![y])
-            }
-        }
+        self.fused_normed_linears(x, norm, layers, after, out)
     }
 
     fn mlp(
@@ -421,40 +240,7 @@ impl Backend for GpuBackend<'_, '_> {
         residual: Option<&TensorId>,
         norm_out: Option<(&TensorId, &TensorId, f32)>,
     ) -> Result<TensorId> {
-        // The dtype each layer's own GEMM would write: the norm's where the first reads
-        // one, else x's; the chain runs as one dispatch only where that is every layer's
-        // and the residual's.
-        let out = norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(*x));
-        let mut widths = vec![*self.pb.shape(*x).last().unwrap_or(&0)];
-        for (w, _, _) in layers {
-            widths.push(self.weights.get(w)?.shape[0]);
-        }
-        let one = self.pb.shape(*x).len() == 2
-            && norm_in.is_none_or(|n| n.gate.is_none())
-            && (norm_in.is_none() || norm_out.is_none())
-            && residual.is_none_or(|r| self.pb.dtype(*r) == out)
-            && mlp_rows::fits(self.pb.ctx(), self.rows(*x), &widths);
-        if !one {
-            return layer_by_layer(self, x, norm_in, layers, residual, norm_out);
-        }
-        let mut mlp = mlp_rows::RowMlp {
-            residual: residual.copied(),
-            out: Some(out),
-            ..Default::default()
-        };
-        for (w, b, act) in layers {
-            let bias = b.as_ref().map(|b| self.weight(b)).transpose()?;
-            let w = self.weight(w)?;
-            mlp.layers.push(mlp_rows::RowLayer { w, bias, act: *act });
-        }
-        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
-            gamma: *gamma,
-            beta: *beta,
-            eps,
-        };
-        mlp.norm_in = norm_in.map(|n| norm(n.gamma, n.beta, n.eps));
-        mlp.norm_out = norm_out.map(|(g, b, eps)| norm(g, b, eps));
-        mlp_rows::mlp_rows(&mut self.pb, *x, &mlp)
+        self.fused_mlp(x, norm_in, layers, residual, norm_out)
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {
