@@ -272,8 +272,9 @@ pub trait Backend {
     /// A chain of Linear layers on `x` ([`MlpLayer`]s), the first reading `norm_in` of
     /// `x`, the last adding `residual` and followed by the LayerNorm `norm_out`
     /// `(gamma, beta, eps)`: the decoders' MLPs and FFNs. Each output (on the GPU) is of
-    /// the dtype [`Backend::normed_linears`] and [`Backend::linear`] would write. The GPU plan runs few rows as one dispatch
-    /// ([`crate::ops::mlp_rows`]); by default the layers run one by one.
+    /// the dtype [`Backend::normed_linears`] and [`Backend::linear`] would write. The GPU
+    /// plan runs few rows as one dispatch ([`crate::ops::mlp_rows`]); by default the
+    /// layers run one by one.
     fn mlp(
         &mut self,
         x: &Self::T,

@@ -4,7 +4,10 @@
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
-use super::backend::{linear_then_norm, After, Backend, ConvSpec, MlpLayer, NormIn, Roped};
+use super::backend::{
+    layer_by_layer, linear_then_norm, norm_first, one_layer, After, Backend, ConvSpec, MlpLayer,
+    NormIn, Roped,
+};
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_linear.rs"]
 mod linear;
@@ -25,7 +28,7 @@ use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
     attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
-    resize, rope, seg_map, sinkhorn, soft_union, softmax,
+    mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -229,7 +232,42 @@ impl Backend for GpuBackend<'_, '_> {
         after: After<'_, TensorId>,
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        self.fused_normed_linears(x, norm, layers, after, out)
+        // The norm goes into the GEMM where its rows are few, or where the GEMM that
+        // wrote them left their statistics (then no pass over them comes first).
+        let partials = self
+            .row_partials
+            .get(x)
+            .copied()
+            .filter(|_| norm.gate.is_none());
+        if !matmul::norm_fits(self.pb.ctx())
+            || !(matmul::norm_pays(self.rows(*x)) || partials.is_some())
+        {
+            return norm_first(self, x, norm, layers, after, out);
+        }
+        let prologue = Prologue::Norm(matmul::RowNorm {
+            gamma: *norm.gamma,
+            beta: *norm.beta,
+            eps: norm.eps,
+            gate: norm.gate.copied(),
+            partials,
+        });
+        // The GEMM reads what the norm would have written.
+        let reads = norm.out.unwrap_or(self.pb.dtype(*x));
+        let a = (x, prologue, reads);
+        // As Backend::linears: `out`, else what A is read as.
+        let planes_out = out.or(Some(reads));
+        match after {
+            After::Linears => Ok(self.stacked_linears(a, layers, planes_out, None)?.0),
+            After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
+            After::Linear { act, residual } => {
+                let (w, b) = one_layer(layers)?;
+                let w = self.weight(w)?;
+                let bias = b.map(|b| self.weight(b)).transpose()?;
+                let a = (*x, prologue, reads);
+                let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
+                Ok(vec![y])
+            }
+        }
     }
 
     fn mlp(
@@ -240,7 +278,39 @@ impl Backend for GpuBackend<'_, '_> {
         residual: Option<&TensorId>,
         norm_out: Option<(&TensorId, &TensorId, f32)>,
     ) -> Result<TensorId> {
-        self.fused_mlp(x, norm_in, layers, residual, norm_out)
+        // The dtype each layer's own GEMM would write: the norm's where the first reads
+        // one, else x's; the chain runs as one dispatch only where that is every layer's
+        // and the residual's.
+        let out = norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(*x));
+        let mut mlp = mlp_rows::RowMlp {
+            residual: residual.copied(),
+            out: Some(out),
+            ..Default::default()
+        };
+        for (w, b, act) in layers {
+            let bias = b.as_ref().map(|b| self.weight(b)).transpose()?;
+            let w = self.weight(w)?;
+            mlp.layers.push(mlp_rows::RowLayer { w, bias, act: *act });
+        }
+        let mut widths = vec![*self.pb.shape(*x).last().unwrap_or(&0)];
+        widths.extend(mlp.layers.iter().map(|l| self.pb.shape(l.w)[0]));
+        let one = self.pb.shape(*x).len() == 2
+            && norm_in.is_none_or(|n| n.gate.is_none())
+            && (norm_in.is_none() || norm_out.is_none())
+            && residual.is_none_or(|r| self.pb.dtype(*r) == out)
+            && mlp_rows::fits(self.pb.ctx(), self.rows(*x), &widths);
+        if !one {
+            // It imports the same weights by name and finds them imported.
+            return layer_by_layer(self, x, norm_in, layers, residual, norm_out);
+        }
+        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
+            gamma: *gamma,
+            beta: *beta,
+            eps,
+        };
+        mlp.norm_in = norm_in.map(|n| norm(n.gamma, n.beta, n.eps));
+        mlp.norm_out = norm_out.map(|(g, b, eps)| norm(g, b, eps));
+        mlp_rows::mlp_rows(&mut self.pb, *x, &mlp)
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {

@@ -1,24 +1,21 @@
 //! The GPU executor's Linear layers: stacked weights as one GEMM, the GEMM core of each,
-//! norms fused into the GEMMs that read them (from the rows or from the partials the GEMM
-//! that wrote them left), and few-row MLPs as one dispatch.
+//! and the GEMM that leaves an f32 stream's row statistics for the norms that read it;
+//! `Backend::normed_linears` and `Backend::mlp` (gpu.rs) record through them.
 
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
-use crate::model::backend::{
-    layer_by_layer, norm_first, one_layer, rope_first, After, Backend, MlpLayer, NormIn, Roped,
-};
+use crate::model::backend::{rope_first, Backend, Roped};
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::matmul::{self, Prologue};
-use crate::ops::mlp_rows;
 use crate::tensor::DType;
 
 impl GpuBackend<'_, '_> {
     /// The weights `names` stacked ([`super::GpuWeights::stacked`]) as a constant of the plan
     /// [P, ...]; one weight is its own upload, viewed as [1, ...].
-    pub(super) fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
+    fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
         if let [Some(name)] = names[..] {
             let w = self.weight(name)?;
             let mut shape = vec![1];
@@ -158,97 +155,5 @@ impl GpuBackend<'_, '_> {
             (outs, true) => Ok(outs),
             (outs, false) => rope_first(self, outs, rope),
         }
-    }
-
-    /// [`Backend::normed_linears`] on the GPU.
-    pub(super) fn fused_normed_linears(
-        &mut self,
-        x: &TensorId,
-        norm: NormIn<'_, TensorId>,
-        layers: &[(String, Option<String>)],
-        after: After<'_, TensorId>,
-        out: Option<DType>,
-    ) -> Result<Vec<TensorId>> {
-        // The norm goes into the GEMM where its rows are few, or where the GEMM that
-        // wrote them left their statistics (then no pass over them comes first).
-        let partials = self
-            .row_partials
-            .get(x)
-            .copied()
-            .filter(|_| norm.gate.is_none());
-        if !matmul::norm_fits(self.pb.ctx())
-            || !(matmul::norm_pays(self.rows(*x)) || partials.is_some())
-        {
-            return norm_first(self, x, norm, layers, after, out);
-        }
-        let prologue = Prologue::Norm(matmul::RowNorm {
-            gamma: *norm.gamma,
-            beta: *norm.beta,
-            eps: norm.eps,
-            gate: norm.gate.copied(),
-            partials,
-        });
-        // The GEMM reads what the norm would have written.
-        let reads = norm.out.unwrap_or(self.pb.dtype(*x));
-        let a = (x, prologue, reads);
-        // As Backend::linears: `out`, else what A is read as.
-        let planes_out = out.or(Some(reads));
-        match after {
-            After::Linears => Ok(self.stacked_linears(a, layers, planes_out, None)?.0),
-            After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
-            After::Linear { act, residual } => {
-                let (w, b) = one_layer(layers)?;
-                let w = self.weight(w)?;
-                let bias = b.map(|b| self.weight(b)).transpose()?;
-                let a = (*x, prologue, reads);
-                let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
-                Ok(vec![y])
-            }
-        }
-    }
-
-    /// [`Backend::mlp`] on the GPU.
-    pub(super) fn fused_mlp(
-        &mut self,
-        x: &TensorId,
-        norm_in: Option<NormIn<'_, TensorId>>,
-        layers: &[MlpLayer],
-        residual: Option<&TensorId>,
-        norm_out: Option<(&TensorId, &TensorId, f32)>,
-    ) -> Result<TensorId> {
-        // The dtype each layer's own GEMM would write: the norm's where the first reads
-        // one, else x's; the chain runs as one dispatch only where that is every layer's
-        // and the residual's.
-        let out = norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(*x));
-        let mut widths = vec![*self.pb.shape(*x).last().unwrap_or(&0)];
-        for (w, _, _) in layers {
-            widths.push(self.weights.get(w)?.shape[0]);
-        }
-        let one = self.pb.shape(*x).len() == 2
-            && norm_in.is_none_or(|n| n.gate.is_none())
-            && (norm_in.is_none() || norm_out.is_none())
-            && residual.is_none_or(|r| self.pb.dtype(*r) == out)
-            && mlp_rows::fits(self.pb.ctx(), self.rows(*x), &widths);
-        if !one {
-            return layer_by_layer(self, x, norm_in, layers, residual, norm_out);
-        }
-        let mut mlp = mlp_rows::RowMlp {
-            residual: residual.copied(),
-            out: Some(out),
-            ..Default::default()
-        };
-        for (w, b, act) in layers {
-            let bias = b.as_ref().map(|b| self.weight(b)).transpose()?;
-            let w = self.weight(w)?;
-            mlp.layers.push(mlp_rows::RowLayer { w, bias, act: *act });
-        }
-        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
-            gamma: *gamma,
-            beta: *beta,
-            eps,
-        };
-        mlp.norm_in = norm_in.map(|n| norm(n.gamma, n.beta, n.eps));
-        mlp.norm_out = norm_out.map(|(g, b, eps)| norm(g, b, eps));
-        mlp_rows::mlp_rows(&mut self.pb, *x, &mlp)
     }
 }

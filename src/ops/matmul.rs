@@ -35,6 +35,7 @@ const NO_STATS: &str = include_str!("../../shaders/matmul_no_stats.wgsl");
 /// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows the norm's part.
 const ROPE: &str = include_str!("../../shaders/matmul_rope.wgsl");
 const NO_ROPE: &str = include_str!("../../shaders/matmul_no_rope.wgsl");
+
 /// What the GEMM does to A as it reads it, in f32.
 #[derive(Clone, Copy, Debug, Default)]
 pub enum Prologue {
