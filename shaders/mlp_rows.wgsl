@@ -7,7 +7,7 @@
 // reads and writes stay in workgroup memory, in two halves of RN x HW f32 it alternates
 // between. Invocation t computes columns t, t + 256, ... of each layer over all of K, one
 // load of W per k for the workgroup's rows. Norm statistics in f32 and in two passes, as
-// the CPU reference (reduce.wgsl's wg_sum). Follows reduce.wgsl.
+// the CPU reference (wg_rows.wgsl). Follows reduce.wgsl and wg_rows.wgsl.
 // Defines: TX (x), TY (res, y, the rounding of hidden layers), TW (weights, biases, norm
 // weights); LAYERS: u32 (1 to 3); BIAS0, BIAS1, BIAS2, NORM_IN, NORM_OUT, HAS_RES: bool;
 // ACT0, ACT1, ACT2: u32 (ACT_*); RN, HW: u32 (HW >= every layer's width, RN x HW fits).
@@ -74,25 +74,15 @@ fn width(l: u32) -> u32 {
 
 // LayerNorm of the first `rows` rows of the half at `at` (width n) in place.
 fn norm_rows(at: u32, rows: u32, n: u32, t: u32) {
-    let inv_n = 1.0 / f32(n);
     for (var r = 0u; r < RN; r++) {
         // Every invocation runs the reductions for all RN rows (uniform control flow);
         // rows past `rows` hold nothing anyone reads.
         let row = at + r * HW;
-        var s = 0.0;
-        for (var i = t; i < n; i += 256u) {
-            s += h[row + i];
-        }
-        let mean = wg_sum(s, t) * inv_n;
-        var q = 0.0;
-        for (var i = t; i < n; i += 256u) {
-            let e = h[row + i] - mean;
-            q += e * e;
-        }
-        let inv = inverseSqrt(wg_sum(q, t) * inv_n + p.eps);
+        let mv = wg_row_moments(row, n, t);
+        let inv = inverseSqrt(mv.y + p.eps);
         if (r < rows) {
             for (var i = t; i < n; i += 256u) {
-                h[row + i] = (h[row + i] - mean) * inv * f32(gamma[i]) + f32(beta[i]);
+                h[row + i] = (h[row + i] - mv.x) * inv * f32(gamma[i]) + f32(beta[i]);
             }
         }
     }

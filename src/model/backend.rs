@@ -42,7 +42,7 @@ pub(crate) fn rope_first<B: Backend + ?Sized>(
 /// axis with `gamma`, `beta` and `eps`, of `silu(x) * gate` (SwiGLU) where `gate` is
 /// given. `out`: the norm's output dtype on the GPU where the norm is written out rather
 /// than fused (else `x`'s); it is also the dtype the GEMM core is chosen for.
-#[derive(Clone, Copy, Debug)]
+#[derive(Debug)]
 pub struct NormIn<'a, T> {
     pub gamma: &'a T,
     pub beta: &'a T,
@@ -50,6 +50,15 @@ pub struct NormIn<'a, T> {
     pub gate: Option<&'a T>,
     pub out: Option<DType>,
 }
+
+// Copy whatever `T` is: it only borrows.
+impl<T> Clone for NormIn<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for NormIn<'_, T> {}
 
 /// The Linear layers [`Backend::normed_linears`] runs on the normalised input.
 #[derive(Clone, Copy, Debug)]
@@ -162,6 +171,56 @@ pub(crate) fn layer_by_layer<B: Backend + ?Sized>(
         h = Some(y);
     }
     h.ok_or_else(|| crate::error::Error::Plan("an MLP of no layers".into()))
+}
+
+/// The self-attention block [`Backend::self_attention`] runs on `x` [M, W]:
+/// `norm_out(residual + out(attention(q, k, v)))`, where q, k and v are the layers `qkv`
+/// (names as [`Backend::linears`]) of `norm_in(x)`, q's and k's of it plus `pos`.
+#[derive(Clone, Debug)]
+pub struct SelfAttn<'a, T> {
+    /// A pre-norm block's norm (the context decoders'); not with `pos`.
+    pub norm_in: Option<NormIn<'a, T>>,
+    /// The queries' position embedding (the mask decoder's); not with `norm_in`.
+    pub pos: Option<&'a T>,
+    pub qkv: [(String, Option<String>); 3],
+    pub heads: usize,
+    pub scale: f32,
+    pub out: (String, Option<String>),
+    pub residual: &'a T,
+    /// A post-norm block's norm `(gamma, beta, eps)` (the mask decoder's).
+    pub norm_out: Option<(&'a T, &'a T, f32)>,
+}
+
+/// [`Backend::self_attention`] as its parts: q, k, v by [`Backend::normed_linears`] or
+/// [`Backend::linears`], [`Backend::attention`], then [`Backend::linear_normed`] or
+/// [`Backend::linear`].
+pub(crate) fn attention_apart<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    a: &SelfAttn<'_, B::T>,
+) -> Result<B::T> {
+    let p = match (a.norm_in, a.pos) {
+        (Some(n), None) => be.normed_linears(x, n, &a.qkv, After::Linears, None)?,
+        (None, pos) => be.linears(x, pos.map(|p| (p, 2)), &a.qkv, None)?,
+        (Some(_), Some(_)) => {
+            return Err(crate::error::Error::Plan(
+                "a self-attention block with both a norm of its input and a position \
+                 embedding"
+                    .into(),
+            ))
+        }
+    };
+    let [q, k, v]: [B::T; 3] = p
+        .try_into()
+        .map_err(|_| crate::error::Error::Plan("three projections expected".into()))?;
+    let o = be.attention(&q, &k, &v, a.heads, a.scale, None)?;
+    let w = be.weight(&a.out.0)?;
+    let b = a.out.1.as_ref().map(|b| be.weight(b)).transpose()?;
+    let none = Activation::None;
+    match a.norm_out {
+        Some(n) => be.linear_normed(&o, &w, b.as_ref(), none, Some(a.residual), n),
+        None => be.linear(&o, &w, b.as_ref(), none, Some(a.residual), None),
+    }
 }
 
 /// Options of a convolution through the backend.
@@ -284,6 +343,12 @@ pub trait Backend {
         norm_out: Option<(&Self::T, &Self::T, f32)>,
     ) -> Result<Self::T> {
         layer_by_layer(self, x, norm_in, layers, residual, norm_out)
+    }
+    /// The self-attention block `a` of `x` (see [`SelfAttn`]): the decoders' self-attention
+    /// among their queries. The GPU plan runs few rows as one dispatch
+    /// ([`crate::ops::attn_rows`]); by default it runs as its parts ([`attention_apart`]).
+    fn self_attention(&mut self, x: &Self::T, a: &SelfAttn<'_, Self::T>) -> Result<Self::T> {
+        attention_apart(self, x, a)
     }
     /// `a @ b`, `b` [K, N].
     fn matmul(&mut self, a: &Self::T, b: &Self::T) -> Result<Self::T>;

@@ -14,7 +14,8 @@
 
 use super::backend::{After, Backend};
 use super::layers::{
-    kv_projections, linear, mlp, norm, normed_linear, normed_linears_to, Bias, Norm,
+    kv_projections, linear, mlp, norm, normed_linear, normed_linears_to, self_attention, Around,
+    Bias, Norm,
 };
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
@@ -52,8 +53,8 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
 }
 
 /// `x + proj(attention(q_proj(h), k, v))`, `h` the norm `n` of `x`; `kv`: `None` for
-/// self-attention (k and v projected from `h` in the same GEMM as q, with the norm fused),
-/// else the keys and values already projected ([`kv_projections`]).
+/// self-attention ([`self_attention`]: k and v projected from `h` with q), else the keys
+/// and values already projected ([`kv_projections`]).
 fn attend<B: Backend>(
     be: &mut B,
     c: &Config,
@@ -63,33 +64,22 @@ fn attend<B: Backend>(
     x: &B::T,
 ) -> Result<B::T> {
     let cd = &c.context;
-    let (q_proj, k_proj, v_proj) = (
-        format!("{name}.q_proj"),
-        format!("{name}.k_proj"),
-        format!("{name}.v_proj"),
-    );
-    let (q, k, v) = (
-        (&q_proj[..], Bias::None),
-        (&k_proj[..], Bias::None),
-        (&v_proj[..], Bias::None),
-    );
-    let mut p = match kv {
-        None => normed_linears_to(be, x, n, &[q, k, v], After::Linears, None)?,
-        Some((kp, vp)) => {
-            let mut p = normed_linears_to(be, x, n, &[q], After::Linears, None)?;
-            p.extend([kp.clone(), vp.clone()]);
-            p
-        }
+    let Some((kp, vp)) = kv else {
+        let around = Around {
+            norm_in: Some(n),
+            pos: None,
+            residual: x,
+            norm_out: None,
+        };
+        return self_attention(be, x, (name, Bias::None, "proj"), cd.heads, around);
     };
-    let (vp, kp, qp) = (
-        p.pop().expect("three projections"),
-        p.pop().expect("three projections"),
-        p.pop().expect("three projections"),
-    );
+    let q_proj = format!("{name}.q_proj");
+    let q = (&q_proj[..], Bias::None);
+    let qp = normed_linears_to(be, x, n, &[q], After::Linears, None)?.remove(0);
     let a = be.attention(
         &qp,
-        &kp,
-        &vp,
+        kp,
+        vp,
         cd.heads,
         ((cd.width / cd.heads) as f32).powf(-0.5),
         None,

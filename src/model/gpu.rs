@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    layer_by_layer, linear_then_norm, norm_first, one_layer, After, Backend, ConvSpec, MlpLayer,
-    NormIn, Roped,
+    attention_apart, layer_by_layer, linear_then_norm, norm_first, one_layer, After, Backend,
+    ConvSpec, MlpLayer, NormIn, Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_linear.rs"]
@@ -27,8 +27,8 @@ use crate::ops::preprocess::{self, NormalLayout};
 use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
-    attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
-    mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
+    attention, attn_rows, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm,
+    layout, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -311,6 +311,14 @@ impl Backend for GpuBackend<'_, '_> {
         mlp.norm_in = norm_in.map(|n| norm(n.gamma, n.beta, n.eps));
         mlp.norm_out = norm_out.map(|(g, b, eps)| norm(g, b, eps));
         mlp_rows::mlp_rows(&mut self.pb, *x, &mlp)
+    }
+
+    fn self_attention(&mut self, x: &TensorId, a: &SelfAttn<'_, TensorId>) -> Result<TensorId> {
+        match self.attn_rows_block(*x, a)? {
+            Some(block) => attn_rows::attn_rows(&mut self.pb, *x, &block),
+            // It imports the same weights by name and finds them imported.
+            None => attention_apart(self, x, a),
+        }
     }
 
     fn matmul(&mut self, a: &TensorId, b: &TensorId) -> Result<TensorId> {

@@ -1,13 +1,15 @@
 //! The GPU executor's Linear layers: stacked weights as one GEMM, the GEMM core of each,
-//! and the GEMM that leaves an f32 stream's row statistics for the norms that read it;
-//! `Backend::normed_linears` and `Backend::mlp` (gpu.rs) record through them.
+//! the GEMM that leaves an f32 stream's row statistics for the norms that read it, and
+//! the few-row self-attention block made of them; `Backend::normed_linears`,
+//! `Backend::mlp` and `Backend::self_attention` (gpu.rs) record through them.
 
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
-use crate::model::backend::{rope_first, Backend, Roped};
+use crate::model::backend::{rope_first, Backend, Roped, SelfAttn};
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
+use crate::ops::attn_rows::{self, AttnRows};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::matmul::{self, Prologue};
 use crate::tensor::DType;
@@ -15,7 +17,7 @@ use crate::tensor::DType;
 impl GpuBackend<'_, '_> {
     /// The weights `names` stacked ([`super::GpuWeights::stacked`]) as a constant of the plan
     /// [P, ...]; one weight is its own upload, viewed as [1, ...].
-    fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
+    pub(super) fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
         if let [Some(name)] = names[..] {
             let w = self.weight(name)?;
             let mut shape = vec![1];
@@ -155,5 +157,63 @@ impl GpuBackend<'_, '_> {
             (outs, true) => Ok(outs),
             (outs, false) => rope_first(self, outs, rope),
         }
+    }
+
+    /// The one dispatch [`Backend::self_attention`]'s block `a` of `x` runs as, or `None`
+    /// where [`attn_rows`] cannot: x of more rows than it holds, a SwiGLU norm, both a norm
+    /// and a position embedding, q, k, v or the output not [W, W], or the residual not of
+    /// the dtype q, k and v are written in (the norm's where one is written, else x's).
+    pub(super) fn attn_rows_block(
+        &mut self,
+        x: TensorId,
+        a: &SelfAttn<'_, TensorId>,
+    ) -> Result<Option<AttnRows>> {
+        let shape = self.pb.shape(x).to_vec();
+        let inner = a.norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(x));
+        let &[m, w] = &shape[..] else {
+            return Ok(None);
+        };
+        let square = |name: &str| Ok(self.weights.get(name)?.shape == [w, w]);
+        let one = a.norm_in.is_none_or(|n| n.gate.is_none())
+            && (a.norm_in.is_none() || a.pos.is_none())
+            && a.pos.is_none_or(|p| self.pb.shape(*p) == shape)
+            && self.pb.dtype(*a.residual) == inner
+            && attn_rows::fits(self.pb.ctx(), m, w, a.heads);
+        let all_square = a
+            .qkv
+            .iter()
+            .chain([&a.out])
+            .try_fold(true, |all, (name, _)| {
+                Ok::<_, crate::error::Error>(all && square(name)?)
+            })?;
+        if !one || !all_square {
+            return Ok(None);
+        }
+        let qkv = self.stacked_import(a.qkv.iter().map(|(w, _)| Some(w.as_str())).collect())?;
+        let biases: Vec<Option<&str>> = a.qkv.iter().map(|(_, b)| b.as_deref()).collect();
+        let qkv_bias = match biases.iter().any(|b| b.is_some()) {
+            true => Some(self.stacked_import(biases)?),
+            false => None,
+        };
+        let out = self.weight(&a.out.0)?;
+        let out_bias = a.out.1.as_ref().map(|b| self.weight(b)).transpose()?;
+        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
+            gamma: *gamma,
+            beta: *beta,
+            eps,
+        };
+        Ok(Some(AttnRows {
+            norm_in: a.norm_in.map(|n| norm(n.gamma, n.beta, n.eps)),
+            pos: a.pos.copied(),
+            qkv,
+            qkv_bias,
+            heads: a.heads,
+            scale: a.scale,
+            out,
+            out_bias,
+            residual: *a.residual,
+            norm_out: a.norm_out.map(|(g, b, eps)| norm(g, b, eps)),
+            inner,
+        }))
     }
 }

@@ -1,6 +1,6 @@
 //! Named layers on top of [`Backend`]: a LayerNorm or Linear found by its weights' names.
 
-use super::backend::{After, Backend, MlpLayer, NormIn};
+use super::backend::{After, Backend, MlpLayer, NormIn, SelfAttn};
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::tensor::DType;
@@ -52,6 +52,20 @@ impl<'a, T> Norm<'a, T> {
             out: None,
         }
     }
+
+    /// The [`NormIn`] of this norm with its weights `(gamma, beta)`.
+    fn with<'b>(self, (gamma, beta): &'b (T, T)) -> NormIn<'b, T>
+    where
+        'a: 'b,
+    {
+        NormIn {
+            gamma,
+            beta,
+            eps: self.eps,
+            gate: self.gate,
+            out: self.out,
+        }
+    }
 }
 
 /// `after`'s layers `{name}` of the norm `n` of `x` ([`Backend::normed_linears`]).
@@ -63,15 +77,8 @@ pub fn normed_linears_to<B: Backend>(
     after: After<'_, B::T>,
     out: Option<DType>,
 ) -> Result<Vec<B::T>> {
-    let (gamma, beta) = norm_weights(be, n.name)?;
-    let norm = NormIn {
-        gamma: &gamma,
-        beta: &beta,
-        eps: n.eps,
-        gate: n.gate,
-        out: n.out,
-    };
-    be.normed_linears(x, norm, &weight_names(layers), after, out)
+    let weights = norm_weights(be, n.name)?;
+    be.normed_linears(x, n.with(&weights), &weight_names(layers), after, out)
 }
 
 /// [`linear`] of the norm `n` of `x`: `act(norm(x) @ {name}.weight^T + bias) + residual`.
@@ -191,11 +198,10 @@ pub fn kv_projections<B: Backend>(
 /// `residual + out_proj(attention(q_proj(q + q_add), k, v))`, PyTorch's
 /// `nn.MultiheadAttention` (its packed `in_proj` stored as `{name}.{q,k,v}_proj`, all with
 /// biases), scale head_dim^-0.5. `q_add`: the queries' position embedding, added as
-/// q_proj reads them. `kv`: `None` for self-attention, keys `q + q_add` and values `q`,
-/// all three projections one [`Backend::linears`]; `Some((k, v))` for cross-attention,
-/// the keys and values already projected ([`kv_projections`]). `mask`: see
-/// [`Backend::attention`]. Then the LayerNorm `norm` (name, eps) of the sum, as the
-/// post-norm decoders have it.
+/// q_proj reads them. `kv`: `None` for self-attention, keys `q + q_add` and values `q`
+/// ([`self_attention`]); `Some((k, v))` for cross-attention, the keys and values already
+/// projected ([`kv_projections`]). `mask`: see [`Backend::attention`]. Then the LayerNorm
+/// `norm` (name, eps) of the sum, as the post-norm decoders have it.
 #[allow(clippy::too_many_arguments)]
 pub fn mha<B: Backend>(
     be: &mut B,
@@ -207,33 +213,86 @@ pub fn mha<B: Backend>(
     residual: &B::T,
     norm: (&str, f32),
 ) -> Result<B::T> {
+    let around = Around {
+        norm_in: None,
+        pos: q_add,
+        residual,
+        norm_out: Some(norm),
+    };
+    let Some((k, v)) = kv else {
+        return self_attention(be, q, (name, Bias::Own, "out_proj"), heads, around);
+    };
+    let qn = format!("{name}.q_proj");
+    let add = q_add.map(|a| (a, 1));
+    let qp = linears_to(be, q, add, &[(&qn[..], Bias::Own)], None)?.remove(0);
+    let width = be.shape(&qp)[1];
+    let scale = ((width / heads) as f32).powf(-0.5);
+    let a = be.attention(&qp, k, v, heads, scale, mask)?;
+    let out = format!("{name}.out_proj");
+    linear_normed(
+        be,
+        &a,
+        (&out, Bias::Own),
+        Activation::None,
+        Some(residual),
+        norm,
+    )
+}
+
+/// What [`self_attention`] puts around the attention: a norm of the input (pre-norm
+/// blocks) or the queries' position embedding, added to q's and k's input; the residual,
+/// and a norm (name, eps) of the sum (post-norm blocks).
+#[derive(Clone, Copy, Debug)]
+pub struct Around<'a, T> {
+    pub norm_in: Option<Norm<'a, T>>,
+    pub pos: Option<&'a T>,
+    pub residual: &'a T,
+    pub norm_out: Option<(&'a str, f32)>,
+}
+
+/// [`Backend::self_attention`] by names: `{name}.{q,k,v}_proj` with biases `qkv_bias`,
+/// then `{name}.{out}` with its own bias, `heads` of scale (W / heads)^-0.5 for x [M, W].
+pub fn self_attention<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    (name, qkv_bias, out): (&str, Bias, &str),
+    heads: usize,
+    around: Around<'_, B::T>,
+) -> Result<B::T> {
     let (qn, kn, vn) = (
         format!("{name}.q_proj"),
         format!("{name}.k_proj"),
         format!("{name}.v_proj"),
     );
-    let (q_l, k_l, v_l) = (
-        (&qn[..], Bias::Own),
-        (&kn[..], Bias::Own),
-        (&vn[..], Bias::Own),
-    );
-    let (qp, kp, vp) = match kv {
-        Some((k, v)) => {
-            let mut p = linears_to(be, q, q_add.map(|a| (a, 1)), &[q_l], None)?;
-            (p.pop().expect("one projection"), k.clone(), v.clone())
-        }
-        None => {
-            let p = linears_to(be, q, q_add.map(|a| (a, 2)), &[q_l, k_l, v_l], None)?;
-            let [qp, kp, vp]: [B::T; 3] = p.try_into().ok().expect("three projections");
-            (qp, kp, vp)
-        }
+    let names = weight_names(&[(&qn, qkv_bias), (&kn, qkv_bias), (&vn, qkv_bias)]);
+    let qkv: [(String, Option<String>); 3] = names.try_into().expect("three layers");
+    let out = format!("{name}.{out}");
+    let weights_in = around
+        .norm_in
+        .map(|n| norm_weights(be, n.name))
+        .transpose()?;
+    let weights_out = around
+        .norm_out
+        .map(|(n, _)| norm_weights(be, n))
+        .transpose()?;
+    let width = *be.shape(x).last().unwrap_or(&0);
+    let a = SelfAttn {
+        norm_in: around
+            .norm_in
+            .zip(weights_in.as_ref())
+            .map(|(n, w)| n.with(w)),
+        pos: around.pos,
+        qkv,
+        heads,
+        scale: ((width / heads.max(1)) as f32).powf(-0.5),
+        out: (format!("{out}.weight"), Bias::Own.of(&out)),
+        residual: around.residual,
+        norm_out: around
+            .norm_out
+            .zip(weights_out.as_ref())
+            .map(|((_, eps), (g, b))| (g, b, eps)),
     };
-    let width = be.shape(&qp)[1];
-    let scale = ((width / heads) as f32).powf(-0.5);
-    let a = be.attention(&qp, &kp, &vp, heads, scale, mask)?;
-    let out = format!("{name}.out_proj");
-    let none = Activation::None;
-    linear_normed(be, &a, (&out, Bias::Own), none, Some(residual), norm)
+    be.self_attention(x, &a)
 }
 
 /// mmcv's FFN with identity, `x + fc2(relu(fc1(x)))` (`{name}.layers.0.0` and
@@ -264,13 +323,7 @@ pub fn mlp<B: Backend>(
         .collect();
     let weights_in = norm_in.map(|n| norm_weights(be, n.name)).transpose()?;
     let weights_out = norm_out.map(|(n, _)| norm_weights(be, n)).transpose()?;
-    let norm_in = norm_in.zip(weights_in.as_ref()).map(|(n, (g, b))| NormIn {
-        gamma: g,
-        beta: b,
-        eps: n.eps,
-        gate: n.gate,
-        out: n.out,
-    });
+    let norm_in = norm_in.zip(weights_in.as_ref()).map(|(n, w)| n.with(w));
     let norm_out = norm_out
         .zip(weights_out.as_ref())
         .map(|((_, eps), (g, b))| (g, b, eps));

@@ -75,7 +75,8 @@ fn source(
     (norm_in, norm_out, res): (bool, bool, bool),
     (rn, hw): (usize, usize),
 ) -> ShaderSource {
-    let mut src = ShaderSource::new("mlp_rows", "main", &[super::reduce_shader(), SHADER])
+    let parts = [super::reduce_shader(), super::wg_rows_shader(), SHADER];
+    let mut src = ShaderSource::new("mlp_rows", "main", &parts)
         .alias("TX", tx.wgsl())
         .alias("TW", tw.wgsl())
         .alias("TY", ty.wgsl())

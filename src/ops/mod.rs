@@ -3,6 +3,7 @@
 
 pub mod activation;
 pub mod attention;
+pub mod attn_rows;
 pub mod barycentric;
 pub mod conv2d;
 pub mod conv_transpose;
@@ -118,12 +119,19 @@ pub(crate) fn reduce_shader() -> &'static str {
     include_str!("../../shaders/reduce.wgsl")
 }
 
+/// Moments of rows a kernel keeps in workgroup memory (`shaders/wg_rows.wgsl`), after
+/// [`reduce_shader`].
+pub(crate) fn wg_rows_shader() -> &'static str {
+    include_str!("../../shaders/wg_rows.wgsl")
+}
+
 /// Every shader variant the ops can create; a test validates each one with naga.
 pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     v.extend(elementwise::shader_variants());
     v.extend(matmul::shader_variants());
     v.extend(mlp_rows::shader_variants());
+    v.extend(attn_rows::shader_variants());
     v.extend(conv2d::shader_variants());
     v.extend(conv_transpose::shader_variants());
     v.extend(layer_norm::shader_variants());
