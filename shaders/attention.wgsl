@@ -3,6 +3,8 @@
 // Mask (optional): mask[i, j] > 0.5 hides key j from query i; a row whose keys are all
 // hidden attends to every key (Mask2Former's rule).
 // Defines: HEAD_DIM: u32 (a multiple of 4), HAS_MASK: bool, TQ (q, o), TKV (k, v), TM (mask).
+// Followed by attention_stats.wgsl (the rows, tiled and cooperative kernels also write
+// their output rows' statistics) or attention_no_stats.wgsl.
 
 struct Params {
     nq: u32,
@@ -110,6 +112,7 @@ fn attn_rows(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) w
         workgroupBarrier();
     }
     if (live) {
+        var sum = 0.0;
         for (var c = 0u; c < HD4; c++) {
             let r = acc[c] / l;
             let b = i * width + h * HEAD_DIM + 4u * c;
@@ -117,6 +120,18 @@ fn attn_rows(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) w
             o[b + 1u] = TQ(r.y);
             o[b + 2u] = TQ(r.z);
             o[b + 3u] = TQ(r.w);
+            // The values as stored, for the statistics.
+            acc[c] = vec4<f32>(f32(TQ(r.x)), f32(TQ(r.y)), f32(TQ(r.z)), f32(TQ(r.w)));
+            sum += dot(acc[c], vec4<f32>(1.0));
+        }
+        if (HAS_STATS) {
+            let mean = sum / f32(HEAD_DIM);
+            var m2 = 0.0;
+            for (var c = 0u; c < HD4; c++) {
+                let e = acc[c] - vec4<f32>(mean);
+                m2 += dot(e, e);
+            }
+            put_stats(i, h, vec2<f32>(mean, m2));
         }
     }
 }

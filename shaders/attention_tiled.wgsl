@@ -188,20 +188,57 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
     workgroupBarrier();
     for (var r = 0u; r < 8u; r++) {
         let i = q0 + 8u * ly + r;
-        if (i >= p.nq) {
-            break;
-        }
         var l = 0.0;
         for (var x = 0u; x < 8u; x++) {
             l += ft_s[x * 64u + 8u * ly + r].x;
         }
+        var sum = 0.0;
         for (var c = 0u; c < DV; c++) {
             let v4 = acc[r * DV + c] / l;
-            let b = i * width + col0 + 4u * (lx * DV + c);
-            o[b] = TQ(v4.x);
-            o[b + 1u] = TQ(v4.y);
-            o[b + 2u] = TQ(v4.z);
-            o[b + 3u] = TQ(v4.w);
+            if (i < p.nq) {
+                let b = i * width + col0 + 4u * (lx * DV + c);
+                o[b] = TQ(v4.x);
+                o[b + 1u] = TQ(v4.y);
+                o[b + 2u] = TQ(v4.z);
+                o[b + 3u] = TQ(v4.w);
+            }
+            // The values as stored, for the statistics.
+            let y = vec4<f32>(f32(TQ(v4.x)), f32(TQ(v4.y)), f32(TQ(v4.z)), f32(TQ(v4.w)));
+            acc[r * DV + c] = y;
+            sum += dot(y, vec4<f32>(1.0));
+        }
+        if (HAS_STATS) {
+            // Q is read no more: its memory takes this invocation's share of row r's sum.
+            ft_q[(8u * ly + r) * 8u + lx] = vec4<f32>(sum);
+        }
+    }
+    if (HAS_STATS) {
+        // Row t of the block: the mean from its 8 shares, then its M2 the same way (rows
+        // past nq hold nothing anyone keeps).
+        workgroupBarrier();
+        var total = 0.0;
+        for (var x = 0u; x < 8u; x++) {
+            total += ft_q[t * 8u + x].x;
+        }
+        let mean = total / f32(HEAD_DIM);
+        ft_s[t] = vec4<f32>(mean);
+        workgroupBarrier();
+        for (var r = 0u; r < 8u; r++) {
+            let mu = vec4<f32>(ft_s[8u * ly + r].x);
+            var q2 = 0.0;
+            for (var c = 0u; c < DV; c++) {
+                let e = acc[r * DV + c] - mu;
+                q2 += dot(e, e);
+            }
+            ft_q[(8u * ly + r) * 8u + lx] = vec4<f32>(q2);
+        }
+        workgroupBarrier();
+        var m2 = 0.0;
+        for (var x = 0u; x < 8u; x++) {
+            m2 += ft_q[t * 8u + x].x;
+        }
+        if (q0 + t < p.nq) {
+            put_stats(q0 + t, wid.y, vec2<f32>(mean, m2));
         }
     }
 }

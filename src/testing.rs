@@ -108,6 +108,32 @@ pub fn assert_close(
     s
 }
 
+/// LayerNorm weights of width `n`, f16-exact and off 1 and 0 so that both matter:
+/// gamma 1 + N(0, 0.2), beta N(0, 0.2).
+pub fn norm_weights(rng: &mut Rng, n: usize) -> (HostTensor, HostTensor) {
+    let g = rng.tensor(&[n], 0.2, crate::tensor::DType::F32);
+    let gamma = g.data.iter().map(|g| g + 1.0).collect::<Vec<_>>();
+    let gamma = HostTensor::new(&[n], crate::tensor::DType::F16.round(&gamma));
+    (gamma, rng.tensor(&[n], 0.2, crate::tensor::DType::F16))
+}
+
+/// The (mean, M2) of every [`crate::ops::matmul::STATS_COLS`]-column tile of `y`'s rows,
+/// in f64: what the kernels that write row partials should write.
+pub fn tile_stats(y: &HostTensor) -> HostTensor {
+    use crate::ops::matmul::STATS_COLS;
+    let n = *y.shape.last().unwrap();
+    let tiles = n.div_ceil(STATS_COLS);
+    let mut out = Vec::new();
+    for row in y.data.chunks(n) {
+        for tile in row.chunks(STATS_COLS) {
+            let mean = tile.iter().map(|&v| v as f64).sum::<f64>() / tile.len() as f64;
+            let m2: f64 = tile.iter().map(|&v| (v as f64 - mean).powi(2)).sum();
+            out.extend([mean as f32, m2 as f32]);
+        }
+    }
+    HostTensor::new(&[y.numel() / n, tiles, 2], out)
+}
+
 /// Poisons the plan's memory, writes the inputs, runs once and reads `out`.
 pub fn run_plan(plan: &Plan, inputs: &[(TensorId, &HostTensor)], out: TensorId) -> HostTensor {
     run_plan_on(gpu(), plan, inputs, out)

@@ -370,6 +370,18 @@ impl Backend for GpuBackend<'_, '_> {
             mask: mask.copied(),
             kernel: attention::Kernel::Auto,
         };
+        // Many queries (EVA02's, which inner_attn_ln reads) leave their rows' statistics
+        // where the kernel can, for the GEMM that normalises the output as it reads it.
+        let nq = self.rows(*q);
+        let head_dim = self.pb.shape(*q)[1] / heads.max(1);
+        if !matmul::norm_pays(nq)
+            && matmul::partials_fit(self.pb.ctx())
+            && attention::stats_fit(&self.pb, opt.kernel, nq, head_dim)
+        {
+            let (o, stats) = attention::attention_with_stats(&mut self.pb, *q, *k, *v, &opt)?;
+            self.row_partials.insert(o, stats);
+            return Ok(o);
+        }
         attention::attention(&mut self.pb, *q, *k, *v, &opt)
     }
 

@@ -12,6 +12,9 @@
 //!   `Split` (one query per workgroup, keys shared out; few queries against many keys, as
 //!   the mask decoder's 2 queries against 16384 keys) and `Coop` (flash attention on
 //!   cooperative matrices, many queries, where the adapter has them).
+//! - [`attention_with_stats`]: at head dim 64, every kernel but `Split` can also write
+//!   the statistics of its output rows per head (`shaders/attention_stats.wgsl`), which
+//!   the GEMM reading the output normalises it from (EVA02's inner_attn_ln before proj).
 
 use super::reduce_shader;
 use super::rows::{dot, for_each_row};
@@ -23,6 +26,8 @@ use crate::tensor::{DType, HostTensor};
 const SHADER: &str = include_str!("../../shaders/attention.wgsl");
 const COOP_SHADER: &str = include_str!("../../shaders/attention_coop.wgsl");
 const TILED_SHADER: &str = include_str!("../../shaders/attention_tiled.wgsl");
+const STATS_SHADER: &str = include_str!("../../shaders/attention_stats.wgsl");
+const NO_STATS_SHADER: &str = include_str!("../../shaders/attention_no_stats.wgsl");
 
 /// Largest head dimension the kernels hold in registers.
 pub const MAX_HEAD_DIM: usize = 128;
@@ -89,7 +94,8 @@ struct Types {
     mask: DType,
 }
 
-fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types) -> ShaderSource {
+/// The kernel, writing its output rows' statistics where `stats` (binding 6).
+fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types, stats: bool) -> ShaderSource {
     let src = match kernel {
         Kernel::Split => ShaderSource::new("attention", "attn_split", &[reduce_shader(), SHADER]),
         Kernel::Coop(c) => c.define(ShaderSource::new(
@@ -110,7 +116,8 @@ fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types) -> ShaderSo
         }
         _ => ShaderSource::new("attention", "attn_rows", &[reduce_shader(), SHADER]),
     };
-    src.u32("HEAD_DIM", head_dim as u32)
+    src.part(if stats { STATS_SHADER } else { NO_STATS_SHADER })
+        .u32("HEAD_DIM", head_dim as u32)
         .bool("HAS_MASK", has_mask)
         .alias("TQ", t.q.wgsl())
         .alias("TKV", t.kv.wgsl())
@@ -129,15 +136,26 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                     for kv in ts {
                         for m in if mask { &ts[..] } else { &ts[..1] } {
                             let t = Types { q, kv, mask: *m };
-                            v.push(source(kernel, hd, mask, t));
+                            v.push(source(kernel, hd, mask, t, false));
                             if tiled_bytes(hd).is_some() && kernel == Kernel::Rows {
-                                v.push(source(Kernel::Tiled, hd, mask, t));
-                                v.push(source(Kernel::TiledBroadcast, hd, mask, t));
+                                v.push(source(Kernel::Tiled, hd, mask, t, false));
+                                v.push(source(Kernel::TiledBroadcast, hd, mask, t, false));
                             }
                         }
                     }
                 }
             }
+        }
+    }
+    // With statistics, at the one head dim that has them.
+    for kernel in [Kernel::Rows, Kernel::Tiled, Kernel::TiledBroadcast] {
+        for t in ts {
+            let t = Types {
+                q: t,
+                kv: t,
+                mask: DType::F16,
+            };
+            v.push(source(kernel, STATS_HEAD_DIM, false, t, true));
         }
     }
     // Cooperative (q, k, v of either dtype, staged as f16), at lavapipe's and NVIDIA's
@@ -161,7 +179,10 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                             kv: t,
                             mask: DType::F16,
                         };
-                        v.push(source(Kernel::Coop(c), hd, mask, t));
+                        v.push(source(Kernel::Coop(c), hd, mask, t, false));
+                        if hd == STATS_HEAD_DIM {
+                            v.push(source(Kernel::Coop(c), hd, mask, t, true));
+                        }
                     }
                 }
             }
@@ -230,6 +251,19 @@ fn pick(
     })
 }
 
+/// The head dim at which the kernels write statistics: one head is one 64-column tile of
+/// the partials [`crate::ops::matmul::RowNorm::partials`] reads.
+pub const STATS_HEAD_DIM: usize = 64;
+
+/// Whether [`attention_with_stats`] runs `nq` queries of `heads` heads of `head_dim` with
+/// `kernel` here: head dim [`STATS_HEAD_DIM`], and a kernel other than `Split` (of few
+/// queries, whose norms the GEMM computes itself).
+pub fn stats_fit(pb: &PlanBuilder, kernel: Kernel, nq: usize, head_dim: usize) -> bool {
+    head_dim == STATS_HEAD_DIM
+        && pb.ctx().limits.max_storage_buffers_per_shader_stage >= 6
+        && pick(pb, kernel, nq, head_dim).is_ok_and(|k| k != Kernel::Split)
+}
+
 /// Records `softmax(q k^T * scale, mask) v` for every head. See the module doc.
 pub fn attention(
     pb: &mut PlanBuilder,
@@ -238,6 +272,31 @@ pub fn attention(
     v: TensorId,
     opt: &Attention,
 ) -> Result<TensorId> {
+    Ok(record(pb, [q, k, v], opt, false)?.0)
+}
+
+/// [`attention`], also writing the statistics of its output rows per head, [Nq, heads, 2]
+/// f32 of (mean, M2) over each head's 64 columns as stored: the partials a GEMM reading
+/// the output normalises its rows from ([`crate::ops::matmul::RowNorm::partials`]).
+/// Refused where [`stats_fit`] is false.
+pub fn attention_with_stats(
+    pb: &mut PlanBuilder,
+    q: TensorId,
+    k: TensorId,
+    v: TensorId,
+    opt: &Attention,
+) -> Result<(TensorId, TensorId)> {
+    let (o, stats) = record(pb, [q, k, v], opt, true)?;
+    Ok((o, stats.expect("record writes statistics when asked")))
+}
+
+/// [`attention`], with the statistics where `stats`.
+fn record(
+    pb: &mut PlanBuilder,
+    [q, k, v]: [TensorId; 3],
+    opt: &Attention,
+    stats: bool,
+) -> Result<(TensorId, Option<TensorId>)> {
     let (sq, sk, sv) = (
         pb.shape(q).to_vec(),
         pb.shape(k).to_vec(),
@@ -276,6 +335,12 @@ pub fn attention(
         }
     }
     let kernel = pick(pb, opt.kernel, sq[0], head_dim).map_err(bad)?;
+    if stats && !stats_fit(pb, kernel, sq[0], head_dim) {
+        return Err(bad(format!(
+            "statistics need head_dim {STATS_HEAD_DIM} and a kernel other than split, \
+             got {head_dim} and {kernel:?}"
+        )));
+    }
     let label = format!(
         "attention({}, {}, {})",
         pb.short(q),
@@ -288,9 +353,9 @@ pub fn attention(
         kv: tkv,
         mask: opt.mask.map_or(DType::F16, |m| pb.dtype(m)),
     };
-    let src = source(kernel, head_dim, opt.mask.is_some(), types);
+    let src = source(kernel, head_dim, opt.mask.is_some(), types, stats);
     let params = vec![sq[0] as u32, sk[0] as u32, h as u32, opt.scale.to_bits()];
-    let binds = vec![
+    let mut binds = vec![
         Bind::Params(params),
         Bind::Read(q),
         Bind::Read(k),
@@ -298,6 +363,11 @@ pub fn attention(
         opt.mask.map_or(Bind::Unused, Bind::Read),
         Bind::Write(o),
     ];
+    let partials = stats.then(|| {
+        let t = pb.temp(&format!("{label}.stats"), &[sq[0], h, 2], DType::F32);
+        binds.push(Bind::Write(t));
+        t
+    });
     let groups = match kernel {
         Kernel::Split => [sq[0] as u32, h as u32, 1],
         Kernel::Coop(c) => [sq[0].div_ceil(c.size as usize) as u32, h as u32, 1],
@@ -307,7 +377,7 @@ pub fn attention(
     pb.dispatch(&label, src, binds, groups)?;
     // q . k and p . v over every head, hidden keys included.
     pb.count_flops(4 * sq[0] * sk[0] * sq[1]);
-    Ok(o)
+    Ok((o, partials))
 }
 
 /// CPU reference of [`attention`]: scores, mask (with the fully-masked-row rule),
@@ -355,3 +425,7 @@ pub fn attention_ref(
 #[cfg(test)]
 #[path = "attention_tests.rs"]
 mod tests;
+
+#[cfg(test)]
+#[path = "attention_stats_tests.rs"]
+mod stats_tests;

@@ -18,7 +18,8 @@ use crate::tensor::{numel, DType, HostTensor};
 mod norm;
 use norm::{check_out_norm, check_row_norm, rows_norm_source, OUT_NORM_ROWS};
 pub use norm::{
-    norm_fits, norm_pays, out_norm_fits, stats_fit, OutNorm, RowNorm, OUT_NORM_MAX_N, STATS_COLS,
+    norm_fits, norm_pays, out_norm_fits, partials_fit, stats_fit, OutNorm, RowNorm, OUT_NORM_MAX_N,
+    STATS_COLS,
 };
 
 const SHADER: &str = include_str!("../../shaders/matmul.wgsl");

@@ -83,11 +83,15 @@ pub fn out_norm_fits(ctx: &crate::gpu::GpuContext, m: usize, n: usize) -> bool {
 }
 
 /// Whether [`super::matmul_with_stats`] can run on core `v` here: on the tiled cores, whose
-/// invocations hold their outputs to the end, with 14 storage buffers (bindings 13 and
-/// 14 carry partials out and in).
+/// invocations hold their outputs to the end, where [`partials_fit`].
 pub fn stats_fit(ctx: &crate::gpu::GpuContext, v: Variant) -> bool {
-    matches!(v, Variant::Tiled | Variant::TiledBroadcast)
-        && ctx.limits.max_storage_buffers_per_shader_stage >= 14
+    matches!(v, Variant::Tiled | Variant::TiledBroadcast) && partials_fit(ctx)
+}
+
+/// Whether a matmul can write or read row partials here: 14 storage buffers (bindings 13
+/// and 14 carry them out and in).
+pub fn partials_fit(ctx: &crate::gpu::GpuContext) -> bool {
+    ctx.limits.max_storage_buffers_per_shader_stage >= 14
 }
 
 /// [`OutNorm`]'s kernel on the operands `source` describes, with its weights of `tw`.

@@ -6,7 +6,7 @@ use super::*;
 use crate::ops::activation::silu;
 use crate::ops::layer_norm::layer_norm_ref;
 use crate::ops::rope::{eva02_tables, rope_ref};
-use crate::testing::{assert_close, fast_gemm_variants, gpu, seed, Rng};
+use crate::testing::{assert_close, fast_gemm_variants, gpu, norm_weights, seed, Rng};
 
 /// What [`check_normed`] runs after the norm: `planes` layers through [`linear_planes`]
 /// (the first two rotated where `rope` gives the heads), or one layer through [`matmul`]
@@ -257,18 +257,7 @@ fn check_out_norm(batch: usize, (m, k, n): (usize, usize, usize), t: DType, act:
     let w = rng.tensor(&[n, k], 1.0 / (k as f32).sqrt(), DType::F16);
     let bias = rng.tensor(&[n], 0.5, DType::F16);
     let res = rng.tensor(&ys, 1.0, t);
-    // Weights off 1 and 0 so that both matter.
-    let gamma = HostTensor::new(
-        &[n],
-        DType::F16.round(
-            &rng.tensor(&[n], 0.2, DType::F32)
-                .data
-                .iter()
-                .map(|g| g + 1.0)
-                .collect::<Vec<_>>(),
-        ),
-    );
-    let beta = rng.tensor(&[n], 0.2, DType::F16);
+    let (gamma, beta) = norm_weights(&mut rng, n);
     let eps = 1e-5;
     let mut pb = PlanBuilder::new(gpu());
     let xi = pb.input("x", &xs, t);

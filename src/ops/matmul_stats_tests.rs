@@ -4,22 +4,9 @@
 use super::tests::REL;
 use super::*;
 use crate::ops::layer_norm::layer_norm_ref;
-use crate::testing::{assert_close, fast_gemm_variants, gpu, seed, tiled_gemm_variants, Rng};
-
-/// The (mean, M2) of every [`STATS_COLS`]-column tile of `y`'s rows, in f64.
-fn tile_stats(y: &HostTensor) -> HostTensor {
-    let n = *y.shape.last().unwrap();
-    let tiles = n.div_ceil(STATS_COLS);
-    let mut out = Vec::new();
-    for row in y.data.chunks(n) {
-        for tile in row.chunks(STATS_COLS) {
-            let mean = tile.iter().map(|&v| v as f64).sum::<f64>() / tile.len() as f64;
-            let m2: f64 = tile.iter().map(|&v| (v as f64 - mean).powi(2)).sum();
-            out.extend([mean as f32, m2 as f32]);
-        }
-    }
-    HostTensor::new(&[y.numel() / n, tiles, 2], out)
-}
+use crate::testing::{
+    assert_close, fast_gemm_variants, gpu, norm_weights, seed, tile_stats, tiled_gemm_variants, Rng,
+};
 
 /// A residual Linear of x [batch?, M, K] (dtype `ta`) writing f32 rows [.., N] and their
 /// partials on tiled core `v`, then, on core `v2`, the LayerNorm of those rows from the
@@ -40,12 +27,7 @@ fn check_chain(
     // A stream off zero mean (an offset of 3), so that the means matter.
     let res = rng.tensor(&shape(n), 2.0, DType::F32);
     let res = HostTensor::new(&res.shape, res.data.iter().map(|v| v + 3.0).collect());
-    let gamma = rng.tensor(&[n], 0.2, DType::F32);
-    let gamma = HostTensor::new(
-        &[n],
-        DType::F16.round(&gamma.data.iter().map(|g| g + 1.0).collect::<Vec<_>>()),
-    );
-    let beta = rng.tensor(&[n], 0.2, DType::F16);
+    let (gamma, beta) = norm_weights(&mut rng, n);
     let planes = if batch == 1 { 2 } else { 1 };
     let w2 = rng.tensor(&[planes, n2, n], 1.0 / (n as f32).sqrt(), DType::F16);
     let eps = 1e-6;

@@ -2,7 +2,7 @@
 //! and odd shapes over several workgroups, in f16 and f32.
 
 use super::*;
-use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+use crate::testing::{assert_close, gpu, norm_weights, run_plan, seed, Rng};
 
 /// What a case puts around its layers.
 #[derive(Clone, Copy, Debug)]
@@ -10,16 +10,6 @@ struct Around {
     norm_in: bool,
     residual: bool,
     norm_out: bool,
-}
-
-/// Norm weights off 1 and 0 so that both matter, f16-exact.
-fn norm_weights(rng: &mut Rng, n: usize) -> (HostTensor, HostTensor) {
-    let g = rng.tensor(&[n], 0.2, DType::F32);
-    let gamma = HostTensor::new(
-        &[n],
-        DType::F16.round(&g.data.iter().map(|g| g + 1.0).collect::<Vec<_>>()),
-    );
-    (gamma, rng.tensor(&[n], 0.2, DType::F16))
 }
 
 /// x [m, widths[0]] of dtype `t` (f16-exact values) through layers of `widths[1..]` with
