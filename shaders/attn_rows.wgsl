@@ -1,20 +1,29 @@
-// A self-attention block on few rows in one dispatch (ops/attn_rows.rs):
-//   h = LayerNorm(x) where NORM_IN (in_gamma, in_beta; f32, not rounded), else x;
+// A self-attention block on few rows in one dispatch (ops/attn_rows.rs), with the Linear
+// layer before it and the FFN after it where a post-norm decoder has them:
+//   u = x, or LayerNorm_pre(x Wp^T + bp + pre_res) where HAS_PRE (rounded to TY);
+//   h = LayerNorm_in(u) where NORM_IN (f32, not rounded), else u;
 //   q = (h + pos) Wq^T + bq, k = (h + pos) Wk^T + bk, v = h Wv^T + bv (pos where HAS_POS,
 //     added in f32), each rounded to TI as the GEMM that writes them would;
 //   o = softmax(scale q_h . k_h) v_h for each head h of HD columns, rounded to TI;
-//   y = o Wo^T + bo + res, LayerNorm-ed from f32 where NORM_OUT (out_gamma, out_beta).
-// One workgroup of 256 holds all RN rows (the queries attend to each other) in workgroup
-// memory: X (the input, then o), XP (the input plus pos, then y before its norm), QKV
-// and the scores. Invocation t computes columns t, t + 256, ... of a layer over all of
-// K, one load of each weight for every row. Follows reduce.wgsl and wg_rows.wgsl.
-// Defines: TX (x), TP (pos), TI (q, k, v, o), TY (res, y), TW (weights, biases, norm
-// weights); RN (M), W (width), HEADS: u32; HAS_POS, QKV_BIAS, OUT_BIAS, NORM_IN,
-// NORM_OUT: bool. Grid: (1, 1, 1).
+//   z = u + o Wo^T + bo, LayerNorm_out-ed where NORM_OUT (rounded to TY);
+//   y = z, or LayerNorm_ffn(z + act(z W1^T + b1) W2^T + b2) where HAS_FFN (the hidden
+//     layer rounded to TY).
+// Norms are from f32 sums in two passes (wg_rows.wgsl), as the CPU reference. One
+// workgroup of 256 holds all RN rows (the queries attend to each other) in workgroup
+// memory: X (the block's input, normalised, then o), XP (h + pos, then sums before
+// their norms), QKV, U (u, then z: the residuals), S (scores) and FH (the FFN's hidden
+// rows). Invocation t computes columns t, t + 256, ... of a layer over all of K, one
+// load of each weight for every row. Follows reduce.wgsl and wg_rows.wgsl.
+// Defines: TX (x), TP (pos), TI (q, k, v, o), TY (u, z, y, pre_res), TW (weights, biases,
+// norm weights); RN (M), W (width), HEADS, FW (the FFN's width, 1 without one), FFN_ACT
+// (ACT_*): u32; HAS_PRE, PRE_BIAS, HAS_POS, QKV_BIAS, OUT_BIAS, NORM_IN, NORM_OUT,
+// HAS_FFN: bool. Grid: (1, 1, 1).
 
 struct Params {
+    eps_pre: f32,
     eps_in: f32,
     eps_out: f32,
+    eps_ffn: f32,
     scale: f32,
 }
 
@@ -25,35 +34,112 @@ struct Params {
 @group(0) @binding(4) var<storage, read> bqkv: array<TW>;       // [3 W]
 @group(0) @binding(5) var<storage, read> wo: array<TW>;         // [W, W]
 @group(0) @binding(6) var<storage, read> bo: array<TW>;         // [W]
-@group(0) @binding(7) var<storage, read> res: array<TY>;        // [RN, W]
-@group(0) @binding(8) var<storage, read_write> y: array<TY>;    // [RN, W]
-@group(0) @binding(9) var<storage, read> in_gamma: array<TW>;   // [W]
-@group(0) @binding(10) var<storage, read> in_beta: array<TW>;
-@group(0) @binding(11) var<storage, read> out_gamma: array<TW>;
-@group(0) @binding(12) var<storage, read> out_beta: array<TW>;
+@group(0) @binding(7) var<storage, read_write> y: array<TY>;    // [RN, W]
+@group(0) @binding(8) var<storage, read> in_gamma: array<TW>;   // [W] each
+@group(0) @binding(9) var<storage, read> in_beta: array<TW>;
+@group(0) @binding(10) var<storage, read> out_gamma: array<TW>;
+@group(0) @binding(11) var<storage, read> out_beta: array<TW>;
+@group(0) @binding(12) var<storage, read> pre_w: array<TW>;     // [W, W]
+@group(0) @binding(13) var<storage, read> pre_b: array<TW>;     // [W]
+@group(0) @binding(14) var<storage, read> pre_res: array<TY>;   // [RN, W]
+@group(0) @binding(15) var<storage, read> pre_gamma: array<TW>;
+@group(0) @binding(16) var<storage, read> pre_beta: array<TW>;
+@group(0) @binding(17) var<storage, read> fc1_w: array<TW>;     // [FW, W]
+@group(0) @binding(18) var<storage, read> fc1_b: array<TW>;     // [FW]
+@group(0) @binding(19) var<storage, read> fc2_w: array<TW>;     // [W, FW]
+@group(0) @binding(20) var<storage, read> fc2_b: array<TW>;     // [W]
+@group(0) @binding(21) var<storage, read> ffn_gamma: array<TW>;
+@group(0) @binding(22) var<storage, read> ffn_beta: array<TW>;
 
 const HD: u32 = W / HEADS;
 const X: u32 = 0u;                  // [RN][W]
 const XP: u32 = RN * W;             // [RN][W]
 const QKV: u32 = 2u * RN * W;       // [RN][3 W]
-const S: u32 = 5u * RN * W;         // [HEADS][RN (query)][RN (key)]
-var<workgroup> h: array<f32, 5u * RN * W + HEADS * RN * RN>;
+const U: u32 = 5u * RN * W;         // [RN][W]
+const S: u32 = 6u * RN * W;         // [HEADS][RN (query)][RN (key)]
+const FH: u32 = S + HEADS * RN * RN; // [RN][FW]
+var<workgroup> h: array<f32, FH + RN * FW>;
 
-// LayerNorm of every row of the block at `at` in place, with weights `which` (0: in).
+// The layers and norms by number.
+const PRE: u32 = 0u;
+const IN: u32 = 1u;
+const QKV_L: u32 = 1u;
+const OUT: u32 = 2u;
+const FC1: u32 = 3u;
+const FC2: u32 = 4u;
+const FFN: u32 = 3u;
+
+fn weight(l: u32, i: u32) -> f32 {
+    switch l {
+        case 0u: { return f32(pre_w[i]); }
+        case 1u: { return f32(wqkv[i]); }
+        case 2u: { return f32(wo[i]); }
+        case 3u: { return f32(fc1_w[i]); }
+        default: { return f32(fc2_w[i]); }
+    }
+}
+
+fn bias(l: u32, c: u32) -> f32 {
+    switch l {
+        case 0u: { return select(0.0, f32(pre_b[c]), PRE_BIAS); }
+        case 1u: { return select(0.0, f32(bqkv[c]), QKV_BIAS); }
+        case 2u: { return select(0.0, f32(bo[c]), OUT_BIAS); }
+        case 3u: { return f32(fc1_b[c]); }
+        default: { return f32(fc2_b[c]); }
+    }
+}
+
+// Layer l's output v (the product plus the bias) at row r, column c, where it goes.
+fn store(l: u32, r: u32, c: u32, v: f32) {
+    switch l {
+        case 0u: { h[XP + r * W + c] = v + f32(pre_res[r * W + c]); }
+        case 1u: { h[QKV + r * 3u * W + c] = f32(TI(v)); }
+        case 3u: { h[FH + r * FW + c] = f32(TY(activate(v, FFN_ACT))); }
+        default: { h[XP + r * W + c] = v + h[U + r * W + c]; }  // OUT, FC2
+    }
+}
+
+// Layer l ([n, k] weights) on the rows at `src` (row stride k): q's and k's columns read
+// XP instead where HAS_POS.
+fn layer(l: u32, src: u32, k: u32, n: u32, t: u32) {
+    for (var c = t; c < n; c += 256u) {
+        let at = select(src, XP, l == QKV_L && HAS_POS && c < 2u * W);
+        var acc: array<f32, RN>;
+        for (var i = 0u; i < k; i++) {
+            let wv = weight(l, c * k + i);
+            for (var r = 0u; r < RN; r++) {
+                acc[r] = fma(h[at + r * k + i], wv, acc[r]);
+            }
+        }
+        let b = bias(l, c);
+        for (var r = 0u; r < RN; r++) {
+            store(l, r, c, acc[r] + b);
+        }
+    }
+    workgroupBarrier();
+}
+
+// LayerNorm `which` (PRE, IN, OUT, FFN) of every row of the block at `at` in place.
 fn norm_rows(at: u32, which: u32, t: u32) {
+    var eps: f32;
+    switch which {
+        case 0u: { eps = p.eps_pre; }
+        case 1u: { eps = p.eps_in; }
+        case 2u: { eps = p.eps_out; }
+        default: { eps = p.eps_ffn; }
+    }
     for (var r = 0u; r < RN; r++) {
         let row = at + r * W;
         let mv = wg_row_moments(row, W, t);
-        let inv = inverseSqrt(mv.y + select(p.eps_out, p.eps_in, which == 0u));
+        let inv = inverseSqrt(mv.y + eps);
         for (var i = t; i < W; i += 256u) {
             var g: f32;
             var b: f32;
-            if (which == 0u) {
-                g = f32(in_gamma[i]);
-                b = f32(in_beta[i]);
-            } else {
-                g = f32(out_gamma[i]);
-                b = f32(out_beta[i]);
+            switch which {
+                case 0u: { g = f32(pre_gamma[i]); b = f32(pre_beta[i]); }
+                case 1u: { g = f32(in_gamma[i]); b = f32(in_beta[i]); }
+                case 2u: { g = f32(out_gamma[i]); b = f32(out_beta[i]); }
+                default: { g = f32(ffn_gamma[i]); b = f32(ffn_beta[i]); }
             }
             h[row + i] = (h[row + i] - mv.x) * inv * g + b;
         }
@@ -61,14 +147,37 @@ fn norm_rows(at: u32, which: u32, t: u32) {
     workgroupBarrier();
 }
 
+// U = the rows at XP as a layer writes them (rounded to TY).
+fn keep_rounded(t: u32) {
+    for (var i = t; i < RN * W; i += 256u) {
+        h[U + i] = f32(TY(h[XP + i]));
+    }
+    workgroupBarrier();
+}
+
 @compute @workgroup_size(256)
 fn main(@builtin(local_invocation_index) t: u32) {
+    // u into U, and the block's input into X.
+    if (HAS_PRE) {
+        for (var i = t; i < RN * W; i += 256u) {
+            h[X + i] = f32(x[i]);
+        }
+        workgroupBarrier();
+        layer(PRE, X, W, W, t);
+        norm_rows(XP, PRE, t);
+        keep_rounded(t);
+    } else {
+        for (var i = t; i < RN * W; i += 256u) {
+            h[U + i] = f32(x[i]);
+        }
+        workgroupBarrier();
+    }
     for (var i = t; i < RN * W; i += 256u) {
-        h[X + i] = f32(x[i]);
+        h[X + i] = h[U + i];
     }
     workgroupBarrier();
     if (NORM_IN) {
-        norm_rows(X, 0u, t);
+        norm_rows(X, IN, t);
     }
     if (HAS_POS) {
         for (var i = t; i < RN * W; i += 256u) {
@@ -76,22 +185,7 @@ fn main(@builtin(local_invocation_index) t: u32) {
         }
         workgroupBarrier();
     }
-    // q, k, v: column c of the stacked layers; q's and k's read the input plus pos.
-    for (var c = t; c < 3u * W; c += 256u) {
-        let src = select(X, XP, HAS_POS && c < 2u * W);
-        var acc: array<f32, RN>;
-        for (var i = 0u; i < W; i++) {
-            let wv = f32(wqkv[c * W + i]);
-            for (var r = 0u; r < RN; r++) {
-                acc[r] = fma(h[src + r * W + i], wv, acc[r]);
-            }
-        }
-        let b = select(0.0, f32(bqkv[c]), QKV_BIAS);
-        for (var r = 0u; r < RN; r++) {
-            h[QKV + r * 3u * W + c] = f32(TI(acc[r] + b));
-        }
-    }
-    workgroupBarrier();
+    layer(QKV_L, X, W, 3u * W, t);
     // Scores of each head, query i and key j.
     for (var e = t; e < HEADS * RN * RN; e += 256u) {
         let head = e / (RN * RN);
@@ -134,30 +228,19 @@ fn main(@builtin(local_invocation_index) t: u32) {
         h[X + e] = f32(TI(o));
     }
     workgroupBarrier();
-    // y = o Wo^T + bo + res, into XP where a norm follows.
-    for (var c = t; c < W; c += 256u) {
-        var acc: array<f32, RN>;
-        for (var i = 0u; i < W; i++) {
-            let wv = f32(wo[c * W + i]);
-            for (var r = 0u; r < RN; r++) {
-                acc[r] = fma(h[X + r * W + i], wv, acc[r]);
-            }
-        }
-        let b = select(0.0, f32(bo[c]), OUT_BIAS);
-        for (var r = 0u; r < RN; r++) {
-            let v = acc[r] + b + f32(res[r * W + c]);
-            if (NORM_OUT) {
-                h[XP + r * W + c] = v;
-            } else {
-                y[r * W + c] = TY(v);
-            }
-        }
-    }
+    // z = u + o Wo^T + bo into XP, normalised where NORM_OUT.
+    layer(OUT, X, W, W, t);
     if (NORM_OUT) {
-        workgroupBarrier();
-        norm_rows(XP, 1u, t);
-        for (var i = t; i < RN * W; i += 256u) {
-            y[i] = TY(h[XP + i]);
-        }
+        norm_rows(XP, OUT, t);
+    }
+    if (HAS_FFN) {
+        // z as stored is the FFN's input and residual.
+        keep_rounded(t);
+        layer(FC1, U, W, FW, t);
+        layer(FC2, FH, FW, W, t);
+        norm_rows(XP, FFN, t);
+    }
+    for (var i = t; i < RN * W; i += 256u) {
+        y[i] = TY(h[XP + i]);
     }
 }

@@ -174,10 +174,14 @@ pub(crate) fn layer_by_layer<B: Backend + ?Sized>(
 }
 
 /// The self-attention block [`Backend::self_attention`] runs on `x` [M, W]:
-/// `norm_out(residual + out(attention(q, k, v)))`, where q, k and v are the layers `qkv`
-/// (names as [`Backend::linears`]) of `norm_in(x)`, q's and k's of it plus `pos`.
-#[derive(Clone, Debug)]
+/// `u = x`, or the layer [`SelfAttn::pre`] of x; `z = norm_out(u + out(attention(q, k,
+/// v)))`, where q, k and v are the layers `qkv` (names as [`Backend::linears`]) of
+/// `norm_in(u)`, q's and k's of it plus `pos`; then `z`, or [`SelfAttn::ffn`] of it.
+#[derive(Debug)]
 pub struct SelfAttn<'a, T> {
+    /// A Linear layer before the block: a post-norm decoder's cross-attention output
+    /// projection (the mask decoder's).
+    pub pre: Option<PreLinear<'a, T>>,
     /// A pre-norm block's norm (the context decoders'); not with `pos`.
     pub norm_in: Option<NormIn<'a, T>>,
     /// The queries' position embedding (the mask decoder's); not with `norm_in`.
@@ -186,22 +190,49 @@ pub struct SelfAttn<'a, T> {
     pub heads: usize,
     pub scale: f32,
     pub out: (String, Option<String>),
-    pub residual: &'a T,
     /// A post-norm block's norm `(gamma, beta, eps)` (the mask decoder's).
     pub norm_out: Option<(&'a T, &'a T, f32)>,
+    /// The FFN after the block (the mask decoder's).
+    pub ffn: Option<FfnAfter<'a, T>>,
 }
 
-/// [`Backend::self_attention`] as its parts: q, k, v by [`Backend::normed_linears`] or
-/// [`Backend::linears`], [`Backend::attention`], then [`Backend::linear_normed`] or
-/// [`Backend::linear`].
+/// [`SelfAttn::ffn`]: two layers on the block's output, which is their residual, then the
+/// norm `(gamma, beta, eps)`.
+#[derive(Debug)]
+pub struct FfnAfter<'a, T> {
+    pub layers: [MlpLayer; 2],
+    pub norm: (&'a T, &'a T, f32),
+}
+
+/// [`SelfAttn::pre`]: `norm(x @ w^T + b + residual)`, the layer's weight and bias names.
+#[derive(Debug)]
+pub struct PreLinear<'a, T> {
+    pub layer: (String, Option<String>),
+    pub residual: &'a T,
+    pub norm: (&'a T, &'a T, f32),
+}
+
+/// [`Backend::self_attention`] as its parts: the pre layer by [`Backend::linear_normed`];
+/// q, k, v by [`Backend::normed_linears`] or [`Backend::linears`];
+/// [`Backend::attention`]; the output by [`Backend::linear_normed`] or
+/// [`Backend::linear`]; the FFN by [`Backend::mlp`].
 pub(crate) fn attention_apart<B: Backend + ?Sized>(
     be: &mut B,
     x: &B::T,
     a: &SelfAttn<'_, B::T>,
 ) -> Result<B::T> {
+    let none = Activation::None;
+    let u = match &a.pre {
+        Some(pre) => {
+            let w = be.weight(&pre.layer.0)?;
+            let b = pre.layer.1.as_ref().map(|b| be.weight(b)).transpose()?;
+            be.linear_normed(x, &w, b.as_ref(), none, Some(pre.residual), pre.norm)?
+        }
+        None => x.clone(),
+    };
     let p = match (a.norm_in, a.pos) {
-        (Some(n), None) => be.normed_linears(x, n, &a.qkv, After::Linears, None)?,
-        (None, pos) => be.linears(x, pos.map(|p| (p, 2)), &a.qkv, None)?,
+        (Some(n), None) => be.normed_linears(&u, n, &a.qkv, After::Linears, None)?,
+        (None, pos) => be.linears(&u, pos.map(|p| (p, 2)), &a.qkv, None)?,
         (Some(_), Some(_)) => {
             return Err(crate::error::Error::Plan(
                 "a self-attention block with both a norm of its input and a position \
@@ -216,10 +247,13 @@ pub(crate) fn attention_apart<B: Backend + ?Sized>(
     let o = be.attention(&q, &k, &v, a.heads, a.scale, None)?;
     let w = be.weight(&a.out.0)?;
     let b = a.out.1.as_ref().map(|b| be.weight(b)).transpose()?;
-    let none = Activation::None;
-    match a.norm_out {
-        Some(n) => be.linear_normed(&o, &w, b.as_ref(), none, Some(a.residual), n),
-        None => be.linear(&o, &w, b.as_ref(), none, Some(a.residual), None),
+    let z = match a.norm_out {
+        Some(n) => be.linear_normed(&o, &w, b.as_ref(), none, Some(&u), n)?,
+        None => be.linear(&o, &w, b.as_ref(), none, Some(&u), None)?,
+    };
+    match &a.ffn {
+        Some(f) => be.mlp(&z, None, &f.layers, Some(&z), Some(f.norm)),
+        None => Ok(z),
     }
 }
 

@@ -66,10 +66,11 @@ fn attend<B: Backend>(
     let cd = &c.context;
     let Some((kp, vp)) = kv else {
         let around = Around {
+            pre: None,
             norm_in: Some(n),
             pos: None,
-            residual: x,
             norm_out: None,
+            ffn: None,
         };
         return self_attention(be, x, (name, Bias::None, "proj"), cd.heads, around);
     };

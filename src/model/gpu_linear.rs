@@ -6,7 +6,7 @@
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
-use crate::model::backend::{rope_first, Backend, Roped, SelfAttn};
+use crate::model::backend::{rope_first, Backend, FfnAfter, Roped, SelfAttn};
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
 use crate::ops::attn_rows::{self, AttnRows};
@@ -161,32 +161,57 @@ impl GpuBackend<'_, '_> {
 
     /// The one dispatch [`Backend::self_attention`]'s block `a` of `x` runs as, or `None`
     /// where [`attn_rows`] cannot: x of more rows than it holds, a SwiGLU norm, both a norm
-    /// and a position embedding, q, k, v or the output not [W, W], or the residual not of
-    /// the dtype q, k and v are written in (the norm's where one is written, else x's).
+    /// and a position embedding, layers of other shapes than [W, W] (the FFN's [F, W] and
+    /// [W, F], with biases), or an FFN not of two layers.
     pub(super) fn attn_rows_block(
         &mut self,
         x: TensorId,
         a: &SelfAttn<'_, TensorId>,
     ) -> Result<Option<AttnRows>> {
         let shape = self.pb.shape(x).to_vec();
-        let inner = a.norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(x));
         let &[m, w] = &shape[..] else {
             return Ok(None);
         };
-        let square = |name: &str| Ok(self.weights.get(name)?.shape == [w, w]);
-        let one = a.norm_in.is_none_or(|n| n.gate.is_none())
-            && (a.norm_in.is_none() || a.pos.is_none())
-            && a.pos.is_none_or(|p| self.pb.shape(*p) == shape)
-            && self.pb.dtype(*a.residual) == inner
-            && attn_rows::fits(self.pb.ctx(), m, w, a.heads);
-        let all_square = a
+        // The block's rows are of the dtype its input is stored in (the pre layer's
+        // residual's where there is one); q, k and v of what their GEMM would write.
+        let out_dtype = a
+            .pre
+            .as_ref()
+            .map_or(self.pb.dtype(x), |p| self.pb.dtype(*p.residual));
+        let inner = a.norm_in.and_then(|n| n.out).unwrap_or(out_dtype);
+        let ffn = a.ffn.as_ref().map(|f| &f.layers);
+        let fw = match ffn {
+            Some([(w1, ..), _]) => self.weights.get(w1)?.shape.first().copied().unwrap_or(0),
+            None => 0,
+        };
+        let mut shapes = vec![];
+        for (name, _) in a
             .qkv
             .iter()
             .chain([&a.out])
-            .try_fold(true, |all, (name, _)| {
-                Ok::<_, crate::error::Error>(all && square(name)?)
-            })?;
-        if !one || !all_square {
+            .chain(a.pre.as_ref().map(|p| &p.layer))
+        {
+            shapes.push((name.as_str(), vec![w, w]));
+        }
+        if let Some([(w1, b1, _), (w2, b2, act2)]) = ffn {
+            if b1.is_none() || b2.is_none() || *act2 != Activation::None {
+                return Ok(None);
+            }
+            shapes.extend([(w1.as_str(), vec![fw, w]), (w2.as_str(), vec![w, fw])]);
+        }
+        for (name, want) in shapes {
+            if self.weights.get(name)?.shape != want {
+                return Ok(None);
+            }
+        }
+        let one = a.norm_in.is_none_or(|n| n.gate.is_none())
+            && (a.norm_in.is_none() || a.pos.is_none())
+            && a.pos.is_none_or(|p| self.pb.shape(*p) == shape)
+            && a.pre
+                .as_ref()
+                .is_none_or(|p| self.pb.shape(*p.residual) == shape)
+            && attn_rows::fits(self.pb.ctx(), m, w, a.heads, fw);
+        if !one {
             return Ok(None);
         }
         let qkv = self.stacked_import(a.qkv.iter().map(|(w, _)| Some(w.as_str())).collect())?;
@@ -195,15 +220,45 @@ impl GpuBackend<'_, '_> {
             true => Some(self.stacked_import(biases)?),
             false => None,
         };
-        let out = self.weight(&a.out.0)?;
-        let out_bias = a.out.1.as_ref().map(|b| self.weight(b)).transpose()?;
-        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
+        let (out, out_bias) = self.layer_weights(&a.out.0, a.out.1.as_deref())?;
+        let norm = |(gamma, beta, eps): (&TensorId, &TensorId, f32)| matmul::OutNorm {
             gamma: *gamma,
             beta: *beta,
             eps,
         };
+        let pre = match &a.pre {
+            Some(p) => {
+                let (w, bias) = self.layer_weights(&p.layer.0, p.layer.1.as_deref())?;
+                Some(attn_rows::PreLayer {
+                    w,
+                    bias,
+                    residual: *p.residual,
+                    norm: norm(p.norm),
+                })
+            }
+            None => None,
+        };
+        let ffn = match &a.ffn {
+            Some(FfnAfter {
+                layers: [(w1, b1, act), (w2, b2, _)],
+                norm: n,
+            }) => {
+                let (fc1, fc1_bias) = self.layer_weights(w1, b1.as_deref())?;
+                let (fc2, fc2_bias) = self.layer_weights(w2, b2.as_deref())?;
+                Some(attn_rows::FfnTail {
+                    fc1,
+                    fc1_bias: fc1_bias.expect("checked above"),
+                    act: *act,
+                    fc2,
+                    fc2_bias: fc2_bias.expect("checked above"),
+                    norm: norm(*n),
+                })
+            }
+            None => None,
+        };
         Ok(Some(AttnRows {
-            norm_in: a.norm_in.map(|n| norm(n.gamma, n.beta, n.eps)),
+            pre,
+            norm_in: a.norm_in.map(|n| norm((n.gamma, n.beta, n.eps))),
             pos: a.pos.copied(),
             qkv,
             qkv_bias,
@@ -211,9 +266,16 @@ impl GpuBackend<'_, '_> {
             scale: a.scale,
             out,
             out_bias,
-            residual: *a.residual,
-            norm_out: a.norm_out.map(|(g, b, eps)| norm(g, b, eps)),
+            norm_out: a.norm_out.map(norm),
+            ffn,
             inner,
+            out_dtype,
         }))
+    }
+
+    /// A Linear layer's weight and optional bias by names, imported.
+    fn layer_weights(&mut self, w: &str, b: Option<&str>) -> Result<(TensorId, Option<TensorId>)> {
+        let bias = b.map(|b| self.weight(b)).transpose()?;
+        Ok((self.weight(w)?, bias))
     }
 }

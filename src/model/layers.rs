@@ -1,6 +1,6 @@
 //! Named layers on top of [`Backend`]: a LayerNorm or Linear found by its weights' names.
 
-use super::backend::{After, Backend, MlpLayer, NormIn, SelfAttn};
+use super::backend::{After, Backend, FfnAfter, MlpLayer, NormIn, PreLinear, SelfAttn};
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::tensor::DType;
@@ -195,63 +195,62 @@ pub fn kv_projections<B: Backend>(
     Ok(keys.into_iter().zip(values).collect())
 }
 
-/// `residual + out_proj(attention(q_proj(q + q_add), k, v))`, PyTorch's
+/// `attention(q_proj(q + q_add), k, v)`: the cross-attention of PyTorch's
 /// `nn.MultiheadAttention` (its packed `in_proj` stored as `{name}.{q,k,v}_proj`, all with
-/// biases), scale head_dim^-0.5. `q_add`: the queries' position embedding, added as
-/// q_proj reads them. `kv`: `None` for self-attention, keys `q + q_add` and values `q`
-/// ([`self_attention`]); `Some((k, v))` for cross-attention, the keys and values already
-/// projected ([`kv_projections`]). `mask`: see [`Backend::attention`]. Then the LayerNorm
-/// `norm` (name, eps) of the sum, as the post-norm decoders have it.
-#[allow(clippy::too_many_arguments)]
-pub fn mha<B: Backend>(
+/// biases) up to its output projection, scale head_dim^-0.5. `q_add`: the queries'
+/// position embedding, added as q_proj reads them; k and v already projected
+/// ([`kv_projections`]). `mask`: see [`Backend::attention`].
+pub fn cross_attention<B: Backend>(
     be: &mut B,
     name: &str,
     (q, q_add): (&B::T, Option<&B::T>),
-    kv: Option<(&B::T, &B::T)>,
+    (k, v): (&B::T, &B::T),
     heads: usize,
     mask: Option<&B::T>,
-    residual: &B::T,
-    norm: (&str, f32),
 ) -> Result<B::T> {
-    let around = Around {
-        norm_in: None,
-        pos: q_add,
-        residual,
-        norm_out: Some(norm),
-    };
-    let Some((k, v)) = kv else {
-        return self_attention(be, q, (name, Bias::Own, "out_proj"), heads, around);
-    };
     let qn = format!("{name}.q_proj");
     let add = q_add.map(|a| (a, 1));
     let qp = linears_to(be, q, add, &[(&qn[..], Bias::Own)], None)?.remove(0);
     let width = be.shape(&qp)[1];
     let scale = ((width / heads) as f32).powf(-0.5);
-    let a = be.attention(&qp, k, v, heads, scale, mask)?;
-    let out = format!("{name}.out_proj");
-    linear_normed(
-        be,
-        &a,
-        (&out, Bias::Own),
-        Activation::None,
-        Some(residual),
-        norm,
-    )
+    be.attention(&qp, k, v, heads, scale, mask)
 }
 
-/// What [`self_attention`] puts around the attention: a norm of the input (pre-norm
-/// blocks) or the queries' position embedding, added to q's and k's input; the residual,
-/// and a norm (name, eps) of the sum (post-norm blocks).
+/// [`cross_attention`], then `{name}.out_proj` plus `residual`, then the LayerNorm `norm`
+/// (name, eps) of the sum, as the post-norm decoders have it.
+#[allow(clippy::too_many_arguments)]
+pub fn mha<B: Backend>(
+    be: &mut B,
+    name: &str,
+    q: (&B::T, Option<&B::T>),
+    kv: (&B::T, &B::T),
+    heads: usize,
+    mask: Option<&B::T>,
+    residual: &B::T,
+    norm: (&str, f32),
+) -> Result<B::T> {
+    let a = cross_attention(be, name, q, kv, heads, mask)?;
+    let out = format!("{name}.out_proj");
+    let none = Activation::None;
+    linear_normed(be, &a, (&out, Bias::Own), none, Some(residual), norm)
+}
+
+/// What [`self_attention`] puts around the attention, by names: a Linear layer before
+/// (with its residual and post-norm), a norm of the block's input (pre-norm blocks) or
+/// the queries' position embedding added to q's and k's input, a norm (name, eps) of
+/// the block's sum (post-norm blocks), and an FFN after ([`ffn`], with its norm).
 #[derive(Clone, Copy, Debug)]
 pub struct Around<'a, T> {
+    pub pre: Option<(&'a str, &'a T, (&'a str, f32))>,
     pub norm_in: Option<Norm<'a, T>>,
     pub pos: Option<&'a T>,
-    pub residual: &'a T,
     pub norm_out: Option<(&'a str, f32)>,
+    pub ffn: Option<(&'a str, (&'a str, f32))>,
 }
 
 /// [`Backend::self_attention`] by names: `{name}.{q,k,v}_proj` with biases `qkv_bias`,
-/// then `{name}.{out}` with its own bias, `heads` of scale (W / heads)^-0.5 for x [M, W].
+/// then `{name}.{out}` with its own bias, `heads` of scale (W / heads)^-0.5 for x [M, W],
+/// `around` as given; the block's input is its residual.
 pub fn self_attention<B: Backend>(
     be: &mut B,
     x: &B::T,
@@ -266,31 +265,33 @@ pub fn self_attention<B: Backend>(
     );
     let names = weight_names(&[(&qn, qkv_bias), (&kn, qkv_bias), (&vn, qkv_bias)]);
     let qkv: [(String, Option<String>); 3] = names.try_into().expect("three layers");
-    let out = format!("{name}.{out}");
-    let weights_in = around
-        .norm_in
-        .map(|n| norm_weights(be, n.name))
-        .transpose()?;
-    let weights_out = around
-        .norm_out
-        .map(|(n, _)| norm_weights(be, n))
-        .transpose()?;
+    let own = |layer: &str| weight_names(&[(layer, Bias::Own)]).remove(0);
+    let weights = |be: &mut B, n: Option<&str>| n.map(|n| norm_weights(be, n)).transpose();
+    let w_pre = weights(be, around.pre.map(|(_, _, (n, _))| n))?;
+    let w_in = weights(be, around.norm_in.map(|n| n.name))?;
+    let w_out = weights(be, around.norm_out.map(|(n, _)| n))?;
+    let w_ffn = weights(be, around.ffn.map(|(_, (n, _))| n))?;
+    fn with_eps<T>(w: &Option<(T, T)>, eps: f32) -> Option<(&T, &T, f32)> {
+        w.as_ref().map(|(g, b)| (g, b, eps))
+    }
     let width = *be.shape(x).last().unwrap_or(&0);
     let a = SelfAttn {
-        norm_in: around
-            .norm_in
-            .zip(weights_in.as_ref())
-            .map(|(n, w)| n.with(w)),
+        pre: around.pre.map(|(layer, residual, (_, eps))| PreLinear {
+            layer: own(layer),
+            residual,
+            norm: with_eps(&w_pre, eps).expect("fetched with the layer"),
+        }),
+        norm_in: around.norm_in.zip(w_in.as_ref()).map(|(n, w)| n.with(w)),
         pos: around.pos,
         qkv,
         heads,
         scale: ((width / heads.max(1)) as f32).powf(-0.5),
-        out: (format!("{out}.weight"), Bias::Own.of(&out)),
-        residual: around.residual,
-        norm_out: around
-            .norm_out
-            .zip(weights_out.as_ref())
-            .map(|((_, eps), (g, b))| (g, b, eps)),
+        out: own(&format!("{name}.{out}")),
+        norm_out: around.norm_out.and_then(|(_, eps)| with_eps(&w_out, eps)),
+        ffn: around.ffn.map(|(f, (_, eps))| FfnAfter {
+            layers: ffn_layers(f),
+            norm: with_eps(&w_ffn, eps).expect("fetched with the layers"),
+        }),
     };
     be.self_attention(x, &a)
 }
@@ -298,12 +299,23 @@ pub fn self_attention<B: Backend>(
 /// mmcv's FFN with identity, `x + fc2(relu(fc1(x)))` (`{name}.layers.0.0` and
 /// `{name}.layers.1`), then the LayerNorm `norm` (name, eps) of it.
 pub fn ffn<B: Backend>(be: &mut B, name: &str, x: &B::T, norm: (&str, f32)) -> Result<B::T> {
+    let (weights_out, eps) = (norm_weights(be, norm.0)?, norm.1);
+    let (g, b) = &weights_out;
+    be.mlp(x, None, &ffn_layers(name), Some(x), Some((g, b, eps)))
+}
+
+/// The layers of mmcv's FFN `{name}`: `{name}.layers.0.0` (ReLU) and `{name}.layers.1`.
+fn ffn_layers(name: &str) -> [MlpLayer; 2] {
     let (fc1, fc2) = (format!("{name}.layers.0.0"), format!("{name}.layers.1"));
-    let layers = [
-        (&fc1[..], Bias::Own, Activation::Relu),
-        (&fc2[..], Bias::Own, Activation::None),
-    ];
-    mlp(be, x, None, &layers, Some(x), Some(norm))
+    [
+        mlp_layer(&fc1, Bias::Own, Activation::Relu),
+        mlp_layer(&fc2, Bias::Own, Activation::None),
+    ]
+}
+
+/// The [`MlpLayer`] of the Linear layer `{name}`.
+fn mlp_layer(name: &str, bias: Bias, act: Activation) -> MlpLayer {
+    (format!("{name}.weight"), bias.of(name), act)
 }
 
 /// [`Backend::mlp`] by names: layers `{name}` with their biases and activations, the
@@ -319,7 +331,7 @@ pub fn mlp<B: Backend>(
 ) -> Result<B::T> {
     let named: Vec<MlpLayer> = layers
         .iter()
-        .map(|&(name, bias, act)| (format!("{name}.weight"), bias.of(name), act))
+        .map(|&(name, bias, act)| mlp_layer(name, bias, act))
         .collect();
     let weights_in = norm_in.map(|n| norm_weights(be, n.name)).transpose()?;
     let weights_out = norm_out.map(|(n, _)| norm_weights(be, n)).transpose()?;

@@ -18,7 +18,9 @@
 //! i layers. A query whose mask hides every key attends to all of them.
 
 use super::backend::Backend;
-use super::layers::{ffn, kv_projections, linear, mha, mlp, normed_linear, Bias, Norm};
+use super::layers::{
+    cross_attention, kv_projections, linear, mlp, normed_linear, self_attention, Around, Bias, Norm,
+};
 use super::pixel_decoder::{embedding_row, ffn_specs, mha_specs, position, PixelOut};
 use super::precision;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
@@ -201,28 +203,22 @@ pub fn forward<B: Backend>(
         }
         let (k, v) = &kv[l][i / levels];
         let hide = pred.hide.as_ref();
-        query = mha(
-            be,
-            &format!("{ln}.attentions.0"),
-            (&query, Some(&qpos)),
-            Some((k, v)),
-            d.heads,
-            hide,
-            &query,
-            (&format!("{ln}.norms.0"), d.ln_eps),
-        )?;
-        query = mha(
-            be,
-            &format!("{ln}.attentions.1"),
-            (&query, Some(&qpos)),
-            None,
-            d.heads,
-            None,
-            &query,
-            (&format!("{ln}.norms.1"), d.ln_eps),
-        )?;
-        let norm2 = format!("{ln}.norms.2");
-        query = ffn(be, &format!("{ln}.ffns.0"), &query, (&norm2, d.ln_eps))?;
+        let cross = format!("{ln}.attentions.0");
+        let a = cross_attention(be, &cross, (&query, Some(&qpos)), (k, v), d.heads, hide)?;
+        let (out0, norm) = (format!("{cross}.out_proj"), |n| format!("{ln}.norms.{n}"));
+        let (n0, n1, n2) = (norm(0), norm(1), norm(2));
+        let ffn0 = format!("{ln}.ffns.0");
+        // The cross-attention's output projection and norm, the self-attention and the
+        // FFN: one block ([`Backend::self_attention`]).
+        let around = Around {
+            pre: Some((&out0, &query, (&n0, d.ln_eps))),
+            norm_in: None,
+            pos: Some(&qpos),
+            norm_out: Some((&n1, d.ln_eps)),
+            ffn: Some((&ffn0, (&n2, d.ln_eps))),
+        };
+        let sa = (&format!("{ln}.attentions.1")[..], Bias::Own, "out_proj");
+        query = self_attention(be, &a, sa, d.heads, around)?;
         pred = predict(be, c, i + 1, &query, &px.mask_features, hide_at(i + 1))?;
         dump(be, i + 1, &pred)?;
     }

@@ -293,7 +293,7 @@ pub fn forward<B: Backend>(
             be,
             &format!("{ln}.attentions.1"),
             (&query, Some(&pos)),
-            Some((tk, tv)),
+            (tk, tv),
             d.heads,
             None,
             &query,
