@@ -34,6 +34,8 @@ fn dims() -> vec3<u32> {
 // No prologue (the weights are read as they are) and nothing after the tiles.
 fn begin_rows(batch: u32, m0: u32, rows: u32, t: u32, wg: u32) {}
 fn end_tile(batch: u32, m0: u32, n0: u32, lid: vec3<u32>, acc: array<vec4<f32>, 16>) {}
+fn keep_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32, at: u32) {}
+fn end_block(batch: u32, m0: u32, n0: u32, t: u32, wg: u32) {}
 
 fn load_a(batch: u32, m: u32, k: u32) -> f32 {
     return f32(wt[m * p.cin * p.kh * p.kw + k]);

@@ -31,6 +31,15 @@
 //                                                // for the 64x64 block at (m0, n0). Empty
 //                                                // but where matmul writes its rows'
 //                                                // statistics (matmul_stats.wgsl).
+//   fn keep_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32, at: u32)
+//   fn end_block(batch: u32, m0: u32, n0: u32, t: u32, wg: u32)
+//                                                // the coop core's end (gemm_coop.wgsl):
+//                                                // keep_c for every element of its 64x64
+//                                                // block at (m0, n0), in range or not,
+//                                                // `at` its row * 64 + column in the block;
+//                                                // then end_block once per invocation t of
+//                                                // the wg after the block's last barrier.
+//                                                // Empty but in matmul_stats.wgsl.
 // The batch is workgroup_id.z. Accumulation is f32.
 // After this file comes rows8_none.wgsl, or rows8_broadcast.wgsl where the tiled core's
 // 8-wide subgroups share their rows' A values (Variant::TiledBroadcast).

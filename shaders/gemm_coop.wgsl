@@ -14,7 +14,8 @@
 // aligned), out-of-range elements as 0, so any M, N, K works and nothing is read out of
 // bounds. The epilogue goes through workgroup memory: a subgroup stores one accumulator
 // tile row-major into its own CS x CS f32 staging area and its invocations hand each
-// in-range element to store_c (bias, activation, residual, output type).
+// in-range element to store_c (bias, activation, residual, output type), and every
+// element to keep_c; end_block follows the block's last store.
 // Explicit workgroupBarrier() at every hand-off: with the feature on, wgpu enables the
 // Vulkan memory model but naga emits no memory semantics (gfx-rs/wgpu#8805).
 // Grid: (ceil(N / 64), ceil(M / 64), batch).
@@ -125,14 +126,20 @@ fn gemm_coop(
             coopStoreT(acc[i * AT + j], &coop_stage[stage], CS);
             workgroupBarrier();
             for (var e = lane; e < CS * CS; e += SG) {
-                let m = m0 + qm + i * CS + e / CS;
-                let n = n0 + qn + j * CS + e % CS;
+                let r = qm + i * CS + e / CS;
+                let c = qn + j * CS + e % CS;
+                let m = m0 + r;
+                let n = n0 + c;
+                // Column n ^ 1 is element e ^ 1 of the staged tile (CS is even).
+                let v = coop_stage[stage + e];
+                let pair = coop_stage[stage + (e ^ 1u)];
                 if (m < d.x && n < d.y) {
-                    // Column n ^ 1 is element e ^ 1 of the staged tile (CS is even).
-                    store_c(batch, m, n, coop_stage[stage + e], coop_stage[stage + (e ^ 1u)]);
+                    store_c(batch, m, n, v, pair);
                 }
+                keep_c(batch, m, n, v, pair, r * CB_N + c);
             }
             workgroupBarrier();
         }
     }
+    end_block(batch, m0, n0, t, WG);
 }

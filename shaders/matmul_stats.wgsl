@@ -1,9 +1,11 @@
-// matmul on the tiled core writing partial statistics of its output rows, so that the
-// GEMM reading this output can LayerNorm its rows without a pass of its own over them
-// (matmul_norm_partials.wgsl): for row m and the workgroup's 64-column tile j (wid.x),
-// the mean of y[m, 64 j .. 64 j + 64) as stored (f32 of TY) and the sum of its squared
-// deviations from that mean (M2), two passes in f32 over the values the invocations hold.
-// Follows matmul.wgsl's parts (epilogue, dims).
+// matmul on the tiled or cooperative core writing partial statistics of its output rows,
+// so that the GEMM reading this output can LayerNorm its rows without a pass of its own
+// over them (matmul_norm_partials.wgsl): for row m and the workgroup's 64-column tile j
+// (wid.x), the mean of y[m, 64 j .. 64 j + 64) as stored (f32 of TY) and the sum of its
+// squared deviations from that mean (M2), two passes in f32: on the tiled core over the
+// values the invocations hold (end_tile), on the coop core over the block it keeps in
+// workgroup memory as it stores it (keep_c, end_block). Each core uses its own hooks;
+// the other's are dead code. Follows matmul.wgsl's parts (epilogue, dims).
 
 // [batch, M, ceil(N / 64)] of (mean, M2)
 @group(0) @binding(13) var<storage, read_write> row_partials: array<vec2<f32>>;
@@ -68,6 +70,36 @@ fn end_tile(batch: u32, m0: u32, n0: u32, lid: vec3<u32>, acc: array<vec4<f32>, 
     }
     let m = m0 + t;
     if (m < d.x) {
+        row_partials[(batch * d.x + m) * ((d.y + 63u) / 64u) + n0 / 64u] = vec2<f32>(mean, m2);
+    }
+}
+
+// The coop core's block as stored, [row][column] of 64 x 64, 0 out of range.
+var<workgroup> coop_kept: array<f32, 4096>;
+
+fn keep_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32, at: u32) {
+    coop_kept[at] = stored(batch, m, n, acc, pair, dims());
+}
+
+fn end_block(batch: u32, m0: u32, n0: u32, t: u32, wg: u32) {
+    // The core's last barrier follows its last keep_c: the whole block is in coop_kept.
+    let d = dims();
+    let cols = min(64u, d.y - n0);
+    for (var r = t; r < 64u; r += wg) {
+        let m = m0 + r;
+        if (m >= d.x) {
+            break;
+        }
+        var sum = 0.0;
+        for (var c = 0u; c < cols; c++) {
+            sum += coop_kept[r * 64u + c];
+        }
+        let mean = sum / f32(cols);
+        var m2 = 0.0;
+        for (var c = 0u; c < cols; c++) {
+            let e = coop_kept[r * 64u + c] - mean;
+            m2 += e * e;
+        }
         row_partials[(batch * d.x + m) * ((d.y + 63u) / 64u) + n0 / 64u] = vec2<f32>(mean, m2);
     }
 }

@@ -29,8 +29,8 @@ const NO_NORM: &str = include_str!("../../shaders/matmul_no_norm.wgsl");
 /// Where the norm's statistics come from: one of these follows [`NORM`].
 const NORM_ROWS: &str = include_str!("../../shaders/matmul_norm_rows.wgsl");
 const NORM_PARTIALS: &str = include_str!("../../shaders/matmul_norm_partials.wgsl");
-/// The tiled core's end: the output rows' partial statistics ([`matmul_with_stats`]), or
-/// nothing: one of these follows the rotation's part.
+/// The tiled and coop cores' end: the output rows' partial statistics
+/// ([`matmul_with_stats`]), or nothing: one of these follows the rotation's part.
 const STATS: &str = include_str!("../../shaders/matmul_stats.wgsl");
 const NO_STATS: &str = include_str!("../../shaders/matmul_no_stats.wgsl");
 /// The epilogue's rotation ([`PlaneRope`]), or none: one of these follows the norm's part.
@@ -297,9 +297,12 @@ pub fn shader_variants() -> Vec<ShaderSource> {
         out.extend(variants.map(|s| rows_norm_source(s, DType::F16)));
     }
     // Partial row statistics of a residual Linear's output (EVA02's f32 stream, under f16
-    // or f32 activations) on both tiled cores.
-    for v in [Variant::Tiled, Variant::TiledBroadcast] {
+    // or f32 activations) on both tiled cores, and f16 ones on the cooperative core.
+    for v in Variant::all().into_iter().filter(|v| *v != Variant::Plain) {
         for ta in [DType::F16, DType::F32] {
+            if matches!(v, Variant::Coop(_)) && ta == DType::F32 {
+                continue; // f32 operands take the tiled core
+            }
             let types = (ta, DType::F16, DType::F32);
             let src = source(v, true, ReadsA::default(), types, (true, true), false, true);
             out.extend(gemm::with_every_epilogue(src));
@@ -399,7 +402,8 @@ fn record(
         return Err(shape_err(
             "matmul",
             format!(
-                "row statistics need a tiled core and no output norm (got {:?})",
+                "row statistics need a tiled or cooperative core (with 32 KiB of workgroup \
+                 memory) and no output norm (got {:?})",
                 opt.variant
             ),
         ));

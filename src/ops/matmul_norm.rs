@@ -82,10 +82,17 @@ pub fn out_norm_fits(ctx: &crate::gpu::GpuContext, m: usize, n: usize) -> bool {
     norm_fits(ctx) && n <= OUT_NORM_MAX_N && m <= gemm::SKINNY_ROWS
 }
 
-/// Whether [`super::matmul_with_stats`] can run on core `v` here: on the tiled cores, whose
-/// invocations hold their outputs to the end, where [`partials_fit`].
+/// Whether [`super::matmul_with_stats`] can run on core `v` here, where [`partials_fit`]:
+/// on the tiled cores, whose invocations hold their outputs to the end, and on the
+/// cooperative core where it can keep its 64x64 block as stored (16 KiB) beside its
+/// tiles, in 32 KiB of workgroup memory.
 pub fn stats_fit(ctx: &crate::gpu::GpuContext, v: Variant) -> bool {
-    matches!(v, Variant::Tiled | Variant::TiledBroadcast) && partials_fit(ctx)
+    let fits = match v {
+        Variant::Tiled | Variant::TiledBroadcast => true,
+        Variant::Coop(_) => ctx.limits.max_compute_workgroup_storage_size >= 32 * 1024,
+        Variant::Plain => false,
+    };
+    fits && partials_fit(ctx)
 }
 
 /// Whether a matmul can write or read row partials here: 14 storage buffers (bindings 13

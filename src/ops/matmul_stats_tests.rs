@@ -122,10 +122,13 @@ fn row_partials_and_a_norm_from_them_match_the_references_at_odd_shapes() {
     // 70 rows (two row blocks, the second part empty), N = 130: three tiles, the last of
     // 2 columns; K = 37 read singly and 36 four at a time; a batch of two into a batched
     // matmul, and one into two stacked planes (A shared, batch stride 0); every core
-    // reads the norm.
-    for v in tiled_gemm_variants() {
+    // reads the norm, and the tiled and coop cores write it (coop from f16 operands).
+    for v in fast_gemm_variants() {
         for v2 in std::iter::once(Variant::Plain).chain(fast_gemm_variants()) {
             for ta in [DType::F16, DType::F32] {
+                if matches!(v, Variant::Coop(_)) && ta == DType::F32 {
+                    continue; // f32 operands take the tiled core
+                }
                 check_chain((v, v2), (1, 70, 37, 130, 33), ta);
                 check_chain((v, v2), (2, 19, 36, 68, 40), ta);
             }
@@ -136,9 +139,14 @@ fn row_partials_and_a_norm_from_them_match_the_references_at_odd_shapes() {
 #[test]
 fn row_partials_at_eva02_size_match_the_references() {
     // EVA02's attention projection (768 to 768, onto the f32 stream) into its q, k, v
-    // planes' shape (two here), f32 activations as the plain path runs them.
+    // planes' shape (two here), f32 activations as the plain path runs them, and f16 on
+    // the cooperative core as the cooperative path does.
     for v in tiled_gemm_variants() {
         check_chain((v, v), (1, 1025, 768, 768, 768), DType::F32);
+    }
+    if let Some(c) = gpu().coop {
+        let v = Variant::Coop(c);
+        check_chain((v, v), (1, 1025, 768, 768, 768), DType::F16);
     }
 }
 
@@ -159,7 +167,10 @@ fn row_statistics_are_refused_where_they_cannot_run() {
     let e = matmul_with_stats(&mut pb, a, w, &plain)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("row statistics need a tiled core"), "{e}");
+    assert!(
+        e.contains("row statistics need a tiled or cooperative core"),
+        "{e}"
+    );
     for (partials, gate) in [(wrong, None), (right, Some(gate))] {
         let opt = Matmul {
             prologue: Prologue::Norm(RowNorm {
