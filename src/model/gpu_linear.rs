@@ -162,7 +162,7 @@ impl GpuBackend<'_, '_> {
     /// The one dispatch [`Backend::self_attention`]'s block `a` of `x` runs as, or `None`
     /// where [`attn_rows`] cannot: x of more rows than it holds, a SwiGLU norm, both a norm
     /// and a position embedding, layers of other shapes than [W, W] (the FFN's [F, W] and
-    /// [W, F], with biases), or an FFN not of two layers.
+    /// [W, F]), or an FFN without its biases or with an activation after its second layer.
     pub(super) fn attn_rows_block(
         &mut self,
         x: TensorId,
