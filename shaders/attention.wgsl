@@ -2,7 +2,8 @@
 // o[i, h] = sum_j softmax_j(q[i, h] . k[j, h] * scale, masked) v[j, h]
 // Mask (optional): mask[i, j] > 0.5 hides key j from query i; a row whose keys are all
 // hidden attends to every key (Mask2Former's rule).
-// Defines: HEAD_DIM: u32 (a multiple of 4), HAS_MASK: bool, TQ (q, o), TKV (k, v), TM (mask).
+// Defines: HEAD_DIM: u32 (a multiple of 4), HAS_MASK: bool, TQ (q, o), TKV (k, v), TM (mask),
+// Q_HALF: bool (TQ is f16).
 // Followed by attention_stats.wgsl (the rows, tiled and cooperative kernels also write
 // their output rows' statistics) or attention_no_stats.wgsl.
 
@@ -121,7 +122,7 @@ fn attn_rows(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) w
             o[b + 2u] = TQ(r.z);
             o[b + 3u] = TQ(r.w);
             // The values as stored, for the statistics.
-            acc[c] = vec4<f32>(f32(TQ(r.x)), f32(TQ(r.y)), f32(TQ(r.z)), f32(TQ(r.w)));
+            acc[c] = stored_q4(r);
             sum += dot(acc[c], vec4<f32>(1.0));
         }
         if (HAS_STATS) {

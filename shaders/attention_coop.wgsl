@@ -149,12 +149,12 @@ fn attn_coop(@builtin(local_invocation_index) lane: u32, @builtin(workgroup_id) 
             if (r < CS && q0 + r < p.nq) {
                 var sum = 0.0;
                 for (var d = 0u; d < HEAD_DIM; d++) {
-                    sum += f32(TQ(fa_o[r * HEAD_DIM + d] * fa_alpha[r]));
+                    sum += stored_q(fa_o[r * HEAD_DIM + d] * fa_alpha[r]);
                 }
                 let mean = sum / f32(HEAD_DIM);
                 var m2 = 0.0;
                 for (var d = 0u; d < HEAD_DIM; d++) {
-                    let e = f32(TQ(fa_o[r * HEAD_DIM + d] * fa_alpha[r])) - mean;
+                    let e = stored_q(fa_o[r * HEAD_DIM + d] * fa_alpha[r]) - mean;
                     m2 += e * e;
                 }
                 put_stats(q0 + r, h, vec2<f32>(mean, m2));

@@ -203,7 +203,7 @@ fn attn_tiled(@builtin(local_invocation_id) lid: vec3<u32>,
                 o[b + 3u] = TQ(v4.w);
             }
             // The values as stored, for the statistics.
-            let y = vec4<f32>(f32(TQ(v4.x)), f32(TQ(v4.y)), f32(TQ(v4.z)), f32(TQ(v4.w)));
+            let y = stored_q4(v4);
             acc[r * DV + c] = y;
             sum += dot(y, vec4<f32>(1.0));
         }

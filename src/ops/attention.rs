@@ -120,6 +120,7 @@ fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types, stats: bool
         .u32("HEAD_DIM", head_dim as u32)
         .bool("HAS_MASK", has_mask)
         .alias("TQ", t.q.wgsl())
+        .bool("Q_HALF", t.q == DType::F16)
         .alias("TKV", t.kv.wgsl())
         .alias("TM", t.mask.wgsl())
 }
