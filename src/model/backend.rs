@@ -93,11 +93,20 @@ pub(crate) fn norm_first<B: Backend + ?Sized>(
         After::Roped(rope) => be.linears_roped(&h, layers, out, rope),
         After::Linear { act, residual } => {
             let (w, b) = one_layer(layers)?;
-            let w = be.weight(w)?;
-            let b = b.map(|b| be.weight(b)).transpose()?;
+            let (w, b) = layer_weights(be, w, b)?;
             Ok(vec![be.linear(&h, &w, b.as_ref(), act, residual, out)?])
         }
     }
+}
+
+/// A Linear layer's weight and optional bias, by names ([`Backend::weight`]).
+pub(crate) fn layer_weights<B: Backend + ?Sized>(
+    be: &mut B,
+    w: &str,
+    b: Option<&str>,
+) -> Result<(B::T, Option<B::T>)> {
+    let w = be.weight(w)?;
+    Ok((w, b.map(|b| be.weight(b)).transpose()?))
 }
 
 /// The weight and bias names of [`After::Linear`]'s one layer, an error for any other
@@ -160,8 +169,7 @@ pub(crate) fn layer_by_layer<B: Backend + ?Sized>(
                 }
             }
             None => {
-                let w = be.weight(w)?;
-                let b = b.as_ref().map(|b| be.weight(b)).transpose()?;
+                let (w, b) = layer_weights(be, w, b.as_deref())?;
                 match norm_out.filter(|_| last) {
                     Some(n) => be.linear_normed(input, &w, b.as_ref(), *act, residual, n)?,
                     None => be.linear(input, &w, b.as_ref(), *act, residual, None)?,
@@ -224,8 +232,7 @@ pub(crate) fn attention_apart<B: Backend + ?Sized>(
     let none = Activation::None;
     let u = match &a.pre {
         Some(pre) => {
-            let w = be.weight(&pre.layer.0)?;
-            let b = pre.layer.1.as_ref().map(|b| be.weight(b)).transpose()?;
+            let (w, b) = layer_weights(be, &pre.layer.0, pre.layer.1.as_deref())?;
             be.linear_normed(x, &w, b.as_ref(), none, Some(pre.residual), pre.norm)?
         }
         None => x.clone(),
@@ -245,8 +252,7 @@ pub(crate) fn attention_apart<B: Backend + ?Sized>(
         .try_into()
         .map_err(|_| crate::error::Error::Plan("three projections expected".into()))?;
     let o = be.attention(&q, &k, &v, a.heads, a.scale, None)?;
-    let w = be.weight(&a.out.0)?;
-    let b = a.out.1.as_ref().map(|b| be.weight(b)).transpose()?;
+    let (w, b) = layer_weights(be, &a.out.0, a.out.1.as_deref())?;
     let z = match a.norm_out {
         Some(n) => be.linear_normed(&o, &w, b.as_ref(), none, Some(&u), n)?,
         None => be.linear(&o, &w, b.as_ref(), none, Some(&u), None)?,
@@ -340,8 +346,7 @@ pub trait Backend {
             .iter()
             .enumerate()
             .map(|(i, (w, b))| {
-                let w = self.weight(w)?;
-                let b = b.as_ref().map(|b| self.weight(b)).transpose()?;
+                let (w, b) = layer_weights(self, w, b.as_deref())?;
                 let input = if i < added { &sum } else { x };
                 self.linear(input, &w, b.as_ref(), Activation::None, None, out)
             })

@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    attention_apart, layer_by_layer, linear_then_norm, norm_first, one_layer, After, Backend,
-    ConvSpec, MlpLayer, NormIn, Roped, SelfAttn,
+    attention_apart, layer_by_layer, layer_weights, linear_then_norm, norm_first, one_layer, After,
+    Backend, ConvSpec, MlpLayer, NormIn, Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_linear.rs"]
@@ -261,8 +261,7 @@ impl Backend for GpuBackend<'_, '_> {
             After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
             After::Linear { act, residual } => {
                 let (w, b) = one_layer(layers)?;
-                let w = self.weight(w)?;
-                let bias = b.map(|b| self.weight(b)).transpose()?;
+                let (w, bias) = layer_weights(self, w, b)?;
                 let a = (*x, prologue, reads);
                 let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
                 Ok(vec![y])

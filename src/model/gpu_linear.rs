@@ -6,7 +6,7 @@
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
-use crate::model::backend::{rope_first, Backend, FfnAfter, Roped, SelfAttn};
+use crate::model::backend::{layer_weights, rope_first, Backend, FfnAfter, Roped, SelfAttn};
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
 use crate::ops::attn_rows::{self, AttnRows};
@@ -220,7 +220,7 @@ impl GpuBackend<'_, '_> {
             true => Some(self.stacked_import(biases)?),
             false => None,
         };
-        let (out, out_bias) = self.layer_weights(&a.out.0, a.out.1.as_deref())?;
+        let (out, out_bias) = layer_weights(self, &a.out.0, a.out.1.as_deref())?;
         let norm = |(gamma, beta, eps): (&TensorId, &TensorId, f32)| matmul::OutNorm {
             gamma: *gamma,
             beta: *beta,
@@ -228,7 +228,7 @@ impl GpuBackend<'_, '_> {
         };
         let pre = match &a.pre {
             Some(p) => {
-                let (w, bias) = self.layer_weights(&p.layer.0, p.layer.1.as_deref())?;
+                let (w, bias) = layer_weights(self, &p.layer.0, p.layer.1.as_deref())?;
                 Some(attn_rows::PreLayer {
                     w,
                     bias,
@@ -243,8 +243,8 @@ impl GpuBackend<'_, '_> {
                 layers: [(w1, b1, act), (w2, b2, _)],
                 norm: n,
             }) => {
-                let (fc1, fc1_bias) = self.layer_weights(w1, b1.as_deref())?;
-                let (fc2, fc2_bias) = self.layer_weights(w2, b2.as_deref())?;
+                let (fc1, fc1_bias) = layer_weights(self, w1, b1.as_deref())?;
+                let (fc2, fc2_bias) = layer_weights(self, w2, b2.as_deref())?;
                 Some(attn_rows::FfnTail {
                     fc1,
                     fc1_bias: fc1_bias.expect("checked above"),
@@ -271,11 +271,5 @@ impl GpuBackend<'_, '_> {
             inner,
             out_dtype,
         }))
-    }
-
-    /// A Linear layer's weight and optional bias by names, imported.
-    fn layer_weights(&mut self, w: &str, b: Option<&str>) -> Result<(TensorId, Option<TensorId>)> {
-        let bias = b.map(|b| self.weight(b)).transpose()?;
-        Ok((self.weight(w)?, bias))
     }
 }
