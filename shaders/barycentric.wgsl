@@ -1,7 +1,7 @@
 // Barycentric projection of row-normalised transport plans onto the target features,
 // averaged over the plans given (OT-Drive fuses two with weight 0.5 each):
 // y[c, i] (or y[i, c]) = (1 / P) sum_p sum_j plan_p[i, j] t[j, c].
-// One invocation per output element. Defines: TWO_PLANS, OUT_CHW: bool; T (t, y).
+// One invocation per output element. Defines: TWO_PLANS, OUT_CHW: bool; T (t), TY (y).
 
 struct Params {
     n: u32,  // rows of the plans (pixels)
@@ -13,7 +13,7 @@ struct Params {
 @group(0) @binding(1) var<storage, read> plan_a: array<f32>;  // [n, m]
 @group(0) @binding(2) var<storage, read> plan_b: array<f32>;  // [n, m]
 @group(0) @binding(3) var<storage, read> t: array<T>;         // [m, c]
-@group(0) @binding(4) var<storage, read_write> y: array<T>;   // [c, n] if OUT_CHW, else [n, c]
+@group(0) @binding(4) var<storage, read_write> y: array<TY>;  // [c, n] if OUT_CHW, else [n, c]
 
 @compute @workgroup_size(256)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -36,5 +36,5 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         }
         acc += w * f32(t[j * p.c + ch]);
     }
-    y[e] = T(acc);
+    y[e] = TY(acc);
 }

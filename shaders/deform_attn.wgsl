@@ -18,13 +18,17 @@ struct Params {
     heads: u32,
     levels: u32,  // <= MAX_LEVELS
     points: u32,  // per level
+    // Query q's offsets start at off.y + q * off.x, its logits at lg.y + q * lg.x: two
+    // tensors of their own rows, or one row holding both (one GEMM's output).
+    off: vec2<u32>,
+    lg: vec2<u32>,
     lvl: array<vec4<u32>, MAX_LEVELS>,  // (H_l, W_l, first value row, 0)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 // binding 1: value [sum H_l W_l, heads * HEAD_DIM], in the part
-@group(0) @binding(2) var<storage, read> offsets: array<T>;   // [nq, heads, levels, points, 2] (x, y)
-@group(0) @binding(3) var<storage, read> logits: array<T>;    // [nq, heads, levels * points]
+@group(0) @binding(2) var<storage, read> offsets: array<T>;   // per query [heads, levels, points, 2] (x, y)
+@group(0) @binding(3) var<storage, read> logits: array<T>;    // per query [heads, levels * points]
 @group(0) @binding(4) var<storage, read> refs: array<f32>;    // [nq, 2] (x, y) in [0, 1]
 // binding 5: out [nq, heads * HEAD_DIM], in the part
 
@@ -38,7 +42,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let q = i / p.heads;
     let h = i % p.heads;
     let lp = p.levels * p.points;
-    let lbase = i * lp;
+    let lbase = p.lg.y + q * p.lg.x + h * lp;
+    let obase = p.off.y + q * p.off.x + h * lp * 2u;
     var mx = -3.4e38;
     for (var j = 0u; j < lp; j++) {
         mx = max(mx, f32(logits[lbase + j]));
@@ -61,7 +66,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         for (var pt = 0u; pt < p.points; pt++) {
             let j = l * p.points + pt;
             let a = exp(f32(logits[lbase + j]) - mx) / den;
-            let o = (lbase + j) * 2u;
+            let o = obase + j * 2u;
             // Clamped so that the float-to-int conversion stays defined; every corner of
             // a point beyond [-1, W] is outside the map either way.
             let x = clamp((rx + f32(offsets[o]) / fw) * fw - 0.5, -2.0, fw + 1.0);

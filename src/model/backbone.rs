@@ -21,6 +21,9 @@ use crate::tensor::DType;
 pub struct BackboneOut<T> {
     pub cls: T,
     pub tokens: T,
+    /// CLS then the tokens, [1 + G*G, E]: the memory the context decoder reads (`cls`
+    /// and `tokens` are its rows).
+    pub all: T,
     pub feature: T,
 }
 
@@ -168,8 +171,8 @@ pub fn forward<B: Backend>(
     let cls = be.weight(&format!("{prefix}.cls_token"))?;
     let x = be.concat_rows(&[&cls, &patches])?;
     let pos = be.weight(&format!("{prefix}.pos_embed"))?;
-    let x = be.binary(&x, &pos, Binary::Add)?;
-    let mut x = precision::at(be, &x, be.precision().residual)?;
+    let stream = precision::dtype(be.precision().residual);
+    let mut x = be.binary_to(&x, &pos, Binary::Add, stream)?;
     let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
     let rope = (
         be.constant("rope.cos", &cos, DType::F32)?,
@@ -200,6 +203,7 @@ pub fn forward<B: Backend>(
     Ok(BackboneOut {
         cls,
         tokens,
+        all: x,
         feature: feature.expect("feature_block < depth"),
     })
 }

@@ -221,6 +221,22 @@ pub struct PreLinear<'a, T> {
 }
 
 /// [`Backend::self_attention`] as its parts: the pre layer by [`Backend::linear_normed`];
+/// [`Backend::deform_sample`] as its parts: the two layers by [`Backend::linears`] (one
+/// GEMM where their shapes match), then [`Backend::deform_attn`].
+pub(crate) fn deform_apart<B: Backend + ?Sized>(
+    be: &mut B,
+    value: &B::T,
+    (query, pos): (&B::T, &B::T),
+    layers: &[(String, Option<String>); 2],
+    refs: &B::T,
+    opt: &DeformAttn,
+) -> Result<B::T> {
+    let mut ow = be.linears(query, Some((pos, 2)), layers, None)?;
+    let logits = ow.pop().expect("two layers");
+    let offsets = ow.pop().expect("two layers");
+    be.deform_attn(value, &offsets, &logits, refs, opt)
+}
+
 /// q, k, v by [`Backend::normed_linears`] or [`Backend::linears`];
 /// [`Backend::attention`]; the output by [`Backend::linear_normed`] or
 /// [`Backend::linear`]; the FFN by [`Backend::mlp`].
@@ -298,6 +314,9 @@ pub trait Backend {
     fn weight(&mut self, name: &str) -> Result<Self::T>;
     /// A scalar weight (a temperature), read on the host at build time.
     fn scalar(&mut self, name: &str) -> Result<f32>;
+    /// A weight's values on the host at build time, for constants the model folds from
+    /// it (an embedding added to a fixed table).
+    fn host_weight(&mut self, name: &str) -> Result<HostTensor>;
     /// A constant computed by the model itself (RoPE tables, position embeddings), stored
     /// as `dtype` on the GPU (a table the network reads in f16 is rounded once, on
     /// upload, rather than cast every frame); the CPU reference keeps f32.
@@ -444,6 +463,21 @@ pub trait Backend {
         refs: &Self::T,
         opt: &DeformAttn,
     ) -> Result<Self::T>;
+    /// MSDeformAttn's core from its query: the offsets and the attention logits are the
+    /// Linear layers `layers` (weight and bias names: the offsets', then the logits') of
+    /// `query + pos`, then [`Backend::deform_attn`] of `value` at `refs`. The GPU plan
+    /// runs both layers as one GEMM whose packed output the kernel reads in place; by
+    /// default [`Backend::linears`], then the op.
+    fn deform_sample(
+        &mut self,
+        value: &Self::T,
+        (query, pos): (&Self::T, &Self::T),
+        layers: &[(String, Option<String>); 2],
+        refs: &Self::T,
+        opt: &DeformAttn,
+    ) -> Result<Self::T> {
+        deform_apart(self, value, (query, pos), layers, refs, opt)
+    }
     /// `softmax(cls)[:, :C] . sigmoid(mask)`: [Q, C+1] x [Q, H, W] -> [C, H, W] f32.
     fn seg_map(&mut self, cls: &Self::T, mask: &Self::T) -> Result<Self::T>;
     /// The RGB input from a frame [H0, W0, 3] (0..255), see [`crate::ops::preprocess`].
@@ -516,6 +550,12 @@ pub trait Backend {
     fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
     fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;
     fn binary(&mut self, a: &Self::T, b: &Self::T, op: Binary) -> Result<Self::T>;
+    /// [`Backend::binary`] written as `out` (on the GPU; the reference keeps f32): the
+    /// GPU plan does it in one dispatch; by default the op, then a cast.
+    fn binary_to(&mut self, a: &Self::T, b: &Self::T, op: Binary, out: DType) -> Result<Self::T> {
+        let y = self.binary(a, b, op)?;
+        self.cast(&y, out)
+    }
     fn conv2d(
         &mut self,
         x: &Self::T,
@@ -534,8 +574,9 @@ pub trait Backend {
     /// Row-wise cosine against a few vectors: [rows, dim] x [n, dim] -> [rows, n] f32.
     fn cosine(&mut self, x: &Self::T, v: &Self::T) -> Result<Self::T>;
     /// [`Backend::cosine`] of `x` read as `opt` says (a [dim, rows] map's pixels) with
-    /// `opt.then` applied: the GPU plan does it in one dispatch; by default a transpose,
-    /// the cosine and the unary op.
+    /// `opt.then` or its softmax applied, written as `opt` says (one map per vector): the
+    /// GPU plan does it in one dispatch; by default a transpose, the cosine, the unary
+    /// op or the softmax, and a transpose.
     fn cosine_to(&mut self, x: &Self::T, v: &Self::T, opt: CosineOpt) -> Result<Self::T> {
         let x = match opt.channels_first {
             true => {
@@ -544,11 +585,28 @@ pub trait Backend {
             }
             false => x.clone(),
         };
-        let y = self.cosine(&x, v)?;
-        match opt.then {
-            Some(op) => self.unary(&y, op),
-            None => Ok(y),
+        let mut y = self.cosine(&x, v)?;
+        if let Some(op) = opt.then {
+            y = self.unary(&y, op)?;
         }
+        if let Some(s) = opt.softmax {
+            y = self.softmax(&y, s)?;
+        }
+        match opt.out_maps {
+            true => {
+                let s = self.shape(&y);
+                self.transpose(&y, &[s[1], s[0]])
+            }
+            false => Ok(y),
+        }
+    }
+    /// [`Backend::cosine_to`] of both `x` (of one shape) against `v`, the first's output
+    /// then the second's ([2 rows, nv], or [2 nv, rows] as maps): the GPU plan does it in
+    /// one dispatch; by default one each, then a concatenation.
+    fn cosine_pair(&mut self, x: [&Self::T; 2], v: &Self::T, opt: CosineOpt) -> Result<Self::T> {
+        let a = self.cosine_to(x[0], v, opt)?;
+        let b = self.cosine_to(x[1], v, opt)?;
+        self.concat_rows(&[&a, &b])
     }
     /// softmax(x * scale) over the last axis, f32.
     fn softmax(&mut self, x: &Self::T, scale: f32) -> Result<Self::T>;
@@ -574,8 +632,17 @@ pub trait Backend {
             false => Ok(y),
         }
     }
+    /// OT's plans ([`crate::ops::sinkhorn`]): `cost` [N, M], or a batch [B, N, M] of
+    /// problems sharing `nu`, solved in one dispatch on the GPU.
     fn sinkhorn(&mut self, cost: &Self::T, nu: &Self::T, opt: &Sinkhorn) -> Result<Self::T>;
-    fn barycentric(&mut self, plans: &[&Self::T], t: &Self::T, out_chw: bool) -> Result<Self::T>;
+    /// The mean barycentric projection, written as `out` on the GPU.
+    fn barycentric(
+        &mut self,
+        plans: &[&Self::T],
+        t: &Self::T,
+        out_chw: bool,
+        out: DType,
+    ) -> Result<Self::T>;
     fn soft_union(&mut self, s_rgb: &Self::T, s_sne: &Self::T, temperature: f32)
         -> Result<Self::T>;
     fn concat_rows(&mut self, parts: &[&Self::T]) -> Result<Self::T>;

@@ -12,7 +12,7 @@ use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::elementwise::{binary_ref, unary_ref, Binary, Unary};
 use crate::ops::preprocess::{self, NormalLayout};
 use crate::ops::resize::Mode;
-use crate::ops::sinkhorn::{log_ref, Sinkhorn};
+use crate::ops::sinkhorn::{plans_ref, Sinkhorn};
 use crate::ops::{
     attention, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout, matmul,
     resize, rope, seg_map, soft_union, softmax,
@@ -70,6 +70,10 @@ impl Backend for CpuBackend<'_> {
 
     fn scalar(&mut self, name: &str) -> Result<f32> {
         self.weights.scalar(name)
+    }
+
+    fn host_weight(&mut self, name: &str) -> Result<HostTensor> {
+        self.weights.get(name).cloned()
     }
 
     fn constant(&mut self, _name: &str, value: &HostTensor, _: DType) -> Result<HostTensor> {
@@ -257,11 +261,7 @@ impl Backend for CpuBackend<'_> {
         nu: &HostTensor,
         opt: &Sinkhorn,
     ) -> Result<HostTensor> {
-        let s = log_ref(cost, &nu.data, opt);
-        Ok(HostTensor::new(
-            &cost.shape,
-            s.plan.iter().map(|&p| p as f32).collect(),
-        ))
+        Ok(plans_ref(cost, &nu.data, opt))
     }
 
     fn barycentric(
@@ -269,6 +269,7 @@ impl Backend for CpuBackend<'_> {
         plans: &[&HostTensor],
         t: &HostTensor,
         out_chw: bool,
+        _out: DType,
     ) -> Result<HostTensor> {
         Ok(barycentric::barycentric_ref(plans, t, out_chw))
     }

@@ -7,6 +7,7 @@ use super::weights::{Init, Spec};
 use super::{backbone, context_decoder, ot_fusion, pyramid, scene_anchor};
 use crate::config::Config;
 use crate::error::Result;
+use crate::ops::cosine::CosineOpt;
 use crate::ops::elementwise::Binary;
 
 /// Levels p1..p4 after fusion ([C, H, W]); the refined text T [anchors, E].
@@ -31,11 +32,25 @@ pub fn specs(c: &Config) -> Vec<Spec> {
     s
 }
 
-/// Score map [anchors, G, G]: cosine of each visual embedding with each text row.
-fn score_map<B: Backend>(be: &mut B, c: &Config, tokens: &B::T, text: &B::T) -> Result<B::T> {
-    let g = c.grid();
-    let s = be.cosine(tokens, text)?; // [G*G, anchors]
-    be.transpose(&s, &[c.scene.anchors, g, g])
+/// Both branches' score maps [anchors, G, G]: the cosine of each visual embedding of
+/// `tokens` with each text row, the two computed together.
+fn score_maps<B: Backend>(
+    be: &mut B,
+    c: &Config,
+    tokens: [&B::T; 2],
+    text: &B::T,
+) -> Result<[B::T; 2]> {
+    let (g, a) = (c.grid(), c.scene.anchors);
+    let maps = CosineOpt {
+        out_maps: true,
+        ..Default::default()
+    };
+    let s = be.cosine_pair(tokens, text, maps)?; // [2 anchors, G*G]
+    let map = |be: &mut B, i: usize| {
+        let m = be.slice_rows(&s, i * a, a)?;
+        be.reshape(&m, &[a, g, g])
+    };
+    Ok([map(be, 0)?, map(be, 1)?])
 }
 
 /// Runs the encoder on the normalised inputs `x` (RGB) and `n` (normals), [3, S, S] f16
@@ -52,10 +67,8 @@ pub fn forward<B: Backend>(be: &mut B, c: &Config, x: &B::T, n: &B::T) -> Result
 
     be.stage("scene+context");
     let anchor = scene_anchor::forward(be, c, &r.cls)?;
-    let visual = be.concat_rows(&[&r.cls, &r.tokens])?;
-    let visual_sne = be.concat_rows(&[&s.cls, &s.tokens])?;
-    let d = context_decoder::forward(be, c, "context_decoder", &anchor, &visual)?;
-    let d_sne = context_decoder::forward(be, c, "context_decoder_sne", &anchor, &visual_sne)?;
+    let d = context_decoder::forward(be, c, "context_decoder", &anchor, &r.all)?;
+    let d_sne = context_decoder::forward(be, c, "context_decoder_sne", &anchor, &s.all)?;
     let (gamma, gamma_sne) = (be.weight("gamma")?, be.weight("gamma_sne")?);
     let d = be.binary(&d, &gamma, Binary::Mul)?;
     let d_sne = be.binary(&d_sne, &gamma_sne, Binary::Mul)?;
@@ -64,8 +77,7 @@ pub fn forward<B: Backend>(be: &mut B, c: &Config, x: &B::T, n: &B::T) -> Result
     be.dump("text.refined", &text)?;
 
     be.stage("ot_fusion");
-    let score_rgb = score_map(be, c, &r.tokens, &text)?;
-    let score_sne = score_map(be, c, &s.tokens, &text)?;
+    let [score_rgb, score_sne] = score_maps(be, c, [&r.tokens, &s.tokens], &text)?;
     be.dump("score.rgb", &score_rgb)?;
     be.dump("score.sne", &score_sne)?;
     let t = ot_fusion::project_text(be, &text)?;

@@ -20,7 +20,7 @@ use crate::ops::activation::Activation;
 use crate::ops::cosine::CosineOpt;
 use crate::ops::d2nt::{self, Intrinsics, Version};
 use crate::ops::deform_attn::{self, DeformAttn};
-use crate::ops::elementwise::{binary, unary, Binary, Unary};
+use crate::ops::elementwise::{binary, binary_to, unary, Binary, Unary};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::matmul::Prologue;
 use crate::ops::preprocess::{self, NormalLayout};
@@ -127,6 +127,10 @@ impl Backend for GpuBackend<'_, '_> {
 
     fn scalar(&mut self, name: &str) -> Result<f32> {
         self.weights.scalar(name)
+    }
+
+    fn host_weight(&mut self, name: &str) -> Result<HostTensor> {
+        self.weights.get(name).cloned()
     }
 
     fn constant(&mut self, name: &str, value: &HostTensor, dtype: DType) -> Result<TensorId> {
@@ -407,6 +411,17 @@ impl Backend for GpuBackend<'_, '_> {
         deform_attn::deform_attn(&mut self.pb, *value, *offsets, *logits, *refs, opt)
     }
 
+    fn deform_sample(
+        &mut self,
+        value: &TensorId,
+        (query, pos): (&TensorId, &TensorId),
+        layers: &[(String, Option<String>); 2],
+        refs: &TensorId,
+        opt: &DeformAttn,
+    ) -> Result<TensorId> {
+        self.deform_packed(*value, (*query, *pos), layers, *refs, opt)
+    }
+
     fn seg_map(&mut self, cls: &TensorId, mask: &TensorId) -> Result<TensorId> {
         seg_map::seg_map(&mut self.pb, *cls, *mask)
     }
@@ -473,6 +488,16 @@ impl Backend for GpuBackend<'_, '_> {
         binary(&mut self.pb, *a, *b, op)
     }
 
+    fn binary_to(
+        &mut self,
+        a: &TensorId,
+        b: &TensorId,
+        op: Binary,
+        out: DType,
+    ) -> Result<TensorId> {
+        binary_to(&mut self.pb, *a, *b, op, out)
+    }
+
     fn conv2d(
         &mut self,
         x: &TensorId,
@@ -520,6 +545,10 @@ impl Backend for GpuBackend<'_, '_> {
         cosine::cosine_to(&mut self.pb, *x, *v, opt)
     }
 
+    fn cosine_pair(&mut self, x: [&TensorId; 2], v: &TensorId, opt: CosineOpt) -> Result<TensorId> {
+        cosine::cosine_pair(&mut self.pb, [*x[0], *x[1]], *v, opt)
+    }
+
     fn softmax(&mut self, x: &TensorId, scale: f32) -> Result<TensorId> {
         softmax::softmax(&mut self.pb, *x, scale, DType::F32)
     }
@@ -549,9 +578,10 @@ impl Backend for GpuBackend<'_, '_> {
         plans: &[&TensorId],
         t: &TensorId,
         out_chw: bool,
+        out: DType,
     ) -> Result<TensorId> {
         let ids: Vec<TensorId> = plans.iter().map(|&&p| p).collect();
-        barycentric::barycentric(&mut self.pb, &ids, *t, out_chw)
+        barycentric::barycentric(&mut self.pb, &ids, *t, out_chw, out)
     }
 
     fn soft_union(

@@ -6,10 +6,13 @@
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
-use crate::model::backend::{layer_weights, rope_first, Backend, FfnAfter, Roped, SelfAttn};
+use crate::model::backend::{
+    deform_apart, layer_weights, rope_first, Backend, FfnAfter, Roped, SelfAttn,
+};
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
 use crate::ops::attn_rows::{self, AttnRows};
+use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::matmul::{self, Prologue};
 use crate::tensor::DType;
@@ -26,6 +29,54 @@ impl GpuBackend<'_, '_> {
         }
         let t = self.shared.stacked(self.pb.ctx(), self.weights, &names)?;
         Ok(self.pb.import(&stack_key(&names), t))
+    }
+
+    /// The weights `names` concatenated along their first dim
+    /// ([`super::GpuWeights::concatenated`]) as a constant of the plan, viewed as one
+    /// plane [1, sum N, ...].
+    pub(super) fn concat_import(&mut self, names: &[&str]) -> Result<TensorId> {
+        let t = self
+            .shared
+            .concatenated(self.pb.ctx(), self.weights, names)?;
+        let id = self.pb.import(&format!("concat({})", names.join(", ")), t);
+        let mut shape = vec![1];
+        shape.extend_from_slice(self.pb.shape(id));
+        Ok(self
+            .pb
+            .view(&format!("plane({})", self.pb.short(id)), id, &shape))
+    }
+
+    /// [`Backend::deform_sample`]: the offsets' and logits' layers as one GEMM of `query +
+    /// pos` (their weights concatenated), its [Nq, heads L P 3] output read in place by
+    /// [`deform_attn::deform_attn_packed`]. Layers with one bias and not the other run
+    /// apart.
+    pub(super) fn deform_packed(
+        &mut self,
+        value: TensorId,
+        (query, pos): (TensorId, TensorId),
+        layers: &[(String, Option<String>); 2],
+        refs: TensorId,
+        opt: &DeformAttn,
+    ) -> Result<TensorId> {
+        let [(ow, Some(ob)), (lw, Some(lb))] = layers else {
+            return deform_apart(self, &value, (&query, &pos), layers, &refs, opt);
+        };
+        let w = self.concat_import(&[ow, lw])?;
+        let b = self.concat_import(&[ob, lb])?;
+        let reads = self.pb.dtype(query);
+        let variant = self.matmul_variant(query, reads, w);
+        let prologue = Prologue::Add(pos, 1);
+        let packed = matmul::linear_planes(
+            &mut self.pb,
+            query,
+            prologue,
+            w,
+            Some(b),
+            reads,
+            variant,
+            None,
+        )?;
+        deform_attn::deform_attn_packed(&mut self.pb, value, packed[0], refs, opt)
     }
 
     /// [`Backend::linears`]: layers of one shape as one [`matmul::linear_planes`], reading

@@ -70,6 +70,38 @@ impl GpuWeights {
         })
     }
 
+    /// The tensors `names` concatenated along their first dim ([sum N, ...]: Linear
+    /// layers of one input as one, a row per output), made and uploaded the first time a
+    /// plan asks. The parts are not uploaded alone.
+    pub(super) fn concatenated(
+        &self,
+        ctx: &GpuContext,
+        weights: &Weights,
+        names: &[&str],
+    ) -> Result<GpuTensor> {
+        let key = format!("concat({})", names.join(", "));
+        self.get_or_upload(ctx, &key, || {
+            let parts: Vec<&HostTensor> = names
+                .iter()
+                .map(|n| weights.get(n))
+                .collect::<Result<_>>()?;
+            let first = parts
+                .first()
+                .ok_or_else(|| Error::Plan(format!("{key}: nothing to concatenate")))?;
+            let rest = first.shape[1..].to_vec();
+            if let Some(t) = parts.iter().find(|t| t.shape[1..] != rest[..]) {
+                return Err(Error::Plan(format!(
+                    "{key}: {:?} does not concatenate with {:?}",
+                    t.shape, first.shape
+                )));
+            }
+            let mut shape = vec![parts.iter().map(|t| t.shape[0]).sum()];
+            shape.extend_from_slice(&rest);
+            let data = parts.iter().flat_map(|t| t.data.iter().copied()).collect();
+            Ok(Cow::Owned(HostTensor::new(&shape, data)))
+        })
+    }
+
     /// The device copy under `key`, uploaded (as f16) from `make` if there is none yet:
     /// a file's tensor as it is, or one made from several.
     fn get_or_upload<'a>(

@@ -133,9 +133,21 @@ pub fn linear<B: Backend>(
     act: Activation,
     residual: Option<&B::T>,
 ) -> Result<B::T> {
+    linear_to(be, x, (name, bias), act, residual, None)
+}
+
+/// [`linear`] written as `out` on the GPU ([`Backend::linear`]'s `out`).
+pub fn linear_to<B: Backend>(
+    be: &mut B,
+    x: &B::T,
+    (name, bias): (&str, Bias),
+    act: Activation,
+    residual: Option<&B::T>,
+    out: Option<DType>,
+) -> Result<B::T> {
     let w = be.weight(&format!("{name}.weight"))?;
     let b = bias.of(name).map(|b| be.weight(&b)).transpose()?;
-    be.linear(x, &w, b.as_ref(), act, residual, None)
+    be.linear(x, &w, b.as_ref(), act, residual, out)
 }
 
 /// [`linear`], then the LayerNorm `norm` (its weights' name and eps) of its output: a

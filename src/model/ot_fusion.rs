@@ -21,6 +21,7 @@ use crate::ops::cosine::CosineOpt;
 use crate::ops::elementwise::Unary;
 use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::{Init as SinkInit, Sinkhorn};
+use crate::tensor::DType;
 
 /// `text_proj` and the learnable OT temperature.
 pub fn specs(c: &Config) -> Vec<Spec> {
@@ -86,20 +87,31 @@ pub fn fuse_level<B: Backend>(
     let nu = be.soft_union(&s_rgb, &s_sne, temperature)?;
     be.dump(&format!("ot.l{level}.nu"), &nu)?;
     let opt = sinkhorn_options(c);
+    // The costs 1 - cos of every pixel with each anchor, read from the maps in place:
+    // [2 pixels, anchors], RGB's then the normals'.
+    let pixels = [
+        be.reshape(rgb, &[ch, h * w])?,
+        be.reshape(sne, &[ch, h * w])?,
+    ];
+    let cost_of = CosineOpt {
+        channels_first: true,
+        then: Some(Unary::OneMinus),
+        ..Default::default()
+    };
+    let costs = be.cosine_pair([&pixels[0], &pixels[1]], t, cost_of)?;
+    let anchors = be.shape(t)[0];
+    // Both branches' plans as one batch of two problems sharing nu.
+    let costs = be.reshape(&costs, &[2, h * w, anchors])?;
+    let both = be.sinkhorn(&costs, &nu, &opt)?;
+    let both = be.reshape(&both, &[2 * h * w, anchors])?;
     let mut plans = Vec::new();
-    for (name, f) in [("rgb", rgb), ("sne", sne)] {
-        // The cost 1 - cos of every pixel with each anchor, read from the map in place.
-        let pixels = be.reshape(f, &[ch, h * w])?;
-        let cost_of = CosineOpt {
-            channels_first: true,
-            then: Some(Unary::OneMinus),
-        };
-        let cost = be.cosine_to(&pixels, t, cost_of)?;
-        let plan = be.sinkhorn(&cost, &nu, &opt)?;
+    for (i, name) in ["rgb", "sne"].into_iter().enumerate() {
+        let plan = be.slice_rows(&both, i * h * w, h * w)?;
         be.dump(&format!("ot.l{level}.plan_{name}"), &plan)?;
         plans.push(plan);
     }
-    let fused = be.barycentric(&[&plans[0], &plans[1]], t, true)?;
+    // f16: what the pixel decoder's input convolutions read.
+    let fused = be.barycentric(&[&plans[0], &plans[1]], t, true, DType::F16)?;
     let fused = be.reshape(&fused, &[ch, h, w])?;
     be.dump(&format!("ot.l{level}.fused"), &fused)?;
     Ok(fused)

@@ -16,7 +16,7 @@
 //! Maps are [C, H, W]; reference points are the tokens' own pixel centres on every level.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{ffn, kv_projections, linear, linears_to, mha, norm, norm_to, Bias};
+use super::layers::{ffn, kv_projections, linear, linear_to, mha, norm, norm_to, Bias};
 use super::position::sine_position;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -25,7 +25,7 @@ use crate::ops::activation::Activation;
 use crate::ops::deform_attn::{reference_points, DeformAttn};
 use crate::ops::elementwise::Binary;
 use crate::ops::resize::Mode;
-use crate::tensor::DType;
+use crate::tensor::{DType, HostTensor};
 
 const PREFIX: &str = "decode_head.pixel_decoder";
 
@@ -208,6 +208,24 @@ pub(crate) fn position<B: Backend>(
     be.constant(name, &table, DType::F16)
 }
 
+/// Every level's sine position plus its row of `level_encoding`, the levels' tokens
+/// concatenated [sum h w, width]: one f16 plan constant, summed in f32 on the host.
+fn level_positions<B: Backend>(be: &mut B, c: &Config, sizes: &[(usize, usize)]) -> Result<B::T> {
+    let d = &c.decode;
+    let levels = be.host_weight(&format!("{PREFIX}.level_encoding.weight"))?;
+    let mut data = Vec::new();
+    for (i, &(h, w)) in sizes.iter().enumerate() {
+        let table = sine_position(h, w, d.width, d.pos_temperature);
+        let level = &levels.data[i * d.width..][..d.width];
+        for token in table.data.chunks(d.width) {
+            data.extend(token.iter().zip(level).map(|(p, l)| p + l));
+        }
+    }
+    let rows = data.len() / d.width;
+    let table = HostTensor::new(&[rows, d.width], data);
+    be.constant(&format!("{PREFIX}.position"), &table, DType::F16)
+}
+
 /// Runs the pixel decoder on the fused levels p1..p4 and the refined text T [anchors, E];
 /// dumps `pixel.memory.{0,1,2}` and `pixel.mask_features`.
 pub fn forward<B: Backend>(
@@ -220,9 +238,8 @@ pub fn forward<B: Backend>(
     let (w, eps) = (d.width, d.ln_eps);
     let sizes = level_sizes(c);
     let mut tokens = Vec::new();
-    let mut pos = Vec::new();
     for (i, &(h, ww)) in sizes.iter().enumerate() {
-        let level = be.cast(&levels[3 - i], DType::F16)?; // fused levels are f32
+        let level = be.cast(&levels[3 - i], DType::F16)?; // a no-op where fusion wrote f16
         let x = conv_gn(
             be,
             c,
@@ -233,12 +250,9 @@ pub fn forward<B: Backend>(
             Activation::None,
         )?;
         tokens.push(be.transpose(&x, &[h * ww, w])?);
-        let p = position(be, c, &format!("{PREFIX}.position.{i}"), h, ww)?;
-        let lvl = embedding_row(be, &format!("{PREFIX}.level_encoding.weight"), i)?;
-        pos.push(be.binary(&p, &lvl, Binary::Add)?);
     }
     let mut query = be.concat_rows(&tokens.iter().collect::<Vec<_>>())?;
-    let pos = be.concat_rows(&pos.iter().collect::<Vec<_>>())?;
+    let pos = level_positions(be, c, &sizes)?;
     let refs = be.constant(
         &format!("{PREFIX}.reference_points"),
         &reference_points(&sizes),
@@ -249,15 +263,14 @@ pub fn forward<B: Backend>(
         points: d.points,
         levels: sizes.to_vec(),
     };
-    let text_k = linear(
+    let text_k = linear_to(
         be,
         text,
-        &format!("{PREFIX}.text_proj"),
-        Bias::Own,
+        (&format!("{PREFIX}.text_proj"), Bias::Own),
         Activation::None,
         None,
+        Some(DType::F16),
     )?;
-    let text_k = be.cast(&text_k, DType::F16)?;
     let text_pos = be.weight(&format!("{PREFIX}.text_pos_embed.weight"))?;
     let layer = |l: usize| format!("{PREFIX}.encoder.layers.{l}");
     // Every layer's text keys and values at once: they all read the same text.
@@ -273,20 +286,12 @@ pub fn forward<B: Backend>(
         };
         let value = lin(be, &query, "value_proj", None)?;
         // Offsets and weights from query + pos, the sum taken as their GEMMs read it.
-        let (on, wn) = (
-            format!("{a0}.sampling_offsets"),
-            format!("{a0}.attention_weights"),
-        );
-        let mut ow = linears_to(
-            be,
-            &query,
-            Some((&pos, 2)),
-            &[(&on, Bias::Own), (&wn, Bias::Own)],
-            None,
-        )?;
-        let logits = ow.pop().expect("two layers");
-        let offsets = ow.pop().expect("two layers");
-        let sampled = be.deform_attn(&value, &offsets, &logits, &refs, &geometry)?;
+        let named = |n: &str| {
+            let name = format!("{a0}.{n}");
+            (format!("{name}.weight"), Some(format!("{name}.bias")))
+        };
+        let sampling = [named("sampling_offsets"), named("attention_weights")];
+        let sampled = be.deform_sample(&value, (&query, &pos), &sampling, &refs, &geometry)?;
         query = lin(be, &sampled, "output_proj", Some(&query))?;
         query = norm(be, &query, &format!("{ln}.norms.0"), eps)?;
         query = mha(

@@ -12,6 +12,7 @@ use super::weights::{Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
 use crate::ops::activation::Activation;
+use crate::ops::cosine::CosineOpt;
 
 /// The generator's weights: the deploy-time buffers of `switch_to_deploy()`.
 pub fn specs(c: &Config) -> Vec<Spec> {
@@ -55,8 +56,12 @@ pub fn forward<B: Backend>(be: &mut B, c: &Config, cls: &B::T) -> Result<B::T> {
         ("road", sc.road.len()),
     ] {
         let embs = be.weight(&format!("cached_{name}_embs"))?;
-        let logits = be.cosine(cls, &embs)?; // [1, n]: F.normalize on both sides
-        let p = be.softmax(&logits, inv_tau)?;
+        // [1, n]: the cosines (F.normalize on both sides), softmax(cos / tau).
+        let attr = CosineOpt {
+            softmax: Some(inv_tau),
+            ..Default::default()
+        };
+        let p = be.cosine_to(cls, &embs, attr)?;
         be.dump_as(&format!("sag.{name}"), &p, &[n])?;
         probs.push((p, n));
     }

@@ -8,6 +8,8 @@
 //!   (`sampling_offsets` output, viewed as [heads, levels, points, 2]).
 //! - `logits`: [Nq, heads * levels * points] (`attention_weights` output); the softmax
 //!   runs jointly over levels x points, per head.
+//! - Or both as one `packed` [Nq, heads * levels * points * 3], each query's offsets then
+//!   its logits ([`deform_attn_packed`]: the two Linear layers run as one GEMM).
 //! - `refs`: [Nq, 2] f32, reference points (x, y) normalised to [0, 1].
 //! - Output: [Nq, heads * head_dim], `value`'s dtype.
 //!
@@ -92,6 +94,46 @@ impl DeformAttn {
         }
         Ok((nq, sv[1] / h))
     }
+
+    /// [`Self::check`] with the offsets and logits in one [Nq, heads * L * P * 3]; also
+    /// returns where each starts in a row ((stride, first) of the offsets, the logits).
+    #[allow(clippy::type_complexity)]
+    fn check_packed(
+        &self,
+        sv: &[usize],
+        sp: &[usize],
+        sr: &[usize],
+    ) -> Result<(usize, usize, [(usize, usize); 2])> {
+        let hs = self.heads * self.samples();
+        let nq = sr.first().copied().unwrap_or(0);
+        if sp != [nq, hs * 3] {
+            return Err(shape_err(
+                "deform_attn",
+                format!(
+                    "packed {sp:?} must be [Nq = {nq}, heads*L*P*3 = {}]",
+                    hs * 3
+                ),
+            ));
+        }
+        let (nq, head_dim) = self.check(sv, &[nq, hs * 2], &[nq, hs], sr)?;
+        Ok((nq, head_dim, [(hs * 3, 0), (hs * 3, hs * 2)]))
+    }
+
+    /// The offsets [Nq, heads * L * P * 2] and logits [Nq, heads * L * P] of a packed
+    /// [Nq, heads * L * P * 3] (the CPU reference of the packed layout).
+    pub fn unpack(&self, packed: &HostTensor) -> (HostTensor, HostTensor) {
+        let hs = self.heads * self.samples();
+        let nq = packed.shape[0];
+        let (mut off, mut lg) = (Vec::with_capacity(nq * hs * 2), Vec::with_capacity(nq * hs));
+        for row in packed.data.chunks(hs * 3) {
+            off.extend_from_slice(&row[..hs * 2]);
+            lg.extend_from_slice(&row[hs * 2..]);
+        }
+        (
+            HostTensor::new(&[nq, hs * 2], off),
+            HostTensor::new(&[nq, hs], lg),
+        )
+    }
 }
 
 fn source(head_dim: usize, t: DType, reads: Reads) -> ShaderSource {
@@ -123,22 +165,50 @@ pub fn deform_attn(
     refs: TensorId,
     opt: &DeformAttn,
 ) -> Result<TensorId> {
-    record(pb, [value, offsets, logits, refs], opt, None)
+    let (so, sl) = (pb.shape(offsets).to_vec(), pb.shape(logits).to_vec());
+    let (nq, head_dim) = opt.check(pb.shape(value), &so, &sl, pb.shape(refs))?;
+    let rows = [(so[1], 0), (sl[1], 0)];
+    record(
+        pb,
+        [value, offsets, logits, refs],
+        (nq, head_dim),
+        rows,
+        opt,
+        None,
+    )
 }
 
-/// [`deform_attn`] with `reads` (`None`: [`Reads::pick`]'s).
+/// [`deform_attn`] reading the offsets and logits from one `packed` [Nq, heads * L * P *
+/// 3]: each row's offsets, then its logits.
+pub fn deform_attn_packed(
+    pb: &mut PlanBuilder,
+    value: TensorId,
+    packed: TensorId,
+    refs: TensorId,
+    opt: &DeformAttn,
+) -> Result<TensorId> {
+    let (nq, head_dim, rows) =
+        opt.check_packed(pb.shape(value), pb.shape(packed), pb.shape(refs))?;
+    record(
+        pb,
+        [value, packed, packed, refs],
+        (nq, head_dim),
+        rows,
+        opt,
+        None,
+    )
+}
+
+/// [`deform_attn`] of (Nq, head_dim) with `reads` (`None`: [`Reads::pick`]'s), each
+/// query's offsets and logits at `rows` (the row stride and first element of each).
 fn record(
     pb: &mut PlanBuilder,
     [value, offsets, logits, refs]: [TensorId; 4],
+    (nq, head_dim): (usize, usize),
+    rows: [(usize, usize); 2],
     opt: &DeformAttn,
     reads: Option<Reads>,
 ) -> Result<TensorId> {
-    let (nq, head_dim) = opt.check(
-        pb.shape(value),
-        pb.shape(offsets),
-        pb.shape(logits),
-        pb.shape(refs),
-    )?;
     let t = pb.dtype(value);
     if pb.dtype(offsets) != t || pb.dtype(logits) != t || pb.dtype(refs) != DType::F32 {
         return Err(shape_err(
@@ -154,6 +224,10 @@ fn record(
         opt.levels.len() as u32,
         opt.points as u32,
     ];
+    params.extend(
+        rows.iter()
+            .flat_map(|&(stride, first)| [stride as u32, first as u32]),
+    );
     let mut start = 0;
     for l in 0..MAX_LEVELS {
         let (h, w) = opt.levels.get(l).copied().unwrap_or((0, 0));

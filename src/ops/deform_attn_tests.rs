@@ -24,11 +24,40 @@ fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, reads: Option<Reads>
         pb.input("logits", &x[2].shape, t),
         pb.input("refs", &x[3].shape, DType::F32),
     ];
-    let out = record(&mut pb, ids, opt, reads).unwrap();
+    let (so, sl) = (&x[1].shape, &x[2].shape);
+    let dims = opt.check(&x[0].shape, so, sl, &x[3].shape).unwrap();
+    let rows = [(so[1], 0), (sl[1], 0)];
+    let out = record(&mut pb, ids, dims, rows, opt, reads).unwrap();
     pb.keep(out);
     let plan = pb.finish().unwrap();
     let feed: Vec<(TensorId, &HostTensor)> = ids.iter().copied().zip(x.iter()).collect();
     run_plan(&plan, &feed, out)
+}
+
+/// Each query's offsets then its logits, one row: the packed layout.
+fn pack(offsets: &HostTensor, logits: &HostTensor) -> HostTensor {
+    let (nq, no, nl) = (offsets.shape[0], offsets.shape[1], logits.shape[1]);
+    let mut d = Vec::with_capacity(nq * (no + nl));
+    for q in 0..nq {
+        d.extend_from_slice(&offsets.data[q * no..][..no]);
+        d.extend_from_slice(&logits.data[q * nl..][..nl]);
+    }
+    HostTensor::new(&[nq, no + nl], d)
+}
+
+/// [`run_gpu`] through [`deform_attn_packed`], the adapter's reads.
+fn run_gpu_packed(opt: &DeformAttn, x: &[HostTensor; 4], t: DType) -> HostTensor {
+    let packed = pack(&x[1], &x[2]);
+    let mut pb = PlanBuilder::new(gpu());
+    let (vi, pi, ri) = (
+        pb.input("value", &x[0].shape, t),
+        pb.input("packed", &packed.shape, t),
+        pb.input("refs", &x[3].shape, DType::F32),
+    );
+    let out = deform_attn_packed(&mut pb, vi, pi, ri, opt).unwrap();
+    pb.keep(out);
+    let plan = pb.finish().unwrap();
+    run_plan(&plan, &[(vi, &x[0]), (pi, &packed), (ri, &x[3])], out)
 }
 
 #[test]
@@ -123,6 +152,13 @@ fn matches_reference_at_the_pixel_decoders_shapes() {
                 1e-2,
             );
         }
+        // The same inputs packed into one [Nq, 3 heads L P] (the pixel decoder's layout):
+        // the same kernel at other strides, so the same bound; unpacking is exact.
+        let packed = pack(&x[1], &x[2]);
+        assert_eq!(opt.unpack(&packed), (x[1].clone(), x[2].clone()));
+        let got = run_gpu_packed(&opt, &x, DType::F16);
+        let what = format!("deform_attn_packed {:?}", opt.levels);
+        assert_close(&what, &got, &want, 2e-3, 1e-2);
     }
 }
 
@@ -174,4 +210,22 @@ fn bad_shapes_are_errors() {
         e.starts_with("deform_attn:") && e.contains("[15, 16]"),
         "{e}"
     );
+}
+
+#[test]
+fn a_packed_input_of_the_wrong_width_is_an_error() {
+    let opt = DeformAttn {
+        heads: 2,
+        points: 4,
+        levels: vec![(4, 4)],
+    };
+    let mut pb = PlanBuilder::new(gpu());
+    let v = pb.input("v", &[16, 16], DType::F16);
+    // 2 heads x 4 samples: 16 offsets and 8 logits a query, 24 packed.
+    let packed = pb.input("p", &[3, 23], DType::F16);
+    let r = pb.input("r", &[3, 2], DType::F32);
+    let e = deform_attn_packed(&mut pb, v, packed, r, &opt)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("packed [3, 23]") && e.contains("= 24"), "{e}");
 }

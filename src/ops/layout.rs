@@ -92,7 +92,8 @@ fn copy(
 }
 
 /// `x` viewed as [d0, rest] → [rest, d0]; `out_shape` reshapes the result (its element
-/// count must match): tokens [1024, 768] → a feature map [768, 32, 32], and back.
+/// count must match): tokens [1024, 768] → a feature map [768, 32, 32], and back. A
+/// vector's transpose ([1, n] or [n, 1]) is a view of `x`, recording no dispatch.
 pub fn transpose(pb: &mut PlanBuilder, x: TensorId, out_shape: &[usize]) -> Result<TensorId> {
     let (rows, cols) = as_matrix(pb, x, "transpose")?;
     if out_shape.iter().product::<usize>() != rows * cols {
@@ -105,6 +106,10 @@ pub fn transpose(pb: &mut PlanBuilder, x: TensorId, out_shape: &[usize]) -> Resu
         ));
     }
     let label = format!("transpose({})", pb.short(x));
+    if rows == 1 || cols == 1 {
+        // A vector's transpose has its memory unchanged: a view, no dispatch.
+        return Ok(pb.view(&label, x, out_shape));
+    }
     let y = pb.temp(&label, out_shape, pb.dtype(x));
     copy(pb, &label, x, y, rows, cols, (cols, 0), (rows, 0), true)?;
     Ok(y)
@@ -295,6 +300,24 @@ mod tests {
                 "slice_rows + transpose"
             );
             assert!(same(&got_back, &tokens), "transposing back");
+        }
+    }
+
+    #[test]
+    fn a_vectors_transpose_is_a_view_of_the_same_values() {
+        // The scene anchors' distributions [1, n] as columns, and a column back to a row.
+        let mut rng = Rng::new(seed());
+        for (shape, out) in [([1, 7], [7, 1]), ([5, 1], [1, 5])] {
+            let x = rng.tensor(&shape, 1.0, DType::F32);
+            let mut pb = PlanBuilder::new(gpu());
+            let xi = pb.input("x", &shape, DType::F32);
+            let y = transpose(&mut pb, xi, &out).unwrap();
+            assert_eq!(pb.len(), 0, "no dispatch for {shape:?}");
+            assert_eq!(pb.shape(y), out);
+            pb.keep(y);
+            let plan = pb.finish().unwrap();
+            let got = run_plan(&plan, &[(xi, &x)], y);
+            assert_eq!(got, transpose_ref(&x, &out));
         }
     }
 

@@ -11,9 +11,11 @@
 //!
 //! `log(K v + 1e-8)` is a logsumexp with the extra term `log(1e-8)`, so the log form is the
 //! same computation while staying finite where `K` underflows. mu is uniform (1/N).
-//! - `cost`: [N, M] f32 (M <= 8; OT-Drive has M = 2 text anchors). `nu`: [M] f32.
-//! - Outputs: `plan` [N, M] f32, row-normalised; `state` [N + M + 1] f32 holding
-//!   `log u`, `log v` and the number of iterations run.
+//! - `cost`: [N, M] f32 (M <= 8; OT-Drive has M = 2 text anchors), or [B, N, M]: B
+//!   problems sharing `nu` (OT's RGB and normal branches), one workgroup each. `nu`: [M]
+//!   f32.
+//! - Outputs: `plan` of `cost`'s shape, f32, row-normalised; `state` [(B,) N + M + 1]
+//!   f32 holding each problem's `log u`, `log v` and the number of iterations run.
 
 use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
@@ -78,8 +80,13 @@ pub fn sinkhorn(
     nu: TensorId,
     opt: &Sinkhorn,
 ) -> Result<(TensorId, TensorId)> {
-    let (sc, sn) = (pb.shape(cost).to_vec(), pb.shape(nu).to_vec());
+    let (shape, sn) = (pb.shape(cost).to_vec(), pb.shape(nu).to_vec());
+    let (batch, sc) = match shape.len() {
+        3 => (shape[0], shape[1..].to_vec()),
+        _ => (1, shape.clone()),
+    };
     let ok = sc.len() == 2
+        && batch > 0
         && sc[0] > 0
         && (1..=MAX_M).contains(&sc[1])
         && sn == [sc[1]]
@@ -88,7 +95,10 @@ pub fn sinkhorn(
     if !ok {
         return Err(shape_err(
             "sinkhorn",
-            format!("cost {sc:?} must be f32 [N, M] with 1 <= M <= {MAX_M}, and nu {sn:?} f32 [M]"),
+            format!(
+                "cost {shape:?} must be f32 [N, M] or [B, N, M] with 1 <= M <= {MAX_M}, \
+                 and nu {sn:?} f32 [M]"
+            ),
         ));
     }
     if opt.init == Init::Zero && opt.delta <= 0.0 || opt.eps <= 0.0 {
@@ -102,8 +112,10 @@ pub fn sinkhorn(
     }
     let (n, m) = (sc[0], sc[1]);
     let label = format!("sinkhorn({})", pb.short(cost));
-    let plan = pb.temp(&format!("{label}.plan"), &[n, m], DType::F32);
-    let state = pb.temp(&format!("{label}.state"), &[n + m + 1], DType::F32);
+    let plan = pb.temp(&format!("{label}.plan"), &shape, DType::F32);
+    let mut state_shape = shape[..shape.len() - 2].to_vec();
+    state_shape.push(n + m + 1);
+    let state = pb.temp(&format!("{label}.state"), &state_shape, DType::F32);
     let params = vec![
         n as u32,
         m as u32,
@@ -123,7 +135,7 @@ pub fn sinkhorn(
         Bind::Write(state),
         Bind::Write(plan),
     ];
-    pb.dispatch(&label, source(), binds, [1, 1, 1])?;
+    pb.dispatch(&label, source(), binds, [batch as u32, 1, 1])?;
     Ok((plan, state))
 }
 
@@ -171,6 +183,22 @@ pub fn scaling_ref(cost: &HostTensor, nu: &[f32], opt: &Sinkhorn) -> Solution {
         }
     }
     Solution { u, v, iters, plan }
+}
+
+/// The plans [`log_ref`] gives each problem of `cost` ([N, M], or a batch [B, N, M]
+/// sharing `nu`), as f32 of `cost`'s shape: the CPU reference of [`sinkhorn`]'s plan.
+pub fn plans_ref(cost: &HostTensor, nu: &[f32], opt: &Sinkhorn) -> HostTensor {
+    let (n, m) = (
+        cost.shape[cost.shape.len() - 2],
+        cost.shape[cost.shape.len() - 1],
+    );
+    let plan = cost
+        .data
+        .chunks(n * m)
+        .flat_map(|c| log_ref(&HostTensor::new(&[n, m], c.to_vec()), nu, opt).plan)
+        .map(|p| p as f32)
+        .collect();
+    HostTensor::new(&cost.shape, plan)
 }
 
 /// log(sum exp(xs) [+ delta]) in f64.
@@ -303,6 +331,47 @@ mod tests {
                     s.rel_l2
                 );
             }
+        }
+    }
+
+    #[test]
+    fn a_batch_solves_each_problem_as_alone() {
+        // OT's two branches at p2 (4096 pixels, 2 anchors) sharing nu, and an odd 777 x 3
+        // pair: each problem's plan and iteration count against the f64 scaling form, at
+        // the single problem's bound (1e-5 relative).
+        let mut rng = Rng::new(seed());
+        for (n, m) in [(4096, 2), (777, 3)] {
+            let (a, nu) = random_problem(n, m, &mut rng);
+            let (b, _) = random_problem(n, m, &mut rng);
+            let both = HostTensor::new(&[2, n, m], [a.data.clone(), b.data.clone()].concat());
+            let opt = Sinkhorn::reference();
+            let mut pb = PlanBuilder::new(gpu());
+            let ci = pb.input("cost", &[2, n, m], DType::F32);
+            let ni = pb.input("nu", &[m], DType::F32);
+            let (plan, state) = sinkhorn(&mut pb, ci, ni, &opt).unwrap();
+            assert_eq!(
+                (pb.shape(plan), pb.shape(state)),
+                (&[2, n, m][..], &[2, n + m + 1][..])
+            );
+            pb.keep(plan);
+            pb.keep(state);
+            let built = pb.finish().unwrap();
+            let nu_t = HostTensor::new(&[m], nu.clone());
+            let got = run_plan(&built, &[(ci, &both), (ni, &nu_t)], plan);
+            let s = built.read(gpu(), state).unwrap().data;
+            for (i, cost) in [a, b].iter().enumerate() {
+                let want = scaling_ref(cost, &nu, &opt);
+                assert_eq!(s[i * (n + m + 1) + n + m] as u32, want.iters, "problem {i}");
+                let st = stats(&got.data[i * n * m..][..n * m], &as_f32(&want.plan));
+                eprintln!(
+                    "batch of 2, N = {n}, problem {i}: plan rel_l2 {:.2e}",
+                    st.rel_l2
+                );
+                assert!(st.rel_l2 <= 1e-5, "problem {i}: rel_l2 {:.2e}", st.rel_l2);
+            }
+            let reference = plans_ref(&both, &nu, &opt);
+            assert_eq!(reference.shape, vec![2, n, m]);
+            assert!(stats(&got.data, &reference.data).rel_l2 <= 1e-5);
         }
     }
 
