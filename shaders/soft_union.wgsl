@@ -4,18 +4,21 @@
 //   q   = softmax_k(l / T) per pixel;  mass_k = sum_pixels q
 //   nu  = mass / (sum mass + 1e-8);  nu = (nu + 1e-6) / sum(nu + 1e-6)
 // One workgroup of 256; invocation t owns pixels t, t + 256, ...; K <= MAX_K.
+// Map b's score of pixel i, class c is s_b[at.z * b + at.x * i + at.y * c]: two [n, k]
+// maps, or both in one [2k, n] (bound twice), class-major.
 
 struct Params {
     n: u32,       // pixels
     k: u32,       // classes (text anchors)
     inv_t: f32,   // 1 / T_ot
+    at: vec3<u32>,  // (pixel stride, class stride, offset of the second map)
 }
 
 const MAX_K: u32 = 8u;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> s_rgb: array<f32>;       // [n, k]
-@group(0) @binding(2) var<storage, read> s_sne: array<f32>;       // [n, k]
+@group(0) @binding(1) var<storage, read> s_rgb: array<f32>;       // [n, k], or both [2k, n]
+@group(0) @binding(2) var<storage, read> s_sne: array<f32>;       // [n, k], or both [2k, n]
 @group(0) @binding(3) var<storage, read_write> nu: array<f32>;    // [k]
 
 var<workgroup> mass: array<f32, MAX_K>;
@@ -40,8 +43,9 @@ fn main(@builtin(local_invocation_index) lid: u32) {
         var a: array<f32, MAX_K>;
         var b: array<f32, MAX_K>;
         for (var c = 0u; c < p.k; c++) {
-            a[c] = s_rgb[i * p.k + c] * p.inv_t;
-            b[c] = s_sne[i * p.k + c] * p.inv_t;
+            let e = p.at.x * i + p.at.y * c;
+            a[c] = s_rgb[e] * p.inv_t;
+            b[c] = s_sne[p.at.z + e] * p.inv_t;
         }
         var l: array<f32, MAX_K>;
         for (var c = 0u; c < p.k; c++) {

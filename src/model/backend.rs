@@ -643,8 +643,9 @@ pub trait Backend {
         out_chw: bool,
         out: DType,
     ) -> Result<Self::T>;
-    fn soft_union(&mut self, s_rgb: &Self::T, s_sne: &Self::T, temperature: f32)
-        -> Result<Self::T>;
+    /// OT's target masses from both branches' class maps in one `maps` [2K, N]
+    /// ([`crate::ops::soft_union::soft_union_maps`]).
+    fn soft_union(&mut self, maps: &Self::T, temperature: f32) -> Result<Self::T>;
     fn concat_rows(&mut self, parts: &[&Self::T]) -> Result<Self::T>;
     fn slice_rows(&mut self, x: &Self::T, start: usize, count: usize) -> Result<Self::T>;
     /// [d0, rest] → [rest, d0], viewed as `out_shape`.

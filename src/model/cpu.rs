@@ -274,13 +274,8 @@ impl Backend for CpuBackend<'_> {
         Ok(barycentric::barycentric_ref(plans, t, out_chw))
     }
 
-    fn soft_union(
-        &mut self,
-        s_rgb: &HostTensor,
-        s_sne: &HostTensor,
-        temperature: f32,
-    ) -> Result<HostTensor> {
-        Ok(soft_union::soft_union_ref(s_rgb, s_sne, temperature))
+    fn soft_union(&mut self, maps: &HostTensor, temperature: f32) -> Result<HostTensor> {
+        Ok(soft_union::soft_union_maps_ref(maps, temperature))
     }
 
     fn concat_rows(&mut self, parts: &[&HostTensor]) -> Result<HostTensor> {

@@ -32,25 +32,21 @@ pub fn specs(c: &Config) -> Vec<Spec> {
     s
 }
 
-/// Both branches' score maps [anchors, G, G]: the cosine of each visual embedding of
-/// `tokens` with each text row, the two computed together.
-fn score_maps<B: Backend>(
-    be: &mut B,
-    c: &Config,
-    tokens: [&B::T; 2],
-    text: &B::T,
-) -> Result<[B::T; 2]> {
+/// Both branches' score maps, [2 anchors, G, G] (RGB's, then the normals'): the cosine
+/// of each visual embedding of `tokens` with each text row, the two computed together;
+/// dumps `score.rgb` and `score.sne`.
+fn score_maps<B: Backend>(be: &mut B, c: &Config, tokens: [&B::T; 2], text: &B::T) -> Result<B::T> {
     let (g, a) = (c.grid(), c.scene.anchors);
     let maps = CosineOpt {
         out_maps: true,
         ..Default::default()
     };
     let s = be.cosine_pair(tokens, text, maps)?; // [2 anchors, G*G]
-    let map = |be: &mut B, i: usize| {
+    for (i, name) in ["rgb", "sne"].into_iter().enumerate() {
         let m = be.slice_rows(&s, i * a, a)?;
-        be.reshape(&m, &[a, g, g])
-    };
-    Ok([map(be, 0)?, map(be, 1)?])
+        be.dump_as(&format!("score.{name}"), &m, &[a, g, g])?;
+    }
+    be.reshape(&s, &[2 * a, g, g])
 }
 
 /// Runs the encoder on the normalised inputs `x` (RGB) and `n` (normals), [3, S, S] f16
@@ -77,9 +73,7 @@ pub fn forward<B: Backend>(be: &mut B, c: &Config, x: &B::T, n: &B::T) -> Result
     be.dump("text.refined", &text)?;
 
     be.stage("ot_fusion");
-    let [score_rgb, score_sne] = score_maps(be, c, [&r.tokens, &s.tokens], &text)?;
-    be.dump("score.rgb", &score_rgb)?;
-    be.dump("score.sne", &score_sne)?;
+    let scores = score_maps(be, c, [&r.tokens, &s.tokens], &text)?;
     let t = ot_fusion::project_text(be, &text)?;
     let temperature = be.scalar("ot_score_prior_temperature")?;
     // Config::validate keeps OT levels within 1..=4; p1 has no normal counterpart.
@@ -92,16 +86,8 @@ pub fn forward<B: Backend>(be: &mut B, c: &Config, x: &B::T, n: &B::T) -> Result
                 "OT level {l} has no normal-branch feature"
             )));
         };
-        levels[l - 1] = ot_fusion::fuse_level(
-            be,
-            c,
-            l,
-            &levels[l - 1],
-            sne,
-            (&score_rgb, &score_sne),
-            &t,
-            temperature,
-        )?;
+        levels[l - 1] =
+            ot_fusion::fuse_level(be, c, l, &levels[l - 1], sne, &scores, &t, temperature)?;
     }
     Ok(Encoded { levels, text })
 }

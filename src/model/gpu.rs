@@ -584,13 +584,8 @@ impl Backend for GpuBackend<'_, '_> {
         barycentric::barycentric(&mut self.pb, &ids, *t, out_chw, out)
     }
 
-    fn soft_union(
-        &mut self,
-        s_rgb: &TensorId,
-        s_sne: &TensorId,
-        temperature: f32,
-    ) -> Result<TensorId> {
-        soft_union::soft_union(&mut self.pb, *s_rgb, *s_sne, temperature)
+    fn soft_union(&mut self, maps: &TensorId, temperature: f32) -> Result<TensorId> {
+        soft_union::soft_union_maps(&mut self.pb, *maps, temperature)
     }
 
     fn concat_rows(&mut self, parts: &[&TensorId]) -> Result<TensorId> {

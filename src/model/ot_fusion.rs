@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::ops::activation::Activation;
 use crate::ops::cosine::CosineOpt;
 use crate::ops::elementwise::Unary;
-use crate::ops::resize::{Mode, ResizeOpt};
+use crate::ops::resize::Mode;
 use crate::ops::sinkhorn::{Init as SinkInit, Sinkhorn};
 use crate::tensor::DType;
 
@@ -53,16 +53,8 @@ pub fn sinkhorn_options(c: &Config) -> Sinkhorn {
     }
 }
 
-/// A score map [anchors, G, G] at a level of `hw` pixels, as [pixels, anchors].
-fn level_scores<B: Backend>(be: &mut B, score: &B::T, h: usize, w: usize) -> Result<B::T> {
-    let tokens = ResizeOpt {
-        tokens: true,
-        ..Default::default()
-    };
-    be.resize_to(score, (h, w), Mode::Bilinear, tokens)
-}
-
-/// Fuses one level: `rgb`, `sne` are [C, H, W] maps; returns the fused [C, H, W] map.
+/// Fuses one level: `rgb`, `sne` are [C, H, W] maps, `scores` both branches' score maps
+/// [2 anchors, G, G]; returns the fused [C, H, W] map.
 #[allow(clippy::too_many_arguments)]
 pub fn fuse_level<B: Backend>(
     be: &mut B,
@@ -70,7 +62,7 @@ pub fn fuse_level<B: Backend>(
     level: usize,
     rgb: &B::T,
     sne: &B::T,
-    scores: (&B::T, &B::T),
+    scores: &B::T,
     t: &B::T,
     temperature: f32,
 ) -> Result<B::T> {
@@ -82,9 +74,10 @@ pub fn fuse_level<B: Backend>(
     }
     let shape = be.shape(rgb);
     let (ch, h, w) = (shape[0], shape[1], shape[2]);
-    let s_rgb = level_scores(be, scores.0, h, w)?;
-    let s_sne = level_scores(be, scores.1, h, w)?;
-    let nu = be.soft_union(&s_rgb, &s_sne, temperature)?;
+    // Both branches' score maps at this level's size, one resize.
+    let maps = be.resize(scores, (h, w), Mode::Bilinear)?;
+    let maps = be.reshape(&maps, &[be.shape(scores)[0], h * w])?;
+    let nu = be.soft_union(&maps, temperature)?;
     be.dump(&format!("ot.l{level}.nu"), &nu)?;
     let opt = sinkhorn_options(c);
     // The costs 1 - cos of every pixel with each anchor, read from the maps in place:
