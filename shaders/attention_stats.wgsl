@@ -11,16 +11,11 @@ fn put_stats(i: u32, head: u32, s: vec2<f32>) {
     row_partials[i * p.heads + head] = s;
 }
 
-// x as o stores it (TQ), for the statistics. Where TQ is f16 the rounding is done on the
-// bits (to nearest even, for values in f16's normal range), because a compiler may fold
-// f32(f16(x)) back to x (Mesa 26's does), which would leave statistics of the values
-// before their rounding.
+// x as o stores it (TQ), for the statistics (common.wgsl's `as_stored`: a cast back
+// and forth may be folded away, which would leave statistics of the values before their
+// rounding).
 fn stored_q(x: f32) -> f32 {
-    if (!Q_HALF) {
-        return x;
-    }
-    let b = bitcast<u32>(x);
-    return bitcast<f32>((b + 0xfffu + ((b >> 13u) & 1u)) & 0xffffe000u);
+    return as_stored(x, Q_HALF);
 }
 
 fn stored_q4(x: vec4<f32>) -> vec4<f32> {

@@ -17,7 +17,7 @@
 // Defines: TX (x), TP (pos), TI (q, k, v, o), TY (u, z, y, pre_res), TW (weights, biases,
 // norm weights); RN (M), W (width), HEADS, FW (the FFN's width, 1 without one), FFN_ACT
 // (ACT_*): u32; HAS_PRE, PRE_BIAS, HAS_POS, QKV_BIAS, OUT_BIAS, NORM_IN, NORM_OUT,
-// HAS_FFN: bool. Grid: (1, 1, 1).
+// HAS_FFN, I_HALF, Y_HALF (TI, TY are f16): bool. Grid: (1, 1, 1).
 
 struct Params {
     eps_pre: f32,
@@ -93,8 +93,8 @@ fn bias(l: u32, c: u32) -> f32 {
 fn store(l: u32, r: u32, c: u32, v: f32) {
     switch l {
         case 0u: { h[XP + r * W + c] = v + f32(pre_res[r * W + c]); }
-        case 1u: { h[QKV + r * 3u * W + c] = f32(TI(v)); }
-        case 3u: { h[FH + r * FW + c] = f32(TY(activate(v, FFN_ACT))); }
+        case 1u: { h[QKV + r * 3u * W + c] = as_stored(v, I_HALF); }
+        case 3u: { h[FH + r * FW + c] = as_stored(activate(v, FFN_ACT), Y_HALF); }
         default: { h[XP + r * W + c] = v + h[U + r * W + c]; }  // OUT, FC2
     }
 }
@@ -150,7 +150,7 @@ fn norm_rows(at: u32, which: u32, t: u32) {
 // U = the rows at XP as a layer writes them (rounded to TY).
 fn keep_rounded(t: u32) {
     for (var i = t; i < RN * W; i += 256u) {
-        h[U + i] = f32(TY(h[XP + i]));
+        h[U + i] = as_stored(h[XP + i], Y_HALF);
     }
     workgroupBarrier();
 }
@@ -225,7 +225,7 @@ fn main(@builtin(local_invocation_index) t: u32) {
         for (var j = 0u; j < RN; j++) {
             o = fma(h[probs + j], h[QKV + j * 3u * W + 2u * W + c], o);
         }
-        h[X + e] = f32(TI(o));
+        h[X + e] = as_stored(o, I_HALF);
     }
     workgroupBarrier();
     // z = u + o Wo^T + bo into XP, normalised where NORM_OUT.

@@ -66,6 +66,17 @@ fn flat_group(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
+// x as an f16 store keeps it, where `half` (else x): rounded to f16's 11 bits to nearest
+// even, for values in f16's normal range. Done on the bits, since a compiler may fold
+// f32(f16(x)) back to x (Mesa 26's does), which would skip the rounding.
+fn as_stored(x: f32, half: bool) -> f32 {
+    if (!half) {
+        return x;
+    }
+    let b = bitcast<u32>(x);
+    return bitcast<f32>((b + 0xfffu + ((b >> 13u) & 1u)) & 0xffffe000u);
+}
+
 // The sum of a vec4's four lanes, pairwise.
 fn sum4(v: vec4<f32>) -> f32 {
     return (v.x + v.y) + (v.z + v.w);

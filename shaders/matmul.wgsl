@@ -6,8 +6,8 @@
 //   matmul_norm.wgsl (each row of A' LayerNorm-ed as it is read) or matmul_no_norm.wgsl;
 //   matmul_rope.wgsl (EVA02's RoPE of q and k) or matmul_no_rope.wgsl;
 //   and, for a LayerNorm of each output row, matmul_rows_norm.wgsl's own kernel.
-// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, GATED, VEC_A, VEC_B: bool; ACT: u32
-// (ACT_*); TA, TB, TY, TA2. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
+// Defines: TRANS_B, HAS_BIAS, HAS_RES, HAS_ADD, GATED, VEC_A, VEC_B, Y_HALF (TY is f16):
+// bool; ACT: u32 (ACT_*); TA, TB, TY, TA2. a4 and b4 are a and b again, read four at a time (gemm.wgsl).
 
 struct Params {
     m: u32,

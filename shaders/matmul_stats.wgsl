@@ -16,7 +16,7 @@ var<workgroup> tile_means: array<f32, 64>;  // [row of the block]
 // The stored value of output (m, n), 0 out of range.
 fn stored(batch: u32, m: u32, n: u32, acc: f32, pair: f32, d: vec3<u32>) -> f32 {
     if (m < d.x && n < d.y) {
-        return f32(TY(epilogue(batch, m, n, acc, pair)));
+        return as_stored(epilogue(batch, m, n, acc, pair), Y_HALF);
     }
     return 0.0;
 }

@@ -9,7 +9,8 @@
 // load of W per k for the workgroup's rows. Norm statistics in f32 and in two passes, as
 // the CPU reference (wg_rows.wgsl). Follows reduce.wgsl and wg_rows.wgsl.
 // Defines: TX (x), TY (res, y, the rounding of hidden layers), TW (weights, biases, norm
-// weights); LAYERS: u32 (1 to 3); BIAS0, BIAS1, BIAS2, NORM_IN, NORM_OUT, HAS_RES: bool;
+// weights); LAYERS: u32 (1 to 3); BIAS0, BIAS1, BIAS2, NORM_IN, NORM_OUT, HAS_RES, Y_HALF
+// (TY is f16): bool;
 // ACT0, ACT1, ACT2: u32 (ACT_*); RN, HW: u32 (HW >= every layer's width, RN x HW fits).
 // Grid: (ceil(M / RN), 1, 1).
 
@@ -105,7 +106,7 @@ fn layer(l: u32, src: u32, dst: u32, k: u32, m0: u32, rows: u32, t: u32) {
         for (var r = 0u; r < rows; r++) {
             var v = activate(acc[r] + bias(l, col), act(l));
             if (!last) {
-                h[dst + r * HW + col] = f32(TY(v));  // a layer's output, as it is stored
+                h[dst + r * HW + col] = as_stored(v, Y_HALF);  // a layer's output, as stored
                 continue;
             }
             if (HAS_RES) {

@@ -121,6 +121,8 @@ fn source(
         .alias("TP", tp.wgsl())
         .alias("TI", ti.wgsl())
         .alias("TY", ty.wgsl())
+        .bool("I_HALF", ti == DType::F16)
+        .bool("Y_HALF", ty == DType::F16)
         .alias("TW", tw.wgsl())
         .u32("RN", m as u32)
         .u32("W", w as u32)

@@ -82,7 +82,8 @@ pub(super) fn source(
         .alias("TA2", reads.add.or(reads.gate).unwrap_or(ta).wgsl())
         .alias("TA", ta.wgsl())
         .alias("TB", tb.wgsl())
-        .alias("TY", ty.wgsl());
+        .alias("TY", ty.wgsl())
+        .bool("Y_HALF", ty == DType::F16);
     match reads.norm {
         Some(tw) => src.alias("TW", tw.wgsl()),
         None => src,

@@ -80,6 +80,7 @@ fn source(
         .alias("TX", tx.wgsl())
         .alias("TW", tw.wgsl())
         .alias("TY", ty.wgsl())
+        .bool("Y_HALF", ty == DType::F16)
         .u32("LAYERS", acts.len() as u32)
         .bool("NORM_IN", norm_in)
         .bool("NORM_OUT", norm_out)
