@@ -171,8 +171,8 @@ pub fn forward<B: Backend>(
     let cls = be.weight(&format!("{prefix}.cls_token"))?;
     let x = be.concat_rows(&[&cls, &patches])?;
     let pos = be.weight(&format!("{prefix}.pos_embed"))?;
-    let stream = precision::dtype(be.precision().residual);
-    let mut x = be.binary_to(&x, &pos, Binary::Add, stream)?;
+    let x = be.binary(&x, &pos, Binary::Add)?;
+    let mut x = precision::at(be, &x, be.precision().residual)?;
     let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
     let rope = (
         be.constant("rope.cos", &cos, DType::F32)?,

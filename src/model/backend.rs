@@ -220,7 +220,6 @@ pub struct PreLinear<'a, T> {
     pub norm: (&'a T, &'a T, f32),
 }
 
-/// [`Backend::self_attention`] as its parts: the pre layer by [`Backend::linear_normed`];
 /// [`Backend::deform_sample`] as its parts: the two layers by [`Backend::linears`] (one
 /// GEMM where their shapes match), then [`Backend::deform_attn`].
 pub(crate) fn deform_apart<B: Backend + ?Sized>(
@@ -237,6 +236,7 @@ pub(crate) fn deform_apart<B: Backend + ?Sized>(
     be.deform_attn(value, &offsets, &logits, refs, opt)
 }
 
+/// [`Backend::self_attention`] as its parts: the pre layer by [`Backend::linear_normed`];
 /// q, k, v by [`Backend::normed_linears`] or [`Backend::linears`];
 /// [`Backend::attention`]; the output by [`Backend::linear_normed`] or
 /// [`Backend::linear`]; the FFN by [`Backend::mlp`].
@@ -550,12 +550,6 @@ pub trait Backend {
     fn unary(&mut self, x: &Self::T, op: Unary) -> Result<Self::T>;
     fn cast(&mut self, x: &Self::T, dtype: DType) -> Result<Self::T>;
     fn binary(&mut self, a: &Self::T, b: &Self::T, op: Binary) -> Result<Self::T>;
-    /// [`Backend::binary`] written as `out` (on the GPU; the reference keeps f32): the
-    /// GPU plan does it in one dispatch; by default the op, then a cast.
-    fn binary_to(&mut self, a: &Self::T, b: &Self::T, op: Binary, out: DType) -> Result<Self::T> {
-        let y = self.binary(a, b, op)?;
-        self.cast(&y, out)
-    }
     fn conv2d(
         &mut self,
         x: &Self::T,
@@ -647,6 +641,17 @@ pub trait Backend {
     /// ([`crate::ops::soft_union::soft_union_maps`]).
     fn soft_union(&mut self, maps: &Self::T, temperature: f32) -> Result<Self::T>;
     fn concat_rows(&mut self, parts: &[&Self::T]) -> Result<Self::T>;
+    /// The tokens of every map [C, ...] stacked, [sum pixels, C]: the GPU plan does it in
+    /// one dispatch; by default a transpose of each, then [`Backend::concat_rows`].
+    fn concat_tokens(&mut self, maps: &[&Self::T]) -> Result<Self::T> {
+        let mut tokens = Vec::with_capacity(maps.len());
+        for m in maps {
+            let s = self.shape(m);
+            let n = s[1..].iter().product();
+            tokens.push(self.transpose(m, &[n, s[0]])?);
+        }
+        self.concat_rows(&tokens.iter().collect::<Vec<_>>())
+    }
     fn slice_rows(&mut self, x: &Self::T, start: usize, count: usize) -> Result<Self::T>;
     /// [d0, rest] → [rest, d0], viewed as `out_shape`.
     fn transpose(&mut self, x: &Self::T, out_shape: &[usize]) -> Result<Self::T>;

@@ -14,7 +14,7 @@
 
 use super::backend::{After, Backend};
 use super::layers::{
-    kv_projections, linear, mlp, norm_to, normed_linear, normed_linears_to, self_attention, Around,
+    kv_projections, linear, mlp, norm, normed_linear, normed_linears_to, self_attention, Around,
     Bias, Norm,
 };
 use super::weights::{linear_specs, norm_specs, Spec};
@@ -123,14 +123,8 @@ pub fn forward<B: Backend>(
         none,
         None,
     )?;
-    // The text side runs in f32: the norm writes its memory so.
-    let mem = norm_to(
-        be,
-        &m,
-        &format!("{prefix}.memory_proj.2"),
-        eps,
-        Some(DType::F32),
-    )?;
+    let m = norm(be, &m, &format!("{prefix}.memory_proj.2"), eps)?;
+    let mem = be.cast(&m, DType::F32)?; // the text side runs in f32
     let mut x = normed_linear(
         be,
         text,

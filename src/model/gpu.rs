@@ -20,7 +20,7 @@ use crate::ops::activation::Activation;
 use crate::ops::cosine::CosineOpt;
 use crate::ops::d2nt::{self, Intrinsics, Version};
 use crate::ops::deform_attn::{self, DeformAttn};
-use crate::ops::elementwise::{binary, binary_to, unary, Binary, Unary};
+use crate::ops::elementwise::{binary, unary, Binary, Unary};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::matmul::Prologue;
 use crate::ops::preprocess::{self, NormalLayout};
@@ -488,16 +488,6 @@ impl Backend for GpuBackend<'_, '_> {
         binary(&mut self.pb, *a, *b, op)
     }
 
-    fn binary_to(
-        &mut self,
-        a: &TensorId,
-        b: &TensorId,
-        op: Binary,
-        out: DType,
-    ) -> Result<TensorId> {
-        binary_to(&mut self.pb, *a, *b, op, out)
-    }
-
     fn conv2d(
         &mut self,
         x: &TensorId,
@@ -591,6 +581,11 @@ impl Backend for GpuBackend<'_, '_> {
     fn concat_rows(&mut self, parts: &[&TensorId]) -> Result<TensorId> {
         let ids: Vec<TensorId> = parts.iter().map(|&&p| p).collect();
         layout::concat_rows(&mut self.pb, &ids)
+    }
+
+    fn concat_tokens(&mut self, maps: &[&TensorId]) -> Result<TensorId> {
+        let ids: Vec<TensorId> = maps.iter().map(|&&m| m).collect();
+        layout::concat_tokens(&mut self.pb, &ids)
     }
 
     fn slice_rows(&mut self, x: &TensorId, start: usize, count: usize) -> Result<TensorId> {

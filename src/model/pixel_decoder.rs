@@ -237,8 +237,8 @@ pub fn forward<B: Backend>(
     let d = &c.decode;
     let (w, eps) = (d.width, d.ln_eps);
     let sizes = level_sizes(c);
-    let mut tokens = Vec::new();
-    for (i, &(h, ww)) in sizes.iter().enumerate() {
+    let mut maps = Vec::new();
+    for i in 0..sizes.len() {
         let level = be.cast(&levels[3 - i], DType::F16)?; // a no-op where fusion wrote f16
         let x = conv_gn(
             be,
@@ -249,9 +249,9 @@ pub fn forward<B: Backend>(
             0,
             Activation::None,
         )?;
-        tokens.push(be.transpose(&x, &[h * ww, w])?);
+        maps.push(x);
     }
-    let mut query = be.concat_rows(&tokens.iter().collect::<Vec<_>>())?;
+    let mut query = be.concat_tokens(&maps.iter().collect::<Vec<_>>())?;
     let pos = level_positions(be, c, &sizes)?;
     let refs = be.constant(
         &format!("{PREFIX}.reference_points"),

@@ -3,8 +3,7 @@
 //!
 //! - unary: `x` any shape → `y` same shape, dtype chosen by the caller.
 //! - binary: `a` any shape, `b` of a trailing sub-shape of `a` (repeated over the leading
-//!   dims, e.g. a bias row) → `y` of `a`'s shape, of `a`'s dtype or one chosen by the
-//!   caller ([`binary_to`]).
+//!   dims, e.g. a bias row) → `y` of `a`'s shape and dtype.
 //! - Four elements an invocation ([`Reads`], `shaders/elementwise_vec4.wgsl`) where `a`
 //!   and `b` share a dtype, both lengths divide by 4 and every tensor starts 16-byte
 //!   aligned; else one (`elementwise_scalar.wgsl`).
@@ -221,31 +220,17 @@ fn unary_reading(
     Ok(y)
 }
 
-/// `y = op(a, b)`, `b` repeated over `a`'s leading dims, `y` of `a`'s dtype.
+/// `y = op(a, b)`, `b` repeated over `a`'s leading dims.
 pub fn binary(pb: &mut PlanBuilder, a: TensorId, b: TensorId, op: Binary) -> Result<TensorId> {
-    let out = pb.dtype(a);
-    binary_reading(pb, a, b, op, out, false)
+    binary_reading(pb, a, b, op, false)
 }
 
-/// [`binary`] with `y` of dtype `out`: EVA02's first residual, `f16 tokens + f16
-/// pos_embed` summed in f32 and kept as the f32 stream without a cast after it.
-pub fn binary_to(
-    pb: &mut PlanBuilder,
-    a: TensorId,
-    b: TensorId,
-    op: Binary,
-    out: DType,
-) -> Result<TensorId> {
-    binary_reading(pb, a, b, op, out, false)
-}
-
-/// [`binary_to`]; `single`: one element an invocation whatever the shapes.
+/// [`binary`]; `single`: one element an invocation whatever the shapes.
 fn binary_reading(
     pb: &mut PlanBuilder,
     a: TensorId,
     b: TensorId,
     op: Binary,
-    out: DType,
     single: bool,
 ) -> Result<TensorId> {
     let (sa, sb) = (pb.shape(a).to_vec(), pb.shape(b).to_vec());
@@ -256,7 +241,7 @@ fn binary_reading(
         ));
     }
     let label = format!("{op:?}({}, {})", pb.short(a), pb.short(b));
-    let y = pb.temp(&label, &sa, out);
+    let y = pb.temp(&label, &sa, pb.dtype(a));
     let sizes = (numel(&sa), numel(&sb));
     record(pb, &label, op.code(), [a, b, y], sizes, 1.0, single)?;
     Ok(y)
@@ -286,8 +271,6 @@ mod tests {
 
     // f16 output: one rounding of a value computed in f32, relative error <= 2^-11.
     const F16_REL: f64 = 1e-3;
-    // f32 output of f16 operands: one f32 operation, relative error <= 2^-24 a value.
-    const F32_REL: f64 = 1e-6;
 
     /// `op` on every read the shape allows: one element an invocation, and four where
     /// the length divides by 4.
@@ -309,31 +292,17 @@ mod tests {
 
     /// `op(a, b)` on every read the shapes allow, as [`check_unary`].
     fn check_binary(op: Binary, a: &HostTensor, b: &HostTensor, tb: DType, abs: f64) {
-        check_binary_to(op, a, b, tb, DType::F16, abs)
-    }
-
-    /// [`check_binary`] with the output written as `out`.
-    fn check_binary_to(
-        op: Binary,
-        a: &HostTensor,
-        b: &HostTensor,
-        tb: DType,
-        out: DType,
-        abs: f64,
-    ) {
         let want = binary_ref(a, b, op);
         for single in [false, true] {
             let mut pb = PlanBuilder::new(gpu());
             let ai = pb.input("a", &a.shape, DType::F16);
             let bi = pb.input("b", &b.shape, tb);
-            let y = binary_reading(&mut pb, ai, bi, op, out, single).unwrap();
-            assert_eq!(pb.dtype(y), out);
+            let y = binary_reading(&mut pb, ai, bi, op, single).unwrap();
             pb.keep(y);
             let plan = pb.finish().unwrap();
             let got = run_plan(&plan, &[(ai, a), (bi, b)], y);
             let what = format!("{op:?} {:?} {:?} {tb:?} single {single}", a.shape, b.shape);
-            let rel = if out == DType::F16 { F16_REL } else { F32_REL };
-            assert_close(&what, &got, &want, rel, abs);
+            assert_close(&what, &got, &want, F16_REL, abs);
         }
     }
 
@@ -380,20 +349,6 @@ mod tests {
                 let r = rng.tensor(&row, 1.0, t);
                 check_binary(op, &a, &r, t, 0.02);
             }
-        }
-    }
-
-    #[test]
-    fn add_written_as_f32_keeps_the_sum_unrounded() {
-        // EVA02's first residual: CLS + 1024 patch tokens of 768 plus pos_embed, into the
-        // f32 stream; and an odd shape read singly. Bounds: the same f32 addition as the
-        // reference's, so equal but where an adapter flushes f16 subnormals it reads
-        // (below 6.1e-5, f16's least normal).
-        let mut rng = Rng::new(seed());
-        for shape in [[1025, 768], [7, 5]] {
-            let a = rng.tensor(&shape, 1.0, DType::F16);
-            let p = rng.tensor(&shape, 1.0, DType::F16);
-            check_binary_to(Binary::Add, &a, &p, DType::F16, DType::F32, 6.1e-5);
         }
     }
 

@@ -1,6 +1,7 @@
 //! Data movement between ops: transposing a matrix (tokens [N, C] to a feature map
 //! [C, N] and back), taking a range of rows (patch tokens without CLS), and stacking rows
-//! (CLS before the patch tokens). Values are copied exactly.
+//! (CLS before the patch tokens), or the tokens of several maps (the pixel decoder's
+//! levels). Values are copied exactly.
 
 use crate::error::{shape_err, Result};
 use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
@@ -29,8 +30,10 @@ fn element(t: DType, vec4: bool) -> String {
     }
 }
 
-fn concat_source(t: DType, vec4: bool) -> ShaderSource {
-    ShaderSource::new("concat", "main", &[CONCAT]).alias("T", &element(t, vec4))
+fn concat_source(t: DType, vec4: bool, maps: bool) -> ShaderSource {
+    ShaderSource::new("concat", "main", &[CONCAT])
+        .alias("T", &element(t, vec4))
+        .bool("MAPS", maps)
 }
 
 /// Every variant the ops below create, for shader validation.
@@ -40,8 +43,9 @@ pub fn shader_variants() -> Vec<ShaderSource> {
         v.push(source(true, t, false));
         v.push(source(false, t, false));
         v.push(source(false, t, true));
-        v.push(concat_source(t, false));
-        v.push(concat_source(t, true));
+        v.push(concat_source(t, false, false));
+        v.push(concat_source(t, true, false));
+        v.push(concat_source(t, false, true));
     }
     v
 }
@@ -163,9 +167,21 @@ pub fn copy_of(pb: &mut PlanBuilder, x: TensorId) -> Result<TensorId> {
 /// The rows of every part, stacked: [sum rows, C]; one dispatch per four parts
 /// (`shaders/concat.wgsl`).
 pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId> {
+    stack(pb, parts, false)
+}
+
+/// The tokens of every map [C, ...] (its pixels as rows [n, C]), stacked: [sum n, C];
+/// one dispatch per four maps. The same as [`transpose`] of each, then [`concat_rows`].
+pub fn concat_tokens(pb: &mut PlanBuilder, maps: &[TensorId]) -> Result<TensorId> {
+    stack(pb, maps, true)
+}
+
+/// [`concat_rows`], or with `maps` [`concat_tokens`].
+fn stack(pb: &mut PlanBuilder, parts: &[TensorId], maps: bool) -> Result<TensorId> {
+    let op = if maps { "concat_tokens" } else { "concat_rows" };
     let dims: Vec<(usize, usize)> = parts
         .iter()
-        .map(|&p| as_matrix(pb, p, "concat_rows"))
+        .map(|&p| as_matrix(pb, p, op).map(|(r, c)| if maps { (c, r) } else { (r, c) }))
         .collect::<Result<_>>()?;
     let cols = dims.first().map(|d| d.1).unwrap_or(0);
     let t = parts.first().map(|&p| pb.dtype(p));
@@ -175,13 +191,14 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
     {
         let shapes: Vec<Vec<usize>> = parts.iter().map(|&p| pb.shape(p).to_vec()).collect();
         return Err(shape_err(
-            "concat_rows",
+            op,
             format!("parts {shapes:?} need equal widths and dtypes"),
         ));
     }
     let total: usize = dims.iter().map(|d| d.0).sum();
     let label = format!(
-        "concat({})",
+        "{}({})",
+        if maps { "concat_tokens" } else { "concat" },
         parts
             .iter()
             .map(|&p| pb.short(p))
@@ -192,7 +209,8 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
     // Four parts a dispatch, four elements an invocation where every part allows.
     let mut row0 = 0;
     for (group, dims) in parts.chunks(CONCAT_PARTS).zip(dims.chunks(CONCAT_PARTS)) {
-        let vec4 = cols.is_multiple_of(4)
+        let vec4 = !maps
+            && cols.is_multiple_of(4)
             && pb.vec4_aligned(y)
             && group.iter().all(|&p| pb.vec4_aligned(p));
         let unit = if vec4 { 4 } else { 1 };
@@ -212,7 +230,12 @@ pub fn concat_rows(pb: &mut PlanBuilder, parts: &[TensorId]) -> Result<TensorId>
         );
         binds.push(Bind::Write(y));
         let groups = grid_1d(pb.ctx(), ((rows * cols / unit) as u32).div_ceil(WG_1D));
-        pb.dispatch(&label, concat_source(pb.dtype(y), vec4), binds, groups)?;
+        pb.dispatch(
+            &label,
+            concat_source(pb.dtype(y), vec4, maps),
+            binds,
+            groups,
+        )?;
         row0 += rows;
     }
     Ok(y)
@@ -251,6 +274,18 @@ pub fn slice_rows_ref(x: &HostTensor, start: usize, count: usize) -> HostTensor 
         &[count, cols],
         x.data[start * cols..(start + count) * cols].to_vec(),
     )
+}
+
+/// CPU reference of [`concat_tokens`]: each map transposed, then stacked.
+pub fn concat_tokens_ref(maps: &[&HostTensor]) -> HostTensor {
+    let tokens: Vec<HostTensor> = maps
+        .iter()
+        .map(|m| {
+            let n = m.numel() / m.shape[0];
+            transpose_ref(m, &[n, m.shape[0]])
+        })
+        .collect();
+    concat_rows_ref(&tokens.iter().collect::<Vec<_>>())
 }
 
 /// CPU reference of [`concat_rows`].
@@ -346,6 +381,35 @@ mod tests {
             let want = concat_rows_ref(&parts.iter().collect::<Vec<_>>());
             assert_eq!(got.shape, want.shape);
             assert!(got.data == want.data, "concat of {rows:?} x {c}");
+        }
+    }
+
+    #[test]
+    fn the_tokens_of_many_maps_stack_exactly() {
+        // The pixel decoder's three levels [256, 16, 16], [256, 32, 32], [256, 64, 64]
+        // (coarse first); and five maps of 7 channels and odd sizes, over two dispatches.
+        let mut rng = Rng::new(seed());
+        let real: Vec<Vec<usize>> = vec![vec![256, 16, 16], vec![256, 32, 32], vec![256, 64, 64]];
+        let odd: Vec<Vec<usize>> = [5, 1, 9, 2, 13].iter().map(|&n| vec![7, n]).collect();
+        for shapes in [real, odd] {
+            let maps: Vec<HostTensor> = shapes
+                .iter()
+                .map(|s| rng.tensor(s, 1.0, DType::F16))
+                .collect();
+            let mut pb = PlanBuilder::new(gpu());
+            let ids: Vec<TensorId> = maps
+                .iter()
+                .enumerate()
+                .map(|(i, m)| pb.input(&format!("map{i}"), &m.shape, DType::F16))
+                .collect();
+            let all = concat_tokens(&mut pb, &ids).unwrap();
+            assert_eq!(pb.len(), shapes.len().div_ceil(CONCAT_PARTS));
+            pb.keep(all);
+            let plan = pb.finish().unwrap();
+            let inputs: Vec<(TensorId, &HostTensor)> = ids.iter().copied().zip(&maps).collect();
+            let got = run_plan(&plan, &inputs, all);
+            let want = concat_tokens_ref(&maps.iter().collect::<Vec<_>>());
+            assert_eq!(got, want, "tokens of {shapes:?}");
         }
     }
 
