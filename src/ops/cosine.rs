@@ -94,7 +94,8 @@ pub fn cosine_to(
 }
 
 /// [`cosine_to`] of both `x` (of one shape and dtype) in one dispatch: the first's
-/// output, then the second's, [2 rows, nv] or with [`CosineOpt::out_maps`] [2 nv, rows].
+/// output, then the second's, [2 rows, nv] or with [`CosineOpt::out_maps`] [2 nv, rows]
+/// (not with [`CosineOpt::softmax`]).
 pub fn cosine_pair(
     pb: &mut PlanBuilder,
     x: [TensorId; 2],
@@ -381,5 +382,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("[4, 8]") && e.contains("[5, 8]"), "{e}");
+        let softmax = CosineOpt {
+            softmax: Some(1.0),
+            ..Default::default()
+        };
+        let e = cosine_pair(&mut pb, [x, x], v, softmax)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("softmax of a pair"), "{e}");
     }
 }
