@@ -1,0 +1,183 @@
+//! The compositions [`super::Backend`]'s default methods run, and the GPU plan falls back
+//! to where a fused kernel does not fit: each fused step as the ops it stands for.
+
+use super::{After, Backend, MlpLayer, NormIn, Roped, SelfAttn};
+use crate::error::Result;
+use crate::ops::activation::Activation;
+use crate::ops::deform_attn::DeformAttn;
+use crate::tensor::DType;
+
+/// `outs` with its first `rope.planes` tensors rotated by [`Backend::ropes`]: what
+/// [`Backend::linears_roped`] does after the linears where the rotation is not fused.
+pub(crate) fn rope_first<B: Backend + ?Sized>(
+    be: &mut B,
+    mut outs: Vec<B::T>,
+    rope: Roped<'_, B::T>,
+) -> Result<Vec<B::T>> {
+    let xs: Vec<&B::T> = outs[..rope.planes].iter().collect();
+    let rotated = be.ropes(&xs, rope.cos, rope.sin, rope.heads, rope.start)?;
+    outs.splice(..rope.planes, rotated);
+    Ok(outs)
+}
+
+/// The norm, then the layers: what [`Backend::normed_linears`] does where the norm is not
+/// fused into the GEMM.
+pub(crate) fn norm_first<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    n: NormIn<'_, B::T>,
+    layers: &[(String, Option<String>)],
+    after: After<'_, B::T>,
+    out: Option<DType>,
+) -> Result<Vec<B::T>> {
+    let h = match n.gate {
+        Some(g) => be.swiglu_layer_norm(x, g, n.gamma, n.beta, n.eps, n.out)?,
+        None => be.layer_norm(x, n.gamma, n.beta, n.eps, n.out)?,
+    };
+    match after {
+        After::Linears => be.linears(&h, None, layers, out),
+        After::Roped(rope) => be.linears_roped(&h, layers, out, rope),
+        After::Linear { act, residual } => {
+            let (w, b) = one_layer(layers)?;
+            let (w, b) = layer_weights(be, w, b)?;
+            Ok(vec![be.linear(&h, &w, b.as_ref(), act, residual, out)?])
+        }
+    }
+}
+
+/// A Linear layer's weight and optional bias, by names ([`Backend::weight`]).
+pub(crate) fn layer_weights<B: Backend + ?Sized>(
+    be: &mut B,
+    w: &str,
+    b: Option<&str>,
+) -> Result<(B::T, Option<B::T>)> {
+    let w = be.weight(w)?;
+    Ok((w, b.map(|b| be.weight(b)).transpose()?))
+}
+
+/// The weight and bias names of [`After::Linear`]'s one layer, an error for any other
+/// count.
+pub(crate) fn one_layer(layers: &[(String, Option<String>)]) -> Result<(&str, Option<&str>)> {
+    match layers {
+        [(w, b)] => Ok((w, b.as_deref())),
+        _ => Err(crate::error::Error::Plan(format!(
+            "a Linear layer with an activation or residual after a norm takes one layer, got {}",
+            layers.len()
+        ))),
+    }
+}
+
+/// [`Backend::linear`] (`(bias, act, residual)`), then a LayerNorm of its output: what
+/// [`Backend::linear_normed`] does where the norm is not in the GEMM's epilogue.
+pub(crate) fn linear_then_norm<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    w: &B::T,
+    (bias, act, residual): (Option<&B::T>, Activation, Option<&B::T>),
+    (gamma, beta, eps): (&B::T, &B::T, f32),
+) -> Result<B::T> {
+    let y = be.linear(x, w, bias, act, residual, None)?;
+    be.layer_norm(&y, gamma, beta, eps, None)
+}
+
+/// [`Backend::mlp`]'s chain one layer at a time: the first through
+/// [`Backend::normed_linears`] where there is `norm_in`, the last through
+/// [`Backend::linear_normed`] where there is `norm_out`, the others [`Backend::linear`].
+pub(crate) fn layer_by_layer<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    norm_in: Option<NormIn<'_, B::T>>,
+    layers: &[MlpLayer],
+    residual: Option<&B::T>,
+    norm_out: Option<(&B::T, &B::T, f32)>,
+) -> Result<B::T> {
+    let (mut h, mut norm_in): (Option<B::T>, _) = (None, norm_in);
+    for (i, (w, b, act)) in layers.iter().enumerate() {
+        let last = i + 1 == layers.len();
+        let residual = residual.filter(|_| last);
+        let input = h.as_ref().unwrap_or(x);
+        // The first layer takes the norm.
+        let y = match norm_in.take() {
+            Some(n) => {
+                let after = After::Linear {
+                    act: *act,
+                    residual,
+                };
+                let one = [(w.clone(), b.clone())];
+                let y = be.normed_linears(x, n, &one, after, None)?.remove(0);
+                match norm_out.filter(|_| last) {
+                    Some((g, beta, eps)) => be.layer_norm(&y, g, beta, eps, None)?,
+                    None => y,
+                }
+            }
+            None => {
+                let (w, b) = layer_weights(be, w, b.as_deref())?;
+                match norm_out.filter(|_| last) {
+                    Some(n) => be.linear_normed(input, &w, b.as_ref(), *act, residual, n)?,
+                    None => be.linear(input, &w, b.as_ref(), *act, residual, None)?,
+                }
+            }
+        };
+        h = Some(y);
+    }
+    h.ok_or_else(|| crate::error::Error::Plan("an MLP of no layers".into()))
+}
+
+/// [`Backend::deform_sample`] as its parts: the two layers by [`Backend::linears`] (one
+/// GEMM where their shapes match), then [`Backend::deform_attn`].
+pub(crate) fn deform_apart<B: Backend + ?Sized>(
+    be: &mut B,
+    value: &B::T,
+    (query, pos): (&B::T, &B::T),
+    layers: &[(String, Option<String>); 2],
+    refs: &B::T,
+    opt: &DeformAttn,
+) -> Result<B::T> {
+    let mut ow = be.linears(query, Some((pos, 2)), layers, None)?;
+    let logits = ow.pop().expect("two layers");
+    let offsets = ow.pop().expect("two layers");
+    be.deform_attn(value, &offsets, &logits, refs, opt)
+}
+
+/// [`Backend::self_attention`] as its parts: the pre layer by [`Backend::linear_normed`];
+/// q, k, v by [`Backend::normed_linears`] or [`Backend::linears`];
+/// [`Backend::attention`]; the output by [`Backend::linear_normed`] or
+/// [`Backend::linear`]; the FFN by [`Backend::mlp`].
+pub(crate) fn attention_apart<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    a: &SelfAttn<'_, B::T>,
+) -> Result<B::T> {
+    let none = Activation::None;
+    let u = match &a.pre {
+        Some(pre) => {
+            let (w, b) = layer_weights(be, &pre.layer.0, pre.layer.1.as_deref())?;
+            be.linear_normed(x, &w, b.as_ref(), none, Some(pre.residual), pre.norm)?
+        }
+        None => x.clone(),
+    };
+    let p = match (a.norm_in, a.pos) {
+        (Some(n), None) => be.normed_linears(&u, n, &a.qkv, After::Linears, None)?,
+        (None, pos) => be.linears(&u, pos.map(|p| (p, 2)), &a.qkv, None)?,
+        (Some(_), Some(_)) => {
+            return Err(crate::error::Error::Plan(
+                "a self-attention block with both a norm of its input and a position \
+                 embedding"
+                    .into(),
+            ))
+        }
+    };
+    let [q, k, v]: [B::T; 3] = p
+        .try_into()
+        .map_err(|_| crate::error::Error::Plan("three projections expected".into()))?;
+    let o = be.attention(&q, &k, &v, a.heads, a.scale, None)?;
+    let (w, b) = layer_weights(be, &a.out.0, a.out.1.as_deref())?;
+    let z = match a.norm_out {
+        Some(n) => be.linear_normed(&o, &w, b.as_ref(), none, Some(&u), n)?,
+        None => be.linear(&o, &w, b.as_ref(), none, Some(&u), None)?,
+    };
+    match &a.ffn {
+        Some(f) => be.mlp(&z, None, &f.layers, Some(&z), Some(f.norm)),
+        None => Ok(z),
+    }
+}
