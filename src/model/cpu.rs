@@ -73,7 +73,7 @@ impl Backend for CpuBackend<'_> {
     }
 
     fn host_weight(&mut self, name: &str) -> Result<HostTensor> {
-        self.weights.get(name).cloned()
+        self.weight(name) // the reference's weights are host tensors already
     }
 
     fn constant(&mut self, _name: &str, value: &HostTensor, _: DType) -> Result<HostTensor> {
