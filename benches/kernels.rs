@@ -6,6 +6,9 @@
 //!     cargo bench --bench kernels -- matmul       # cases whose name contains "matmul"
 //!     cargo bench --bench kernels -- "cold tiled" # a GEMM case on one core
 //!     cargo bench --bench kernels -- --iters 10   # more timed runs per case (default 3)
+//!     cargo bench --bench kernels -- --skip plain # not the cases whose name has "plain"
+//!                                                 # (the plain GEMM core: most of the time);
+//!                                                 # --skip may be given more than once
 //!
 //! The best GEMM rate printed last is this adapter's roofline for the model's figures;
 //! the memory-bound kernels' GB/s are also given as a share of the copy kernel's
@@ -55,15 +58,23 @@ fn buffer_copy_gbs(ctx: &GpuContext, iters: usize) -> f64 {
     2.0 * bytes as f64 / times[times.len() / 2] / 1e9
 }
 
+/// Whether a case runs: its name has the filter (if any) and none of the skipped parts.
+fn wanted(name: &str, filter: &Option<String>, skip: &[String]) -> bool {
+    filter.as_ref().is_none_or(|f| name.contains(f.as_str()))
+        && !skip.iter().any(|s| name.contains(s.as_str()))
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut iters = 3;
     let mut filter: Option<String> = None;
+    let mut skip: Vec<String> = Vec::new();
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
             "--iters" => iters = it.next().and_then(|v| v.parse().ok()).unwrap_or(iters),
             "--bench" => {} // cargo bench passes this
+            "--skip" => skip.extend(it.next().cloned()),
             other => filter = Some(other.to_string()),
         }
     }
@@ -95,7 +106,7 @@ fn main() {
         for &v in &cores {
             // The filter matches the name with the core, as "matmul cold tiled".
             let name = format!("{} {}", c.name, v.name());
-            if filter.as_ref().is_some_and(|f| !name.contains(f.as_str())) {
+            if !wanted(&name, &filter, &skip) {
                 continue;
             }
             let mut pb = PlanBuilder::new(&ctx);
@@ -124,7 +135,7 @@ fn main() {
     let bcast = Variant::tiled(&ctx) == Variant::TiledBroadcast;
     for c in cases()
         .iter()
-        .filter(|c| c.name == "copy" || filter.as_ref().is_none_or(|f| c.name.contains(f.as_str())))
+        .filter(|c| c.name == "copy" || wanted(c.name, &filter, &skip))
         .filter(|c| bcast || !c.name.contains("bcast"))
     {
         let mut pb = PlanBuilder::new(&ctx);

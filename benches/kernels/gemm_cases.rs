@@ -35,6 +35,7 @@ pub(crate) fn gemm_cases() -> Vec<GemmCase> {
         },
         // The frame's situation: 24 GEMMs of one shape in a row, each with its own
         // weights (72 MiB of them), so no weight matrix is warm in cache when it runs.
+        // Every output is kept: the plan drops a dispatch whose output nothing reads.
         GemmCase {
             name: "matmul cold",
             shape: "24x (1025x768 @ 768x2048)",
@@ -45,6 +46,7 @@ pub(crate) fn gemm_cases() -> Vec<GemmCase> {
                 for _ in 0..24 {
                     let w = weight(pb, r, &[2048, 768]);
                     last = matmul(pb, x, w, &mm(v)).unwrap();
+                    pb.keep(last);
                 }
                 last
             },
