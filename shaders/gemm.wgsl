@@ -8,6 +8,10 @@
 //                                                // column n ^ 1 (RoPE's partner) where the
 //                                                // core has it (tiled, coop), else 0 (plain)
 //   const B_ALONG_K: bool                        // B is contiguous along k (else along n)
+//   alias WTA, WTB                               // the tiled core's workgroup tile types,
+//                                                // f16 where the operand's loads are f16
+//                                                // values as stored, else f32
+//                                                // (Variant::source)
 //   const VEC_A: bool, VEC_B: bool               // the tiled and coop cores read A, B four
 //                                                // at a time, through:
 //   fn load_a4(batch: u32, m: u32, k: u32) -> vec4<f32>  // A[m, k..k+4]; k % 4 == 0
@@ -67,14 +71,16 @@ fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>,
 // Tiled: a 64x64 block of C per workgroup of 8x8 invocations. Invocation (lx, ly) holds the
 // 8x8 register block at rows 8 ly + r, columns 8 lx + c, as 16 vec4 (two per row). K
 // advances 16 at a time through workgroup memory, where both tiles are stored k-major as
-// vec4; each k step is four vec4 loads for 16 vec4 FMAs.
+// vec4 of WTA / WTB (f16 where the operand is f16 as stored: half the workgroup memory
+// and its traffic, the same values); each k step is four vec4 loads for 16 vec4 FMAs,
+// in f32.
 // Grid: (ceil(N/64), ceil(M/64), batch).
 const TILE_M: u32 = 64u;
 const TILE_N: u32 = 64u;
 const TILE_K: u32 = 16u;
 
-var<workgroup> tile_a: array<vec4<f32>, 256>; // [TILE_K][TILE_M / 4]
-var<workgroup> tile_b: array<vec4<f32>, 256>; // [TILE_K][TILE_N / 4]
+var<workgroup> tile_a: array<vec4<WTA>, 256>; // [TILE_K][TILE_M / 4]
+var<workgroup> tile_b: array<vec4<WTB>, 256>; // [TILE_K][TILE_N / 4]
 
 @compute @workgroup_size(8, 8)
 fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
@@ -104,15 +110,15 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
         for (var kk = 0u; kk < TILE_K; kk++) {
             var a = array<vec4<f32>, 2>();
             if (share) {
-                a = rows8_broadcast(tile_a[kk * 16u + 2u * lid.y + lid.x / 4u][lid.x % 4u]);
+                a = rows8_broadcast(f32(tile_a[kk * 16u + 2u * lid.y + lid.x / 4u][lid.x % 4u]));
             } else {
-                a = array<vec4<f32>, 2>(tile_a[kk * 16u + 2u * lid.y],
-                                        tile_a[kk * 16u + 2u * lid.y + 1u]);
+                a = array<vec4<f32>, 2>(vec4<f32>(tile_a[kk * 16u + 2u * lid.y]),
+                                        vec4<f32>(tile_a[kk * 16u + 2u * lid.y + 1u]));
             }
             let a_lo = a[0];
             let a_hi = a[1];
-            let b_lo = tile_b[kk * 16u + 2u * lid.x];
-            let b_hi = tile_b[kk * 16u + 2u * lid.x + 1u];
+            let b_lo = vec4<f32>(tile_b[kk * 16u + 2u * lid.x]);
+            let b_hi = vec4<f32>(tile_b[kk * 16u + 2u * lid.x + 1u]);
             for (var r = 0u; r < 4u; r++) {
                 acc[2u * r] = fma(vec4<f32>(a_lo[r]), b_lo, acc[2u * r]);
                 acc[2u * r + 1u] = fma(vec4<f32>(a_lo[r]), b_hi, acc[2u * r + 1u]);
@@ -139,11 +145,11 @@ fn fill_a(batch: u32, m0: u32, k0: u32, t: u32, d: vec3<u32>) {
         let e = t + 64u * q;
         let ak = e % TILE_K;
         let am = (e / TILE_K) * 4u;
-        tile_a[ak * 16u + am / 4u] = vec4<f32>(
+        tile_a[ak * 16u + am / 4u] = vec4<WTA>(vec4<f32>(
             checked_a(batch, m0 + am, k0 + ak, d),
             checked_a(batch, m0 + am + 1u, k0 + ak, d),
             checked_a(batch, m0 + am + 2u, k0 + ak, d),
-            checked_a(batch, m0 + am + 3u, k0 + ak, d));
+            checked_a(batch, m0 + am + 3u, k0 + ak, d)));
     }
 }
 
@@ -156,11 +162,11 @@ fn fill_b(batch: u32, k0: u32, n0: u32, t: u32, d: vec3<u32>) {
             bk = e % TILE_K;
             bn = (e / TILE_K) * 4u;
         }
-        tile_b[bk * 16u + bn / 4u] = vec4<f32>(
+        tile_b[bk * 16u + bn / 4u] = vec4<WTB>(vec4<f32>(
             checked_b(batch, k0 + bk, n0 + bn, d),
             checked_b(batch, k0 + bk, n0 + bn + 1u, d),
             checked_b(batch, k0 + bk, n0 + bn + 2u, d),
-            checked_b(batch, k0 + bk, n0 + bn + 3u, d));
+            checked_b(batch, k0 + bk, n0 + bn + 3u, d)));
     }
 }
 
@@ -187,9 +193,9 @@ fn fill_along_k4(is_a: bool, batch: u32, row0: u32, k0: u32, t: u32, d: vec3<u32
     for (var j = 0u; j < 4u; j++) {
         let v = vec4<f32>(r[0][j], r[1][j], r[2][j], r[3][j]);
         if (is_a) {
-            tile_a[(kt + j) * 16u + row / 4u] = v;
+            tile_a[(kt + j) * 16u + row / 4u] = vec4<WTA>(v);
         } else {
-            tile_b[(kt + j) * 16u + row / 4u] = v;
+            tile_b[(kt + j) * 16u + row / 4u] = vec4<WTB>(v);
         }
     }
 }
@@ -204,7 +210,7 @@ fn fill_b4_along_n(batch: u32, k0: u32, n0: u32, t: u32, d: vec3<u32>) {
         if (k0 + bk < d.z && n0 + bn < d.y) {
             v = load_b4(batch, k0 + bk, n0 + bn);
         }
-        tile_b[bk * 16u + bn / 4u] = v;
+        tile_b[bk * 16u + bn / 4u] = vec4<WTB>(v);
     }
 }
 

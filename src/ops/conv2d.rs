@@ -44,7 +44,8 @@ impl Default for Conv2d {
 
 /// `vec_a`: the weights are read four at a time ([`gemm::reads_vec4`]).
 fn source(v: Variant, out_tokens: bool, t: DType, ty: DType, vec_a: bool) -> ShaderSource {
-    v.source("conv2d", SHADER)
+    // The weights (A) and the image's patches (B, zero outside it) are read as stored.
+    v.source("conv2d", SHADER, (t, t))
         .bool("OUT_TOKENS", out_tokens)
         .bool("VEC_A", vec_a)
         .alias("T", t.wgsl())

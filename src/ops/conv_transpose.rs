@@ -15,7 +15,8 @@ const SHADER: &str = include_str!("../../shaders/conv_transpose.wgsl");
 
 /// `vec_b`: x is read four at a time ([`gemm::reads_vec4`]).
 fn source(v: Variant, t: DType, vec_b: bool) -> ShaderSource {
-    v.source("conv_transpose", SHADER)
+    // The weights and the input are read as stored.
+    v.source("conv_transpose", SHADER, (t, t))
         .alias("T", t.wgsl())
         .bool("VEC_B", vec_b)
 }

@@ -22,7 +22,7 @@ pub enum Variant {
     /// One invocation per output: simple enough to trust, the baseline for benchmarks.
     Plain,
     /// 64x64 workgroup tiles over 8x8 invocations, 8x8 register blocks, K through
-    /// workgroup memory.
+    /// workgroup memory (f16 tiles for operands read as stored: [`Variant::source`]).
     #[default]
     Tiled,
     /// `Tiled`, with each 8-wide subgroup reading its row's A values once and sharing
@@ -107,9 +107,16 @@ impl Variant {
         ]
     }
 
-    /// A kernel file on top of this variant's core.
-    pub fn source(self, name: &'static str, kernel: &'static str) -> ShaderSource {
-        match self {
+    /// A kernel file on top of this variant's core. `tiles`: the element types of the
+    /// tiled core's workgroup tiles of A and B (`WTA`, `WTB`): f16 only where that
+    /// operand's loads return f16 values unchanged, so that the tile holds them exactly.
+    pub fn source(
+        self,
+        name: &'static str,
+        kernel: &'static str,
+        tiles: (DType, DType),
+    ) -> ShaderSource {
+        let src = match self {
             Variant::Coop(c) => c.define(ShaderSource::new(
                 name,
                 self.entry(),
@@ -119,7 +126,9 @@ impl Variant {
                 ShaderSource::new(name, self.entry(), &[kernel, CORE, ROWS8_BROADCAST])
             }
             _ => ShaderSource::new(name, self.entry(), &[kernel, CORE, ROWS8_NONE]),
-        }
+        };
+        src.alias("WTA", tiles.0.wgsl())
+            .alias("WTB", tiles.1.wgsl())
     }
 
     /// Every variant worth validating: plain, both tiled forms, and cooperative at 8 and

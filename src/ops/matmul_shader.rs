@@ -65,7 +65,11 @@ pub(super) fn source(
     rope: bool,
     stats: bool,
 ) -> ShaderSource {
-    let mut src = v.source("matmul", SHADER);
+    // A's tile holds f16 only where A is read as stored: an added tensor, a gate or a
+    // norm makes f32 values that the tile must not round.
+    let a_as_stored = reads.add.is_none() && reads.gate.is_none() && reads.norm.is_none();
+    let wta = if a_as_stored { ta } else { DType::F32 };
+    let mut src = v.source("matmul", SHADER, (wta, tb));
     src = match (reads.norm, reads.partials) {
         (None, _) => src.part(NO_NORM),
         (Some(_), false) => src.part(NORM).part(NORM_ROWS),
