@@ -6,8 +6,11 @@
 //!   dtype), computed as the rows are read: EVA02's MLP norm without its input in memory.
 //! - Two kernels ([`RowKernel`]): `Workgroup` (`shaders/layer_norm.wgsl`, the fallback)
 //!   and `Subgroup` (`shaders/layer_norm_subgroup.wgsl`), which `Auto` picks where the
-//!   adapter has subgroups.
+//!   adapter has subgroups. `Subgroup`'s output pass reads and writes four elements at a
+//!   time ([`Reads`], `shaders/layer_norm_vec4.wgsl`) where dim is a multiple of 4 and
+//!   the tensors start 16-byte aligned, with the same statistics and outputs.
 
+use super::reads::Reads;
 use super::RowKernel;
 use crate::error::{shape_err, Result};
 use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
@@ -15,15 +18,26 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
 const SUBGROUP_SHADER: &str = include_str!("../../shaders/layer_norm_subgroup.wgsl");
+const VEC4_SHADER: &str = include_str!("../../shaders/layer_norm_vec4.wgsl");
 
-fn source(kernel: RowKernel, gated: bool, t: DType, tw: DType, ty: DType) -> ShaderSource {
-    let src = match kernel {
-        RowKernel::Subgroup => ShaderSource::new(
+/// `reads`: how `Subgroup` reads x and the gate (the workgroup kernel reads one at a time).
+fn source(
+    kernel: RowKernel,
+    gated: bool,
+    (t, tw, ty): (DType, DType, DType),
+    reads: Reads,
+) -> ShaderSource {
+    let reduce = super::reduce_shader();
+    let src = match (kernel, reads.part()) {
+        (RowKernel::Subgroup, Some(part)) => ShaderSource::new(
             "layer_norm",
-            "main_sg",
-            &[super::reduce_shader(), SHADER, SUBGROUP_SHADER],
+            "main_sg4",
+            &[reduce, SHADER, SUBGROUP_SHADER, part, VEC4_SHADER],
         ),
-        _ => ShaderSource::new("layer_norm", "main", &[super::reduce_shader(), SHADER]),
+        (RowKernel::Subgroup, None) => {
+            ShaderSource::new("layer_norm", "main_sg", &[reduce, SHADER, SUBGROUP_SHADER])
+        }
+        _ => ShaderSource::new("layer_norm", "main", &[reduce, SHADER]),
     };
     src.alias("T", t.wgsl())
         .alias("TW", tw.wgsl())
@@ -35,12 +49,16 @@ fn source(kernel: RowKernel, gated: bool, t: DType, tw: DType, ty: DType) -> Sha
 pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
     let mut v = Vec::new();
-    for kernel in [RowKernel::Workgroup, RowKernel::Subgroup] {
-        for t in ts {
+    for t in ts {
+        let kernels = Reads::choices(t)
+            .iter()
+            .map(|&r| (RowKernel::Subgroup, r))
+            .chain([(RowKernel::Workgroup, Reads::Single)]);
+        for (kernel, reads) in kernels {
             for w in ts {
                 for y in ts {
                     for gated in [false, true] {
-                        v.push(source(kernel, gated, t, w, y));
+                        v.push(source(kernel, gated, (t, w, y), reads));
                     }
                 }
             }
@@ -71,7 +89,7 @@ pub fn layer_norm_with(
     out: Option<DType>,
     kernel: RowKernel,
 ) -> Result<TensorId> {
-    record(pb, x, None, (gamma, beta), eps, out, kernel)
+    record(pb, x, None, (gamma, beta), eps, out, (kernel, None))
 }
 
 /// [`layer_norm`] of `silu(x) * gate` on `kernel`; `gate` of `x`'s shape and dtype.
@@ -96,7 +114,7 @@ pub fn swiglu_layer_norm(
             ),
         ));
     }
-    record(pb, x, Some(gate), (gamma, beta), eps, out, kernel)
+    record(pb, x, Some(gate), (gamma, beta), eps, out, (kernel, None))
 }
 
 fn record(
@@ -106,7 +124,7 @@ fn record(
     (gamma, beta): (TensorId, TensorId),
     eps: f32,
     out: Option<DType>,
-    kernel: RowKernel,
+    (kernel, reads): (RowKernel, Option<Reads>),
 ) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let dim = *sx
@@ -121,17 +139,30 @@ fn record(
     let ty = out.unwrap_or(pb.dtype(x));
     let y = pb.temp(&label, &sx, ty);
     let params = Bind::Params(vec![rows as u32, dim as u32, eps.to_bits()]);
-    let binds = vec![
+    let gate_bind = gate.map_or(Bind::Unused, Bind::Read);
+    let mut binds = vec![
         params,
         Bind::Read(x),
         Bind::Read(gamma),
         Bind::Read(beta),
         Bind::Write(y),
-        gate.map_or(Bind::Unused, Bind::Read),
+        gate_bind.clone(),
     ];
     let kernel = kernel.resolve(pb.ctx(), "layer_norm")?;
     let groups = kernel.groups(pb.ctx(), rows);
-    let src = source(kernel, gate.is_some(), pb.dtype(x), pb.dtype(gamma), ty);
+    let t = pb.dtype(x);
+    let reads = match kernel {
+        RowKernel::Subgroup => reads.unwrap_or_else(|| {
+            let streamed: Vec<TensorId> = [x, y].into_iter().chain(gate).collect();
+            Reads::pick(pb, t, dim, &streamed)
+        }),
+        _ => Reads::Single,
+    };
+    if reads != Reads::Single {
+        // x, the gate and y again, as the output pass reads and writes them four at a time.
+        binds.extend([Bind::Read(x), gate_bind, Bind::Write(y)]);
+    }
+    let src = source(kernel, gate.is_some(), (t, pb.dtype(gamma), ty), reads);
     pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
 }
@@ -167,15 +198,39 @@ mod tests {
         check_types(shape, eps, DType::F16, DType::F16, rng)
     }
 
+    /// Every kernel with the reads it picks itself (`None`), and where rows of `dim` can
+    /// be read four at a time, `Subgroup` with each of [`Reads::choices`] forced.
+    fn kernels(dim: usize, t: DType) -> Vec<(RowKernel, Option<Reads>)> {
+        let mut v: Vec<_> = RowKernel::available(gpu())
+            .into_iter()
+            .map(|k| (k, None))
+            .collect();
+        if gpu().has_subgroups() && dim.is_multiple_of(4) {
+            v.extend(
+                Reads::choices(t)
+                    .iter()
+                    .map(|&r| (RowKernel::Subgroup, Some(r))),
+            );
+        }
+        v
+    }
+
     /// x of dtype `tx` (values f16-exact where f16), output `ty`, against the reference,
-    /// on every kernel.
+    /// on every kernel and read.
     fn check_types(shape: &[usize], eps: f32, tx: DType, ty: DType, rng: &mut Rng) {
-        for k in RowKernel::available(gpu()) {
+        for k in kernels(*shape.last().unwrap(), tx) {
             check_kernel(shape, eps, tx, ty, k, rng);
         }
     }
 
-    fn check_kernel(shape: &[usize], eps: f32, tx: DType, ty: DType, k: RowKernel, rng: &mut Rng) {
+    fn check_kernel(
+        shape: &[usize],
+        eps: f32,
+        tx: DType,
+        ty: DType,
+        k: (RowKernel, Option<Reads>),
+        rng: &mut Rng,
+    ) {
         let dim = *shape.last().unwrap();
         // An offset mean checks that the variance is taken about the mean.
         let mut x = rng.tensor(shape, 2.0, tx);
@@ -191,7 +246,7 @@ mod tests {
             pb.constant("g", &g, DType::F16),
             pb.constant("b", &b, DType::F16),
         );
-        let y = layer_norm_with(&mut pb, xi, gi, bi, eps, Some(ty), k).unwrap();
+        let y = record(&mut pb, xi, None, (gi, bi), eps, Some(ty), k).unwrap();
         pb.keep(y);
         let plan = pb.finish().unwrap();
         let got = run_plan(&plan, &[(xi, &x)], y);
@@ -237,13 +292,13 @@ mod tests {
         // branches' f32 precision); and an odd shape, on every kernel.
         use crate::ops::elementwise::Binary;
         let mut rng = Rng::new(seed());
-        for k in RowKernel::available(gpu()) {
-            for (shape, t) in [
-                (&[3usize, 7, 37][..], DType::F16),
-                (&[1025, 2048], DType::F16),
-                (&[1025, 2048], DType::F32),
-            ] {
-                let dim = *shape.last().unwrap();
+        for (shape, t) in [
+            (&[3usize, 7, 37][..], DType::F16),
+            (&[1025, 2048], DType::F16),
+            (&[1025, 2048], DType::F32),
+        ] {
+            let dim = *shape.last().unwrap();
+            for k in kernels(dim, t) {
                 let (x, gate) = (rng.tensor(shape, 2.0, t), rng.tensor(shape, 2.0, t));
                 let (g, b) = (
                     rng.tensor(&[dim], 1.0, DType::F16),
@@ -255,7 +310,7 @@ mod tests {
                     pb.constant("g", &g, DType::F16),
                     pb.constant("b", &b, DType::F16),
                 );
-                let y = swiglu_layer_norm(&mut pb, xi, gi, gb, 1e-6, Some(DType::F16), k).unwrap();
+                let y = record(&mut pb, xi, Some(gi), gb, 1e-6, Some(DType::F16), k).unwrap();
                 pb.keep(y);
                 let plan = pb.finish().unwrap();
                 let got = run_plan(&plan, &[(xi, &x), (gi, &gate)], y);
@@ -270,6 +325,59 @@ mod tests {
                 // product is f32 on both sides (exp's last bits aside).
                 let what = format!("swiglu_layer_norm {k:?} {shape:?} {t:?}");
                 assert_close(&what, &got, &want, 2e-3, 2e-2);
+            }
+        }
+    }
+
+    #[test]
+    fn the_output_pass_four_at_a_time_gives_the_same_bits() {
+        // Subgroup's statistics are the same code either way, so every read of the
+        // output pass must give exactly the outputs of one at a time: the norm at the
+        // pixel decoder's and EVA02's widths and a tiny one, and the gated norm at
+        // EVA02's MLP width, into f16 and f32.
+        if !gpu().has_subgroups() {
+            eprintln!("skipped: the subgroup kernel needs subgroups, which this adapter lacks");
+            return;
+        }
+        let mut rng = Rng::new(seed());
+        for (shape, t, gated) in [
+            (&[9usize, 8][..], DType::F16, false),
+            (&[5376, 256], DType::F16, false),
+            (&[1025, 768], DType::F32, false),
+            (&[1025, 2048], DType::F16, true),
+            (&[1025, 2048], DType::F32, true),
+        ] {
+            let dim = *shape.last().unwrap();
+            let (x, gate) = (rng.tensor(shape, 2.0, t), rng.tensor(shape, 2.0, t));
+            let (g, b) = (
+                rng.tensor(&[dim], 1.0, DType::F16),
+                rng.tensor(&[dim], 1.0, DType::F16),
+            );
+            for ty in [DType::F16, DType::F32] {
+                let run = |reads| {
+                    let mut pb = PlanBuilder::new(gpu());
+                    let (xi, gi) = (pb.input("x", shape, t), pb.input("gate", shape, t));
+                    let wb = (
+                        pb.constant("g", &g, DType::F16),
+                        pb.constant("b", &b, DType::F16),
+                    );
+                    let k = (RowKernel::Subgroup, Some(reads));
+                    let gate_in = gated.then_some(gi);
+                    let y = record(&mut pb, xi, gate_in, wb, 1e-6, Some(ty), k).unwrap();
+                    pb.keep(y);
+                    let plan = pb.finish().unwrap();
+                    let inputs = [(xi, &x), (gi, &gate)];
+                    run_plan(&plan, &inputs[..1 + gated as usize], y)
+                };
+                let one = run(Reads::Single);
+                for &r in &Reads::choices(t)[1..] {
+                    let got = run(r);
+                    let what = format!("{shape:?} {t:?} -> {ty:?} gated {gated} {r:?}");
+                    assert_eq!(got.shape, one.shape, "{what}");
+                    let differ = got.data.iter().zip(&one.data);
+                    let n = differ.filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+                    assert_eq!(n, 0, "{what}: {n} outputs differ from one at a time");
+                }
             }
         }
     }
