@@ -21,12 +21,11 @@ fn load_x4(i: u32) -> vec4<f32> {
     return v;
 }
 
-fn weights4(w: u32, k: u32) -> vec4<f32> {
-    if (w == 0u) {
-        return vec4<f32>(f32(gamma[k]), f32(gamma[k + 1u]), f32(gamma[k + 2u]),
-                         f32(gamma[k + 3u]));
-    }
-    return vec4<f32>(f32(beta[k]), f32(beta[k + 1u]), f32(beta[k + 2u]), f32(beta[k + 3u]));
+// gamma (column 0) and beta (column 1) at k .. k + 4.
+fn affine4(k: u32) -> mat2x4<f32> {
+    return mat2x4<f32>(
+        vec4<f32>(f32(gamma[k]), f32(gamma[k + 1u]), f32(gamma[k + 2u]), f32(gamma[k + 3u])),
+        vec4<f32>(f32(beta[k]), f32(beta[k + 1u]), f32(beta[k + 2u]), f32(beta[k + 3u])));
 }
 
 @compute @workgroup_size(64)
@@ -45,7 +44,8 @@ fn main_sg4(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
     if (live) {
         for (var i = lane; i < quads; i += sg) {
             let v = (load_x4(base4 + i) - mean) * inv;
-            y4[base4 + i] = vec4<TY>(v * weights4(0u, 4u * i) + weights4(1u, 4u * i));
+            let w = affine4(4u * i);
+            y4[base4 + i] = vec4<TY>(v * w[0] + w[1]);
         }
     }
 }
