@@ -2,8 +2,9 @@
 // - bilinear, align_corners=False: src = max((dst + 0.5) * in/out - 0.5, 0), clamped taps;
 // - nearest: src = min(floor(dst * in/out), in - 1).
 // Then common.wgsl's unary op THEN on each output (OP_CAST: none), with `scale`.
-// One invocation per output element. Defines: BILINEAR, TOKENS: bool; THEN: u32; T (x),
-// TY (y). With TOKENS, y is written [Ho * Wo, C] (a token per pixel) instead.
+// One invocation per output element (resize_quad.wgsl: four). Defines: BILINEAR,
+// TOKENS: bool; THEN: u32; T (x), TY (y). With TOKENS, y is written [Ho * Wo, C] (a token
+// per pixel) instead.
 
 struct Params {
     c: u32,
@@ -32,22 +33,19 @@ fn nearest(dst: u32, n_in: u32, n_out: u32) -> u32 {
     return min(u32(floor(f32(dst) * scale)), n_in - 1u);
 }
 
-@compute @workgroup_size(256)
-fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-        @builtin(local_invocation_index) lid: u32) {
-    let i = flat_group(wid, nwg) * 256u + lid;
-    if (i >= p.c * p.ho * p.wo) {
-        return;
-    }
-    // i indexes y in its own layout.
+// (channel, output x, output y) of element i of y in its own layout.
+fn coords(i: u32) -> vec3<u32> {
     var ch = i / (p.wo * p.ho);
     var px = i % (p.wo * p.ho);
     if (TOKENS) {
         ch = i % p.c;
         px = i / p.c;
     }
-    let ox = px % p.wo;
-    let oy = px / p.wo;
+    return vec3<u32>(ch, px % p.wo, px / p.wo);
+}
+
+// The output at channel ch, pixel (ox, oy), THEN applied.
+fn value(ch: u32, ox: u32, oy: u32) -> f32 {
     let base = ch * p.h * p.w;
     var v: f32;
     if (BILINEAR) {
@@ -61,5 +59,16 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     } else {
         v = f32(x[base + nearest(oy, p.h, p.ho) * p.w + nearest(ox, p.w, p.wo)]);
     }
-    y[i] = TY(unary_op(v, THEN, p.scale));
+    return unary_op(v, THEN, p.scale);
+}
+
+@compute @workgroup_size(256)
+fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if (i >= p.c * p.ho * p.wo) {
+        return;
+    }
+    let at = coords(i);
+    y[i] = TY(value(at.x, at.y, at.z));
 }

@@ -8,6 +8,7 @@ use crate::gpu::{grid_1d, Bind, PlanBuilder, ShaderSource, TensorId, WG_1D};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/resize.wgsl");
+const QUAD: &str = include_str!("../../shaders/resize_quad.wgsl");
 
 /// Interpolation mode.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -27,8 +28,13 @@ pub struct ResizeOpt {
     pub tokens: bool,
 }
 
-fn source(mode: Mode, t: DType, ty: DType, opt: ResizeOpt) -> ShaderSource {
-    let src = ShaderSource::new("resize", "main", &[SHADER])
+/// The kernel: `quad`, four outputs per invocation (`resize_quad.wgsl`), else one.
+fn source(mode: Mode, t: DType, ty: DType, opt: ResizeOpt, quad: bool) -> ShaderSource {
+    let src = match quad {
+        true => ShaderSource::new("resize", "main4", &[SHADER, QUAD]),
+        false => ShaderSource::new("resize", "main", &[SHADER]),
+    };
+    let src = src
         .bool("BILINEAR", mode == Mode::Bilinear)
         .bool("TOKENS", opt.tokens)
         .alias("T", t.wgsl())
@@ -45,7 +51,9 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             for ty in ts {
                 for tokens in [false, true] {
                     for then in then_variants() {
-                        v.push(source(mode, t, ty, ResizeOpt { then, tokens }));
+                        for quad in [false, true] {
+                            v.push(source(mode, t, ty, ResizeOpt { then, tokens }, quad));
+                        }
                     }
                 }
             }
@@ -74,6 +82,18 @@ pub fn resize_to(
     out: DType,
     opt: ResizeOpt,
 ) -> Result<TensorId> {
+    record(pb, x, size, (mode, out, opt), None)
+}
+
+/// [`resize_to`] with four outputs per invocation where y's contiguous axis (Wo, or C as
+/// tokens) is a multiple of 4 and y starts 16-byte aligned, unless `quad` (tests) says.
+fn record(
+    pb: &mut PlanBuilder,
+    x: TensorId,
+    size: (usize, usize),
+    (mode, out, opt): (Mode, DType, ResizeOpt),
+    quad: Option<bool>,
+) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     if sx.len() != 3 || sx.contains(&0) || size.0 == 0 || size.1 == 0 {
         return Err(shape_err(
@@ -93,9 +113,17 @@ pub fn resize_to(
         .map(|&v| v as u32)
         .collect();
     params.push(then_scale(opt.then));
-    let binds = vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)];
-    let groups = grid_1d(pb.ctx(), ((c * ho * wo) as u32).div_ceil(WG_1D));
-    pb.dispatch(&label, source(mode, pb.dtype(x), out, opt), binds, groups)?;
+    let run = if opt.tokens { c } else { wo };
+    let quad = quad.unwrap_or_else(|| run.is_multiple_of(4) && pb.vec4_aligned(y));
+    let mut binds = vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)];
+    let mut outputs = c * ho * wo;
+    if quad {
+        binds.push(Bind::Write(y)); // again, as the vec4 y4
+        outputs /= 4;
+    }
+    let groups = grid_1d(pb.ctx(), (outputs as u32).div_ceil(WG_1D));
+    let src = source(mode, pb.dtype(x), out, opt, quad);
+    pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
 }
 
@@ -156,6 +184,31 @@ mod tests {
     use super::*;
     use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
 
+    /// Runs the resize of `x` (f16) as `how` says, one output per invocation or
+    /// (`quad`) four, or as [`resize_to`] picks (`None`).
+    fn resized(
+        x: &HostTensor,
+        size: (usize, usize),
+        how: (Mode, DType, ResizeOpt),
+        quad: Option<bool>,
+    ) -> HostTensor {
+        let mut pb = PlanBuilder::new(gpu());
+        let xi = pb.input("x", &x.shape, DType::F16);
+        let y = record(&mut pb, xi, size, how, quad).unwrap();
+        pb.keep(y);
+        let plan = pb.finish().unwrap();
+        run_plan(&plan, &[(xi, x)], y)
+    }
+
+    /// The kernels for y's contiguous axis of length `run`: what resize_to picks, and
+    /// each kernel forced where it applies (four at a time only where 4 divides `run`).
+    fn kernels(run: usize) -> Vec<Option<bool>> {
+        match run.is_multiple_of(4) {
+            true => vec![None, Some(false), Some(true)],
+            false => vec![None, Some(false)],
+        }
+    }
+
     fn check(
         shape: [usize; 3],
         size: (usize, usize),
@@ -164,26 +217,23 @@ mod tests {
         rng: &mut Rng,
     ) -> HostTensor {
         let x = rng.tensor(&shape, 1.0, DType::F16);
-        let mut pb = PlanBuilder::new(gpu());
-        let xi = pb.input("x", &shape, DType::F16);
-        let y = resize(&mut pb, xi, size, mode, out).unwrap();
-        pb.keep(y);
-        let plan = pb.finish().unwrap();
-        let got = run_plan(&plan, &[(xi, &x)], y);
         let want = resize_ref(&x, size, mode);
-        // f32 output: only the order of the lerps differs; f16: one rounding.
-        let (rel, abs) = if out == DType::F32 {
-            (1e-6, 1e-5)
-        } else {
-            (1e-3, 4e-3)
-        };
-        assert_close(
-            &format!("{mode:?} {shape:?} -> {size:?} {out:?}"),
-            &got,
-            &want,
-            rel,
-            abs,
-        );
+        for quad in kernels(size.1) {
+            let got = resized(&x, size, (mode, out, ResizeOpt::default()), quad);
+            // f32 output: only the order of the lerps differs; f16: one rounding.
+            let (rel, abs) = if out == DType::F32 {
+                (1e-6, 1e-5)
+            } else {
+                (1e-3, 4e-3)
+            };
+            assert_close(
+                &format!("{mode:?} {shape:?} -> {size:?} {out:?} quad {quad:?}"),
+                &got,
+                &want,
+                rel,
+                abs,
+            );
+        }
         x
     }
 
@@ -216,22 +266,25 @@ mod tests {
         // (OT fusion), mask logits resized and thresholded (the decoder's hidden keys);
         // and a scaled, transposed one. Odd shapes, f32 output.
         let mut rng = Rng::new(seed());
+        // Four channels as tokens and a width of 20 also run four outputs at a time.
         let cases = [
             ((2, 32, 32), (128, 128), None, true),
             ((3, 13, 9), (7, 17), Some(Unary::SigmoidBelowHalf), false),
+            ((3, 13, 9), (7, 20), Some(Unary::SigmoidBelowHalf), false),
             ((3, 13, 9), (7, 17), Some(Unary::Scale(-2.5)), true),
+            ((4, 13, 9), (7, 17), Some(Unary::Scale(-2.5)), true),
         ];
-        for ((c, h, w), size, then, tokens) in cases {
+        for (((c, h, w), size, then, tokens), quad) in cases.into_iter().flat_map(|case| {
+            let ((c, _, _), size, _, tokens) = case;
+            kernels(if tokens { c } else { size.1 })
+                .into_iter()
+                .map(move |q| (case, q))
+        }) {
             let x = rng.tensor(&[c, h, w], 1.0, DType::F16);
             let opt = ResizeOpt { then, tokens };
-            let mut pb = PlanBuilder::new(gpu());
-            let xi = pb.input("x", &[c, h, w], DType::F16);
-            let y = resize_to(&mut pb, xi, size, Mode::Bilinear, DType::F32, opt).unwrap();
-            pb.keep(y);
-            let plan = pb.finish().unwrap();
-            let got = run_plan(&plan, &[(xi, &x)], y);
+            let got = resized(&x, size, (Mode::Bilinear, DType::F32, opt), quad);
             let want = resize_to_ref(&x, size, Mode::Bilinear, opt);
-            let what = format!("{opt:?} [{c}, {h}, {w}] -> {size:?}");
+            let what = format!("{opt:?} [{c}, {h}, {w}] -> {size:?} quad {quad:?}");
             assert_eq!(got.shape, want.shape, "{what}");
             if then == Some(Unary::SigmoidBelowHalf) {
                 // A 0/1 decision on the interpolated value: equal wherever that value is
@@ -245,6 +298,58 @@ mod tests {
                 // As the f32 case above: only the order of the lerps differs.
                 assert_close(&what, &got, &want, 1e-6, 1e-5);
             }
+        }
+    }
+
+    #[test]
+    fn four_outputs_at_a_time_give_the_same_bits() {
+        // Each of main4's outputs is main's `value` at the same coordinates, so both
+        // kernels must agree bit for bit: the frame's resize to the backbone and the
+        // logits' to the frame, nearest, a thresholded one, and tokens of 4 channels.
+        let mut rng = Rng::new(seed());
+        let bilinear = |then, tokens| (Mode::Bilinear, ResizeOpt { then, tokens });
+        let cases = [
+            (
+                [3, 720, 1280],
+                (512, 512),
+                bilinear(None, false),
+                DType::F16,
+            ),
+            (
+                [2, 128, 128],
+                (720, 1280),
+                bilinear(None, false),
+                DType::F32,
+            ),
+            (
+                [2, 13, 9],
+                (7, 20),
+                (Mode::Nearest, ResizeOpt::default()),
+                DType::F16,
+            ),
+            (
+                [2, 13, 9],
+                (7, 20),
+                bilinear(Some(Unary::SigmoidBelowHalf), false),
+                DType::F32,
+            ),
+            (
+                [8, 13, 9],
+                (7, 17),
+                bilinear(Some(Unary::Scale(-2.5)), true),
+                DType::F16,
+            ),
+        ];
+        for (shape, size, (mode, opt), out) in cases {
+            let x = rng.tensor(&shape, 1.0, DType::F16);
+            let one = resized(&x, size, (mode, out, opt), Some(false));
+            let four = resized(&x, size, (mode, out, opt), Some(true));
+            let what = format!("{mode:?} {opt:?} {shape:?} -> {size:?} {out:?}");
+            assert_eq!(four.shape, one.shape, "{what}");
+            let differ = (0..one.numel())
+                .filter(|&i| four.data[i].to_bits() != one.data[i].to_bits())
+                .count();
+            assert_eq!(differ, 0, "{what}: outputs whose bits differ");
         }
     }
 
