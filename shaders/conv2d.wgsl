@@ -64,16 +64,21 @@ fn load_b(batch: u32, k: u32, n: u32) -> f32 {
     return f32(x[(ci * p.h + u32(iy)) * p.w + u32(ix)]);
 }
 
+// The bias is per output channel, a row of C, added by the GEMM core (gemm.wgsl).
+const BIAS_ROWS: bool = HAS_BIAS;
+const BIAS_COLS: bool = false;
+
+fn bias_of(batch: u32, m: u32) -> f32 {
+    return f32(bias[m]);
+}
+
+// Output (m, n) from its accumulator with the bias: activation, residual.
 fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
     var i = m * p.ho * p.wo + n;
     if (OUT_TOKENS) {
         i = n * p.cout + m;
     }
-    var v = acc;
-    if (HAS_BIAS) {
-        v += f32(bias[m]);
-    }
-    v = activate(v, ACT);
+    var v = activate(acc, ACT);
     if (HAS_RES) {
         v += f32(res[i]);
     }

@@ -51,17 +51,22 @@ fn load_b(batch: u32, k: u32, n: u32) -> f32 {
     return f32(x[k * p.h * p.w + n]);
 }
 
+// The bias is per output channel, row m's m / s^2, added by the GEMM core (gemm.wgsl).
+const BIAS_ROWS: bool = HAS_BIAS;
+const BIAS_COLS: bool = false;
+
+fn bias_of(batch: u32, m: u32) -> f32 {
+    return f32(bias[m / (p.s * p.s)]);
+}
+
+// Output (m, n) from its accumulator with the bias: activation, residual.
 fn store_c(batch: u32, m: u32, n: u32, acc: f32, pair: f32) {
     let taps = p.s * p.s;
     let co = m / taps;
     let oy = (n / p.w) * p.s + (m % taps) / p.s;
     let ox = (n % p.w) * p.s + m % p.s;
     let i = (co * p.h * p.s + oy) * p.w * p.s + ox;
-    var v = acc;
-    if (HAS_BIAS) {
-        v += f32(bias[co]);
-    }
-    v = activate(v, ACT);
+    var v = activate(acc, ACT);
     if (HAS_RES) {
         v += f32(res[i]);
     }

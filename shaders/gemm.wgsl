@@ -7,6 +7,14 @@
 //                                                // in range; `pair` is the accumulator of
 //                                                // column n ^ 1 (RoPE's partner) where the
 //                                                // core has it (tiled, coop), else 0 (plain)
+//   const BIAS_ROWS: bool, BIAS_COLS: bool       // the kernel's bias is per row of C, or per
+//                                                // column (at most one of them)
+//   fn bias_of(batch: u32, i: u32) -> f32        // that bias of row or column i, called
+//                                                // only in range
+// Every core adds the bias to its accumulators (and to `pair`) itself, before store_c,
+// keep_c and end_tile see them: the tiled core once per row or column of its block, not
+// once per output (on Mesa 22.3's llvmpipe those loads in the epilogue took about a
+// quarter of a biased GEMM's time).
 //   const B_ALONG_K: bool                        // B is contiguous along k (else along n)
 //   alias WTA, WTB                               // the tiled core's workgroup tile types,
 //                                                // f16 where the operand's loads are f16
@@ -65,7 +73,7 @@ fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>,
     for (var k = 0u; k < d.z; k++) {
         acc += load_a(gid.z, m, k) * load_b(gid.z, k, n);
     }
-    store_c(gid.z, m, n, acc, 0.0);
+    store_c(gid.z, m, n, with_bias(gid.z, m, n, acc, d), 0.0);
 }
 
 // Tiled: a 64x64 block of C per workgroup of 8x8 invocations. Invocation (lx, ly) holds the
@@ -130,6 +138,23 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
     }
     let m = m0 + 8u * lid.y;
     let n = n0 + 8u * lid.x;
+    if (BIAS_COLS) {
+        let lo = vec4<f32>(bias_or_0(batch, n, d.y), bias_or_0(batch, n + 1u, d.y),
+                           bias_or_0(batch, n + 2u, d.y), bias_or_0(batch, n + 3u, d.y));
+        let hi = vec4<f32>(bias_or_0(batch, n + 4u, d.y), bias_or_0(batch, n + 5u, d.y),
+                           bias_or_0(batch, n + 6u, d.y), bias_or_0(batch, n + 7u, d.y));
+        for (var r = 0u; r < 8u; r++) {
+            acc[2u * r] += lo;
+            acc[2u * r + 1u] += hi;
+        }
+    }
+    if (BIAS_ROWS) {
+        for (var r = 0u; r < 8u; r++) {
+            let b = vec4<f32>(bias_or_0(batch, m + r, d.x));
+            acc[2u * r] += b;
+            acc[2u * r + 1u] += b;
+        }
+    }
     for (var r = 0u; r < 8u; r++) {
         store_row(batch, m + r, n, acc[2u * r], d);
         store_row(batch, m + r, n + 4u, acc[2u * r + 1u], d);
@@ -212,6 +237,25 @@ fn fill_b4_along_n(batch: u32, k0: u32, n0: u32, t: u32, d: vec3<u32>) {
         }
         tile_b[bk * 16u + bn / 4u] = vec4<WTB>(v);
     }
+}
+
+// v plus the bias of output (m, n), where the kernel has one and (m, n) is in range.
+fn with_bias(batch: u32, m: u32, n: u32, v: f32, d: vec3<u32>) -> f32 {
+    if (BIAS_ROWS && m < d.x) {
+        return v + bias_of(batch, m);
+    }
+    if (BIAS_COLS && n < d.y) {
+        return v + bias_of(batch, n);
+    }
+    return v;
+}
+
+// The bias of row or column i, 0 at i >= end (past the edge, never stored).
+fn bias_or_0(batch: u32, i: u32, end: u32) -> f32 {
+    if (i < end) {
+        return bias_of(batch, i);
+    }
+    return 0.0;
 }
 
 fn checked_a(batch: u32, m: u32, k: u32, d: vec3<u32>) -> f32 {

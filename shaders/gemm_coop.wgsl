@@ -13,8 +13,8 @@
 // by 8 halves against bank conflicts (every row start and tile offset stays 16-byte
 // aligned), out-of-range elements as 0, so any M, N, K works and nothing is read out of
 // bounds. The epilogue goes through workgroup memory: a subgroup stores one accumulator
-// tile row-major into its own CS x CS f32 staging area and its invocations hand each
-// in-range element to store_c (bias, activation, residual, output type), and every
+// tile row-major into its own CS x CS f32 staging area and its invocations add the bias
+// and hand each in-range element to store_c (activation, residual, output type), and every
 // element to keep_c; end_block follows the block's last store.
 // Explicit workgroupBarrier() at every hand-off: with the feature on, wgpu enables the
 // Vulkan memory model but naga emits no memory semantics (gfx-rs/wgpu#8805).
@@ -131,8 +131,8 @@ fn gemm_coop(
                 let m = m0 + r;
                 let n = n0 + c;
                 // Column n ^ 1 is element e ^ 1 of the staged tile (CS is even).
-                let v = coop_stage[stage + e];
-                let pair = coop_stage[stage + (e ^ 1u)];
+                let v = with_bias(batch, m, n, coop_stage[stage + e], d);
+                let pair = with_bias(batch, m, n ^ 1u, coop_stage[stage + (e ^ 1u)], d);
                 if (m < d.x && n < d.y) {
                     store_c(batch, m, n, v, pair);
                 }

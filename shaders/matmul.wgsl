@@ -1,8 +1,8 @@
 // Matmul on the GEMM core: C = act(A' @ B + bias) + R, f32 accumulation. A' is A as the
 // core reads it, in f32: with HAS_ADD, A + A2 (a position embedding) for the batches below
 // add_below (the planes of a stacked Linear that read it); with GATED, silu(A) * A2
-// (SwiGLU's product); then `normed` from the part that follows this file. After the bias,
-// `rotated` from the part after that. Parts:
+// (SwiGLU's product); then `normed` from the part that follows this file. After the bias
+// (which the GEMM core adds), `rotated` from the part after that. Parts:
 //   matmul_norm.wgsl (each row of A' LayerNorm-ed as it is read) or matmul_no_norm.wgsl;
 //   matmul_rope.wgsl (EVA02's RoPE of q and k) or matmul_no_rope.wgsl;
 //   and, for a LayerNorm of each output row, matmul_rows_norm.wgsl's own kernel.
@@ -93,13 +93,18 @@ fn load_b(batch: u32, k: u32, n: u32) -> f32 {
     return f32(b[batch * p.b_bs + k * p.n + n]);
 }
 
-// Output (m, n) from its accumulator: bias, rotation, activation, residual.
+// The bias is per column, added by the GEMM core (gemm.wgsl).
+const BIAS_ROWS: bool = false;
+const BIAS_COLS: bool = HAS_BIAS;
+
+fn bias_of(batch: u32, n: u32) -> f32 {
+    return f32(bias[batch * p.bias_bs + n]);
+}
+
+// Output (m, n) from its accumulator with the bias (and `pair`, RoPE's partner, with its
+// own): rotation, activation, residual.
 fn epilogue(batch: u32, m: u32, n: u32, acc: f32, pair: f32) -> f32 {
-    var v = acc;
-    if (HAS_BIAS) {
-        v += f32(bias[batch * p.bias_bs + n]);
-    }
-    v = rotated(batch, m, n, v, pair);
+    var v = rotated(batch, m, n, acc, pair);
     v = activate(v, ACT);
     if (HAS_RES) {
         v += f32(res[batch * p.c_bs + m * p.n + n]);

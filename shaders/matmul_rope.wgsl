@@ -7,16 +7,13 @@
 @group(0) @binding(9) var<storage, read> cos_t: array<f32>;   // [rope_count, head_dim]
 @group(0) @binding(10) var<storage, read> sin_t: array<f32>;  // [rope_count, head_dim]
 
-// Output (m, n) after the bias, `v`, rotated with its partner column n ^ 1 (`pair`, the
-// accumulator before the bias; N is even).
+// Output (m, n) after the bias, `v`, rotated with its partner column n ^ 1 (`pair`, also
+// after its bias; N is even).
 fn rotated(batch: u32, m: u32, n: u32, v: f32, pair: f32) -> f32 {
     if (batch >= p.rope_below || m < p.rope_start || m >= p.rope_start + p.rope_count) {
         return v;
     }
-    var w = pair;
-    if (HAS_BIAS) {
-        w += f32(bias[batch * p.bias_bs + (n ^ 1u)]);
-    }
+    let w = pair;
     let r = (m - p.rope_start) * p.head_dim + n % p.head_dim;
     let rot = select(w, -w, n % 2u == 0u);
     return v * cos_t[r] + rot * sin_t[r];

@@ -33,7 +33,8 @@ fn matmul_rows_norm(@builtin(workgroup_id) wid: vec3<u32>,
             }
         }
         for (var r = 0u; r < rows; r++) {
-            rn_out[r * RN_COLS + n] = epilogue(batch, m0 + r, n, acc[r], 0.0);
+            let v = with_bias(batch, m0 + r, n, acc[r], d);
+            rn_out[r * RN_COLS + n] = epilogue(batch, m0 + r, n, v, 0.0);
         }
     }
     workgroupBarrier();
