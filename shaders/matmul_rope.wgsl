@@ -13,8 +13,7 @@ fn rotated(batch: u32, m: u32, n: u32, v: f32, pair: f32) -> f32 {
     if (batch >= p.rope_below || m < p.rope_start || m >= p.rope_start + p.rope_count) {
         return v;
     }
-    let w = pair;
     let r = (m - p.rope_start) * p.head_dim + n % p.head_dim;
-    let rot = select(w, -w, n % 2u == 0u);
+    let rot = select(pair, -pair, n % 2u == 0u);
     return v * cos_t[r] + rot * sin_t[r];
 }

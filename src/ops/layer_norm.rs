@@ -192,7 +192,7 @@ pub fn layer_norm_ref(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+    use crate::testing::{assert_close, assert_same_bits, gpu, run_plan, seed, Rng};
 
     fn check(shape: &[usize], eps: f32, rng: &mut Rng) {
         check_types(shape, eps, DType::F16, DType::F16, rng)
@@ -373,10 +373,7 @@ mod tests {
                 for &r in &Reads::choices(t)[1..] {
                     let got = run(r);
                     let what = format!("{shape:?} {t:?} -> {ty:?} gated {gated} {r:?}");
-                    assert_eq!(got.shape, one.shape, "{what}");
-                    let differ = got.data.iter().zip(&one.data);
-                    let n = differ.filter(|(a, b)| a.to_bits() != b.to_bits()).count();
-                    assert_eq!(n, 0, "{what}: {n} outputs differ from one at a time");
+                    assert_same_bits(&format!("{what}, against one at a time"), &got, &one);
                 }
             }
         }

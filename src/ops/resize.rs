@@ -113,7 +113,7 @@ fn record(
         .map(|&v| v as u32)
         .collect();
     params.push(then_scale(opt.then));
-    let run = if opt.tokens { c } else { wo };
+    let run = y_run(c, wo, opt.tokens);
     let quad = quad.unwrap_or_else(|| run.is_multiple_of(4) && pb.vec4_aligned(y));
     let mut binds = vec![Bind::Params(params), Bind::Read(x), Bind::Write(y)];
     let mut outputs = c * ho * wo;
@@ -125,6 +125,15 @@ fn record(
     let src = source(mode, pb.dtype(x), out, opt, quad);
     pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
+}
+
+/// The length of y's contiguous axis: Wo, or C where y is tokens.
+fn y_run(c: usize, wo: usize, tokens: bool) -> usize {
+    if tokens {
+        c
+    } else {
+        wo
+    }
 }
 
 /// CPU reference of [`resize_to`], from [`resize_ref`] and the elementwise and layout
@@ -182,7 +191,7 @@ pub fn resize_ref(x: &HostTensor, size: (usize, usize), mode: Mode) -> HostTenso
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::{assert_close, gpu, run_plan, seed, Rng};
+    use crate::testing::{assert_close, assert_same_bits, gpu, run_plan, seed, Rng};
 
     /// Runs the resize of `x` (f16) as `how` says, one output per invocation or
     /// (`quad`) four, or as [`resize_to`] picks (`None`).
@@ -276,7 +285,7 @@ mod tests {
         ];
         for (((c, h, w), size, then, tokens), quad) in cases.into_iter().flat_map(|case| {
             let ((c, _, _), size, _, tokens) = case;
-            kernels(if tokens { c } else { size.1 })
+            kernels(y_run(c, size.1, tokens))
                 .into_iter()
                 .map(move |q| (case, q))
         }) {
@@ -345,11 +354,7 @@ mod tests {
             let one = resized(&x, size, (mode, out, opt), Some(false));
             let four = resized(&x, size, (mode, out, opt), Some(true));
             let what = format!("{mode:?} {opt:?} {shape:?} -> {size:?} {out:?}");
-            assert_eq!(four.shape, one.shape, "{what}");
-            let differ = (0..one.numel())
-                .filter(|&i| four.data[i].to_bits() != one.data[i].to_bits())
-                .count();
-            assert_eq!(differ, 0, "{what}: outputs whose bits differ");
+            assert_same_bits(&what, &four, &one);
         }
     }
 
