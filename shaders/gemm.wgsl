@@ -155,11 +155,29 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
             acc[2u * r + 1u] += b;
         }
     }
-    for (var r = 0u; r < 8u; r++) {
-        store_row(batch, m + r, n, acc[2u * r], d);
-        store_row(batch, m + r, n + 4u, acc[2u * r + 1u], d);
-    }
+    store_block(batch, m, n, acc, d);
     end_tile(batch, m0, n0, lid, acc);
+}
+
+// The 8x8 block at (m, n) (acc[2 r + h]: row m + r, columns n + 4 h ..), written out row
+// by row: llvmpipe does not unroll a loop over the rows with the epilogue inlined in its
+// body, and an array indexed by a loop variable lives in per-lane scratch memory for the
+// whole kernel, its main loop included (Mesa 22.3: a GEMM with RoPE's epilogue took 1.3
+// times as long as without).
+fn store_block(batch: u32, m: u32, n: u32, acc: array<vec4<f32>, 16>, d: vec3<u32>) {
+    store_row2(batch, m, n, acc[0], acc[1], d);
+    store_row2(batch, m + 1u, n, acc[2], acc[3], d);
+    store_row2(batch, m + 2u, n, acc[4], acc[5], d);
+    store_row2(batch, m + 3u, n, acc[6], acc[7], d);
+    store_row2(batch, m + 4u, n, acc[8], acc[9], d);
+    store_row2(batch, m + 5u, n, acc[10], acc[11], d);
+    store_row2(batch, m + 6u, n, acc[12], acc[13], d);
+    store_row2(batch, m + 7u, n, acc[14], acc[15], d);
+}
+
+fn store_row2(batch: u32, m: u32, n: u32, lo: vec4<f32>, hi: vec4<f32>, d: vec3<u32>) {
+    store_row(batch, m, n, lo, d);
+    store_row(batch, m, n + 4u, hi, d);
 }
 
 // Tile fills, scalar: each invocation writes four vec4 of the tile, 4 consecutive m (or
