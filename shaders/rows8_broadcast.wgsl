@@ -26,3 +26,9 @@ fn rows8_broadcast(mine: f32) -> array<vec4<f32>, 2> {
         vec4<f32>(subgroupBroadcast(mine, 4u), subgroupBroadcast(mine, 5u),
                   subgroupBroadcast(mine, 6u), subgroupBroadcast(mine, 7u)));
 }
+
+// The maximum of `v` over the row's eight lanes, per component. Only where
+// rows8_can_share.
+fn rows8_max(v: vec4<f32>) -> vec4<f32> {
+    return subgroupMax(v);
+}

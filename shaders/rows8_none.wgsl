@@ -9,3 +9,7 @@ fn rows8_can_share(lid: vec3<u32>) -> bool {
 fn rows8_broadcast(mine: f32) -> array<vec4<f32>, 2> {
     return array<vec4<f32>, 2>(vec4<f32>(mine), vec4<f32>(mine));
 }
+
+fn rows8_max(v: vec4<f32>) -> vec4<f32> {
+    return v;
+}

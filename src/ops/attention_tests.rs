@@ -2,7 +2,7 @@
 
 use super::*;
 use crate::gpu::GpuContext;
-use crate::testing::{assert_close, gpu, run_plan_on, seed, Rng};
+use crate::testing::{assert_close, assert_same_bits, gpu, run_plan_on, seed, Rng};
 
 struct Case {
     nq: usize,
@@ -242,6 +242,38 @@ fn fully_masked_rows_attend_everywhere() {
             run_attention(gpu(), (&q, &k, &v), mask, F16, &opt)
         };
         assert_eq!(run(true).data, run(false).data, "{kernel:?}");
+    }
+}
+
+#[test]
+fn broadcast_tiled_gives_the_tiled_bits() {
+    // The broadcast kernel shares Q and P reads and takes each tile's row maxima across
+    // the row's subgroup instead of through workgroup memory: the same values in another
+    // order of exact operations (loads, max), so the outputs must not differ in a bit.
+    // Masks, hidden rows, keys off the 32-key tile and queries off the 64-query block.
+    if !crate::ops::gemm::shares_rows8(gpu()) {
+        eprintln!("skipped: subgroups are not 8 wide here, so no broadcast kernel");
+        return;
+    }
+    let mut rng = Rng::new(seed());
+    for (nq, nk, heads, head_dim) in [(70, 45, 3, 32), (130, 100, 2, 64), (65, 97, 1, 64)] {
+        let width = heads * head_dim;
+        let q = rng.tensor(&[nq, width], 1.0, DType::F16);
+        let k = rng.tensor(&[nk, width], 1.0, DType::F16);
+        let v = rng.tensor(&[nk, width], 1.0, DType::F16);
+        for mask in [None, Some(random_mask(nq, nk, &mut rng))] {
+            let run = |kernel| {
+                let opt = Attention {
+                    heads,
+                    scale: (head_dim as f32).powf(-0.5),
+                    mask: None,
+                    kernel,
+                };
+                run_attention(gpu(), (&q, &k, &v), mask.as_ref(), F16, &opt)
+            };
+            let what = format!("{nq}q x {nk}k, {heads}x{head_dim}, mask {}", mask.is_some());
+            assert_same_bits(&what, &run(Kernel::TiledBroadcast), &run(Kernel::Tiled));
+        }
     }
 }
 
