@@ -108,8 +108,6 @@ pub fn assert_close(
     s
 }
 
-/// LayerNorm weights of width `n`, f16-exact and off 1 and 0 so that both matter:
-/// gamma 1 + N(0, 0.2), beta N(0, 0.2).
 /// Asserts that `got` and `want` have one shape and every element the same bits (two
 /// kernels meant to compute exactly the same outputs).
 pub fn assert_same_bits(what: &str, got: &HostTensor, want: &HostTensor) {
@@ -119,6 +117,8 @@ pub fn assert_same_bits(what: &str, got: &HostTensor, want: &HostTensor) {
     assert_eq!(n, 0, "{what}: {n} outputs whose bits differ");
 }
 
+/// LayerNorm weights of width `n`, f16-exact and off 1 and 0 so that both matter:
+/// gamma 1 + N(0, 0.2), beta N(0, 0.2).
 pub fn norm_weights(rng: &mut Rng, n: usize) -> (HostTensor, HostTensor) {
     let g = rng.tensor(&[n], 0.2, crate::tensor::DType::F32);
     let gamma = g.data.iter().map(|g| g + 1.0).collect::<Vec<_>>();
