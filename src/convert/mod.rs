@@ -18,6 +18,7 @@
 //! checkpoint's equal them; they and training-only keys are reported as ignored. Unknown,
 //! missing and wrongly shaped keys are listed together in one error.
 
+mod pickle;
 pub mod pos_embed;
 pub mod pth;
 pub mod source;
