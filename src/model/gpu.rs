@@ -379,7 +379,7 @@ impl Backend for GpuBackend<'_, '_> {
         let head_dim = self.pb.shape(*q)[1] / heads.max(1);
         if !matmul::norm_pays(nq)
             && matmul::partials_fit(self.pb.ctx())
-            && attention::stats_fit(&self.pb, opt.kernel, nq, head_dim)
+            && attention::stats_fit(&self.pb, opt.kernel, (nq, self.rows(*k)), head_dim)
         {
             let (o, stats) = attention::attention_with_stats(&mut self.pb, *q, *k, *v, &opt)?;
             self.row_partials.insert(o, stats);

@@ -35,7 +35,8 @@ pub const MAX_HEAD_DIM: usize = 128;
 /// Which attention kernel runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Kernel {
-    /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries; else `Coop` where the adapter
+    /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries; else `Rows` for at most
+    /// [`ROWS_MAX_KEYS`] keys; else `Coop` where the adapter
     /// has cooperative matrices and a tile that divides the head dim; else `Tiled` where
     /// it covers the head dim and the workgroup memory suffices; else `Rows`.
     #[default]
@@ -75,6 +76,15 @@ fn tiled_bytes(head_dim: usize) -> Option<u32> {
 
 /// Up to this many queries, `Auto` picks the split kernel.
 pub const SPLIT_MAX_QUERIES: usize = 16;
+
+/// Up to this many keys (and more than [`SPLIT_MAX_QUERIES`] queries), `Auto` picks the
+/// rows kernel on every adapter. The tiled and cooperative kernels take keys 32 at a time
+/// and pay for the whole block however few keys fill it; rows pays per key. At the pixel
+/// decoder's cross-attention to the text (5376 queries, 2 keys, 8 heads of 32) rows took
+/// 36.5 ms against 105 for the broadcast tiled kernel on Mesa 22.3's lavapipe, and 4.6
+/// against 59 for the cooperative one on Mesa 26's; at 8 keys the first pair was even (101
+/// against 107), at 4 keys 57 against 109.
+pub const ROWS_MAX_KEYS: usize = 4;
 
 /// Options of [`attention`].
 #[derive(Clone, Copy, Debug)]
@@ -215,15 +225,17 @@ fn tiled(pb: &PlanBuilder) -> Kernel {
     }
 }
 
-/// The kernel `kernel` resolves to for `nq` queries at `head_dim`, or why it cannot run.
+/// The kernel `kernel` resolves to for `nq` queries against `nk` keys at `head_dim`, or
+/// why it cannot run.
 fn pick(
     pb: &PlanBuilder,
     kernel: Kernel,
-    nq: usize,
+    (nq, nk): (usize, usize),
     head_dim: usize,
 ) -> std::result::Result<Kernel, String> {
     Ok(match kernel {
         Kernel::Auto if nq <= SPLIT_MAX_QUERIES => Kernel::Split,
+        Kernel::Auto if nk <= ROWS_MAX_KEYS => Kernel::Rows,
         Kernel::Auto => match pb.ctx().coop {
             Some(c) if coop_fits(c, head_dim) => Kernel::Coop(c),
             _ if tiled_fits(pb, head_dim) && !rows_preferred(pb) => tiled(pb),
@@ -256,13 +268,18 @@ fn pick(
 /// the partials [`crate::ops::matmul::RowNorm::partials`] reads.
 pub const STATS_HEAD_DIM: usize = 64;
 
-/// Whether [`attention_with_stats`] runs `nq` queries of `heads` heads of `head_dim` with
-/// `kernel` here: head dim [`STATS_HEAD_DIM`], and a kernel other than `Split` (of few
-/// queries, whose norms the GEMM computes itself).
-pub fn stats_fit(pb: &PlanBuilder, kernel: Kernel, nq: usize, head_dim: usize) -> bool {
+/// Whether [`attention_with_stats`] runs `nq` queries against `nk` keys in heads of
+/// `head_dim` with `kernel` here: head dim [`STATS_HEAD_DIM`], and a kernel other than
+/// `Split` (of few queries, whose norms the GEMM computes itself).
+pub fn stats_fit(
+    pb: &PlanBuilder,
+    kernel: Kernel,
+    (nq, nk): (usize, usize),
+    head_dim: usize,
+) -> bool {
     head_dim == STATS_HEAD_DIM
         && pb.ctx().limits.max_storage_buffers_per_shader_stage >= 6
-        && pick(pb, kernel, nq, head_dim).is_ok_and(|k| k != Kernel::Split)
+        && pick(pb, kernel, (nq, nk), head_dim).is_ok_and(|k| k != Kernel::Split)
 }
 
 /// Records `softmax(q k^T * scale, mask) v` for every head. See the module doc.
@@ -335,8 +352,8 @@ fn record(
             )));
         }
     }
-    let kernel = pick(pb, opt.kernel, sq[0], head_dim).map_err(bad)?;
-    if stats && !stats_fit(pb, kernel, sq[0], head_dim) {
+    let kernel = pick(pb, opt.kernel, (sq[0], sk[0]), head_dim).map_err(bad)?;
+    if stats && !stats_fit(pb, kernel, (sq[0], sk[0]), head_dim) {
         return Err(bad(format!(
             "statistics need head_dim {STATS_HEAD_DIM} and a kernel other than split, \
              got {head_dim} and {kernel:?}"

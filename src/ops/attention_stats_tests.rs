@@ -15,7 +15,7 @@ fn kernels() -> Vec<Kernel> {
     let pb = PlanBuilder::new(gpu());
     let mut k = vec![Kernel::Rows, Kernel::Tiled, Kernel::TiledBroadcast];
     k.extend(gpu().coop.map(Kernel::Coop));
-    k.retain(|&k| stats_fit(&pb, k, 1025, STATS_HEAD_DIM));
+    k.retain(|&k| stats_fit(&pb, k, (1025, 1025), STATS_HEAD_DIM));
     k
 }
 

@@ -222,6 +222,33 @@ fn mask_decoder_2_queries_against_16384_keys() {
 }
 
 #[test]
+fn pixel_decoder_5376_queries_against_2_keys_take_rows() {
+    // The pixel decoder's cross-attention to the text: 8 heads x 32, 2 keys. Auto takes
+    // the rows kernel for so few keys on every adapter (ROWS_MAX_KEYS); past that the
+    // key count decides nothing. The output matches the reference with and without a mask.
+    let pb = PlanBuilder::new(gpu());
+    let auto = |nq, nk| pick(&pb, Kernel::Auto, (nq, nk), 32);
+    assert_eq!(auto(5376, ROWS_MAX_KEYS), Ok(Kernel::Rows));
+    assert_eq!(auto(5376, ROWS_MAX_KEYS + 1), auto(5376, 1025));
+    assert_eq!(auto(SPLIT_MAX_QUERIES, 2), Ok(Kernel::Split));
+    let mut rng = Rng::new(seed());
+    for mask in [false, true] {
+        check(
+            gpu(),
+            &Case {
+                nq: 5376,
+                nk: 2,
+                heads: 8,
+                head_dim: 32,
+                kernel: Kernel::Auto,
+            },
+            mask,
+            &mut rng,
+        );
+    }
+}
+
+#[test]
 fn fully_masked_rows_attend_everywhere() {
     // A mask hiding every key must give exactly the unmasked result.
     let mut rng = Rng::new(seed());
