@@ -9,34 +9,83 @@
 //!   adapter has subgroups. `Subgroup`'s output pass reads and writes four elements at a
 //!   time ([`Reads`], `shaders/layer_norm_vec4.wgsl`) where dim is a multiple of 4 and
 //!   the tensors start 16-byte aligned, with the same statistics and outputs.
+//! - [`swiglu_layer_norm`] on `Subgroup` holds each row in workgroup memory where a
+//!   workgroup's rows fit ([`hold`], `shaders/layer_norm_held.wgsl`): x and the gate are
+//!   read and silu computed once, not three times, with the same output bits.
 
 use super::reads::Reads;
-use super::RowKernel;
+use super::{RowKernel, SUBGROUP_ROWS_WG};
 use crate::error::{shape_err, Result};
-use crate::gpu::{Bind, PlanBuilder, ShaderSource, TensorId};
+use crate::gpu::{Bind, GpuContext, PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/layer_norm.wgsl");
 const SUBGROUP_SHADER: &str = include_str!("../../shaders/layer_norm_subgroup.wgsl");
 const VEC4_SHADER: &str = include_str!("../../shaders/layer_norm_vec4.wgsl");
+const HELD_SHADER: &str = include_str!("../../shaders/layer_norm_held.wgsl");
 
-/// `reads`: how `Subgroup` reads x and the gate (the workgroup kernel reads one at a time).
+/// How the subgroup kernel takes its rows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Take {
+    /// From memory in every pass, the output pass with these reads.
+    Read(Reads),
+    /// Read once and held in workgroup memory, y written one at a time.
+    Held(Hold),
+}
+
+/// The held kernel's geometry: invocations per workgroup, and the f32 it holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Hold {
+    wg: u32,
+    len: u32,
+}
+
+/// The held kernel for rows of `dim` here, where they fit: the largest workgroup, from
+/// [`SUBGROUP_ROWS_WG`] down to the largest subgroup size, whose rows (one per subgroup at
+/// the smallest size) fit in workgroup memory. On lavapipe (8-wide subgroups, 32 KiB)
+/// that is 64 invocations up to dim 1024 and 32 for EVA02's 2048.
+fn hold(ctx: &GpuContext, dim: usize) -> Option<Hold> {
+    let (min, max) = (ctx.info.subgroup_min_size, ctx.info.subgroup_max_size);
+    if !ctx.has_subgroups() || !min.is_power_of_two() || min > max || max > SUBGROUP_ROWS_WG {
+        return None;
+    }
+    let limit = ctx.limits.max_compute_workgroup_storage_size as usize;
+    let mut wg = SUBGROUP_ROWS_WG;
+    while wg >= max {
+        let len = (wg / min) as usize * dim;
+        if len * 4 <= limit {
+            return Some(Hold {
+                wg,
+                len: len as u32,
+            });
+        }
+        wg /= 2;
+    }
+    None
+}
+
+/// `take`: how `Subgroup` takes x and the gate (the workgroup kernel reads one at a time).
 fn source(
     kernel: RowKernel,
     gated: bool,
     (t, tw, ty): (DType, DType, DType),
-    reads: Reads,
+    take: Take,
 ) -> ShaderSource {
     let reduce = super::reduce_shader();
-    let src = match (kernel, reads.part()) {
-        (RowKernel::Subgroup, Some(part)) => ShaderSource::new(
-            "layer_norm",
-            "main_sg4",
-            &[reduce, SHADER, SUBGROUP_SHADER, part, VEC4_SHADER],
-        ),
-        (RowKernel::Subgroup, None) => {
-            ShaderSource::new("layer_norm", "main_sg", &[reduce, SHADER, SUBGROUP_SHADER])
+    let src = match (kernel, take) {
+        (RowKernel::Subgroup, Take::Held(h)) => {
+            ShaderSource::new("layer_norm", "main_held", &[reduce, SHADER, HELD_SHADER])
+                .u32("WG", h.wg)
+                .u32("HELD", h.len)
         }
+        (RowKernel::Subgroup, Take::Read(r)) => match r.part() {
+            Some(part) => ShaderSource::new(
+                "layer_norm",
+                "main_sg4",
+                &[reduce, SHADER, SUBGROUP_SHADER, part, VEC4_SHADER],
+            ),
+            None => ShaderSource::new("layer_norm", "main_sg", &[reduce, SHADER, SUBGROUP_SHADER]),
+        },
         _ => ShaderSource::new("layer_norm", "main", &[reduce, SHADER]),
     };
     src.alias("T", t.wgsl())
@@ -50,15 +99,20 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     let ts = [DType::F16, DType::F32];
     let mut v = Vec::new();
     for t in ts {
+        let held = Take::Held(Hold {
+            wg: 64,
+            len: 8 * 256,
+        });
         let kernels = Reads::choices(t)
             .iter()
-            .map(|&r| (RowKernel::Subgroup, r))
-            .chain([(RowKernel::Workgroup, Reads::Single)]);
-        for (kernel, reads) in kernels {
+            .map(|&r| (RowKernel::Subgroup, Take::Read(r)))
+            .chain([(RowKernel::Subgroup, held)])
+            .chain([(RowKernel::Workgroup, Take::Read(Reads::Single))]);
+        for (kernel, take) in kernels {
             for w in ts {
                 for y in ts {
                     for gated in [false, true] {
-                        v.push(source(kernel, gated, (t, w, y), reads));
+                        v.push(source(kernel, gated, (t, w, y), take));
                     }
                 }
             }
@@ -124,7 +178,7 @@ fn record(
     (gamma, beta): (TensorId, TensorId),
     eps: f32,
     out: Option<DType>,
-    (kernel, reads): (RowKernel, Option<Reads>),
+    (kernel, take): (RowKernel, Option<Take>),
 ) -> Result<TensorId> {
     let sx = pb.shape(x).to_vec();
     let dim = *sx
@@ -149,20 +203,38 @@ fn record(
         gate_bind.clone(),
     ];
     let kernel = kernel.resolve(pb.ctx(), "layer_norm")?;
-    let groups = kernel.groups(pb.ctx(), rows);
+    let mut groups = kernel.groups(pb.ctx(), rows);
     let t = pb.dtype(x);
-    let reads = match kernel {
-        RowKernel::Subgroup => reads.unwrap_or_else(|| {
-            let streamed: Vec<TensorId> = [x, y].into_iter().chain(gate).collect();
-            Reads::pick(pb, t, dim, &streamed)
-        }),
-        _ => Reads::Single,
+    // The gated norm holds its rows where they fit, as each pass would compute silu
+    // again: at 1025x2048 it went from 56.6 to 49.6 ms on Mesa 22.3's lavapipe and from
+    // 10.5 to 10.1-10.4 on Mesa 26's (f32 in: 63.4 to 49.8, 10.7 to 10.1). The plain norm
+    // reads its rows again, which was faster on both: held, 5376x256 went from 23.0 to
+    // 26.7 ms and from 5.5-6.0 to 6.2-6.5 (`cargo bench --bench kernels -- layer_norm`).
+    let take = match kernel {
+        RowKernel::Subgroup => take
+            .or_else(|| {
+                hold(pb.ctx(), dim)
+                    .filter(|_| gate.is_some())
+                    .map(Take::Held)
+            })
+            .unwrap_or_else(|| {
+                let streamed: Vec<TensorId> = [x, y].into_iter().chain(gate).collect();
+                Take::Read(Reads::pick(pb, t, dim, &streamed))
+            }),
+        _ => Take::Read(Reads::Single),
     };
-    if reads != Reads::Single {
+    match take {
+        Take::Held(h) => {
+            let per = (h.wg / pb.ctx().info.subgroup_max_size).max(1);
+            groups = crate::gpu::grid_1d(pb.ctx(), (rows as u32).div_ceil(per));
+        }
         // x, the gate and y again, as the output pass reads and writes them four at a time.
-        binds.extend([Bind::Read(x), gate_bind, Bind::Write(y)]);
+        Take::Read(r) if r != Reads::Single => {
+            binds.extend([Bind::Read(x), gate_bind, Bind::Write(y)]);
+        }
+        Take::Read(_) => {}
     }
-    let src = source(kernel, gate.is_some(), (t, pb.dtype(gamma), ty), reads);
+    let src = source(kernel, gate.is_some(), (t, pb.dtype(gamma), ty), take);
     pb.dispatch(&label, src, binds, groups)?;
     Ok(y)
 }
@@ -198,9 +270,11 @@ mod tests {
         check_types(shape, eps, DType::F16, DType::F16, rng)
     }
 
-    /// Every kernel with the reads it picks itself (`None`), and where rows of `dim` can
-    /// be read four at a time, `Subgroup` with each of [`Reads::choices`] forced.
-    fn kernels(dim: usize, t: DType) -> Vec<(RowKernel, Option<Reads>)> {
+    /// Every kernel with the way it takes its rows picked itself (`None`: held rows for
+    /// the gated norm where they fit, as on lavapipe at every width here), and where rows
+    /// of `dim` can be read four at a time, `Subgroup` reading them with each of
+    /// [`Reads::choices`] forced.
+    fn kernels(dim: usize, t: DType) -> Vec<(RowKernel, Option<Take>)> {
         let mut v: Vec<_> = RowKernel::available(gpu())
             .into_iter()
             .map(|k| (k, None))
@@ -209,7 +283,7 @@ mod tests {
             v.extend(
                 Reads::choices(t)
                     .iter()
-                    .map(|&r| (RowKernel::Subgroup, Some(r))),
+                    .map(|&r| (RowKernel::Subgroup, Some(Take::Read(r)))),
             );
         }
         v
@@ -228,7 +302,7 @@ mod tests {
         eps: f32,
         tx: DType,
         ty: DType,
-        k: (RowKernel, Option<Reads>),
+        k: (RowKernel, Option<Take>),
         rng: &mut Rng,
     ) {
         let dim = *shape.last().unwrap();
@@ -330,11 +404,11 @@ mod tests {
     }
 
     #[test]
-    fn the_output_pass_four_at_a_time_gives_the_same_bits() {
-        // Subgroup's statistics are the same code either way, so every read of the
-        // output pass must give exactly the outputs of one at a time: the norm at the
-        // pixel decoder's and EVA02's widths and a tiny one, and the gated norm at
-        // EVA02's MLP width, into f16 and f32.
+    fn held_rows_and_the_output_pass_four_at_a_time_give_the_same_bits() {
+        // Subgroup's statistics are the same values in the same order either way, so the
+        // held rows and every read of the output pass must give exactly the outputs of
+        // one at a time: the norm at the pixel decoder's and EVA02's widths and a tiny
+        // one, and the gated norm at EVA02's MLP width, into f16 and f32.
         if !gpu().has_subgroups() {
             eprintln!("skipped: the subgroup kernel needs subgroups, which this adapter lacks");
             return;
@@ -354,14 +428,14 @@ mod tests {
                 rng.tensor(&[dim], 1.0, DType::F16),
             );
             for ty in [DType::F16, DType::F32] {
-                let run = |reads| {
+                let run = |take| {
                     let mut pb = PlanBuilder::new(gpu());
                     let (xi, gi) = (pb.input("x", shape, t), pb.input("gate", shape, t));
                     let wb = (
                         pb.constant("g", &g, DType::F16),
                         pb.constant("b", &b, DType::F16),
                     );
-                    let k = (RowKernel::Subgroup, Some(reads));
+                    let k = (RowKernel::Subgroup, Some(take));
                     let gate_in = gated.then_some(gi);
                     let y = record(&mut pb, xi, gate_in, wb, 1e-6, Some(ty), k).unwrap();
                     pb.keep(y);
@@ -369,14 +443,35 @@ mod tests {
                     let inputs = [(xi, &x), (gi, &gate)];
                     run_plan(&plan, &inputs[..1 + gated as usize], y)
                 };
-                let one = run(Reads::Single);
-                for &r in &Reads::choices(t)[1..] {
-                    let got = run(r);
-                    let what = format!("{shape:?} {t:?} -> {ty:?} gated {gated} {r:?}");
+                let one = run(Take::Read(Reads::Single));
+                let reads = Reads::choices(t)[1..].iter().map(|&r| Take::Read(r));
+                for take in reads.chain(hold(gpu(), dim).map(Take::Held)) {
+                    let got = run(take);
+                    let what = format!("{shape:?} {t:?} -> {ty:?} gated {gated} {take:?}");
                     assert_same_bits(&format!("{what}, against one at a time"), &got, &one);
                 }
             }
         }
+    }
+
+    #[test]
+    fn held_rows_fit_the_workgroup_memory_they_take() {
+        // Every subgroup of the workgroup, at the smallest subgroup size, has a row of
+        // its own in what the kernel declares, and that fits; rows too wide for one
+        // subgroup's row take the other kernels.
+        let ctx = gpu();
+        let limit = ctx.limits.max_compute_workgroup_storage_size as usize;
+        for dim in [8, 256, 768, 2048] {
+            let Some(h) = hold(ctx, dim) else { continue };
+            let subgroups = (h.wg / ctx.info.subgroup_min_size) as usize;
+            assert!(
+                h.wg.is_multiple_of(ctx.info.subgroup_max_size),
+                "{dim}: {h:?}"
+            );
+            assert!(h.len as usize >= subgroups * dim, "{dim}: {h:?}");
+            assert!(4 * h.len as usize <= limit, "{dim}: {h:?}, {limit} B");
+        }
+        assert_eq!(hold(ctx, limit), None);
     }
 
     #[test]
