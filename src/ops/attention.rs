@@ -7,10 +7,10 @@
 //! - `mask` (optional): [Nq, Nk], a value > 0.5 hides the key, as PyTorch's boolean
 //!   `attn_mask` (True = not allowed). A query whose keys are all hidden attends to every
 //!   key: Mask2Former's rule for empty predicted masks.
-//! - Four kernels: `Rows` (one query per invocation; many queries), `Tiled` (flash
-//!   attention on the GEMM core's register blocking; many queries at head dim 32 or 64),
-//!   `Split` (one query per workgroup, keys shared out; few queries against many keys, as
-//!   the mask decoder's 2 queries against 16384 keys) and `Coop` (flash attention on
+//! - Four kernels: `Rows` (one query per invocation; many queries, or few keys), `Tiled`
+//!   (flash attention on the GEMM core's register blocking; many queries at head dim 32 or
+//!   64), `Split` (one query per workgroup, keys shared out; few queries against many keys,
+//!   as the mask decoder's 2 queries against 16384 keys) and `Coop` (flash attention on
 //!   cooperative matrices, many queries, where the adapter has them).
 //! - [`attention_with_stats`]: at head dim 64, every kernel but `Split` can also write
 //!   the statistics of its output rows per head (`shaders/attention_stats.wgsl`), which
@@ -36,9 +36,10 @@ pub const MAX_HEAD_DIM: usize = 128;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum Kernel {
     /// `Split` for at most [`SPLIT_MAX_QUERIES`] queries; else `Rows` for at most
-    /// [`ROWS_MAX_KEYS`] keys; else `Coop` where the adapter
-    /// has cooperative matrices and a tile that divides the head dim; else `Tiled` where
-    /// it covers the head dim and the workgroup memory suffices; else `Rows`.
+    /// [`ROWS_MAX_KEYS`] keys; else `Coop` where the adapter has cooperative matrices and
+    /// a tile that divides the head dim; else `Tiled` where it covers the head dim and the
+    /// workgroup memory suffices, on adapters where rows is not the faster one (Mesa 26's
+    /// lavapipe and later); else `Rows`.
     #[default]
     Auto,
     Rows,
