@@ -9,7 +9,7 @@
 //! - `pos_embed` is resized bicubically to the engine's token grid when it differs
 //!   (EVA02's pretraining table is 14x14);
 //! - shapes are flattened where the engine's layout is 2-D (`cls_token`, `pos_embed`,
-//!   `cached_prototypes`) and scalars become [1].
+//!   `cached_prototypes`) and scalars become \[1].
 //!
 //! Values keep the checkpoint's precision; the weight file stores f16-exact tensors as
 //! FP16 and derived ones (folded BN, a resized table) as F32 (see `Weights::save`).

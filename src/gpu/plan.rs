@@ -335,7 +335,7 @@ impl<'c> PlanBuilder<'c> {
         Ok(life)
     }
 
-    /// Drops dead dispatches ([`Self::prune`]), allocates the arena, compiles the
+    /// Drops dead dispatches (`Self::prune`), allocates the arena, compiles the
     /// pipelines and creates every bind group.
     pub fn finish(mut self) -> Result<Plan> {
         // The graph as recorded is checked whole, dead dispatches included: a read before

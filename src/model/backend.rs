@@ -236,7 +236,7 @@ pub trait Backend {
     }
     /// The self-attention block `a` of `x` (see [`SelfAttn`]): the decoders' self-attention
     /// among their queries. The GPU plan runs few rows as one dispatch
-    /// ([`crate::ops::attn_rows`]); by default it runs as its parts ([`attention_apart`]).
+    /// ([`crate::ops::attn_rows`]); by default it runs as its parts (`attention_apart`).
     fn self_attention(&mut self, x: &Self::T, a: &SelfAttn<'_, Self::T>) -> Result<Self::T> {
         attention_apart(self, x, a)
     }

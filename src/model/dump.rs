@@ -34,7 +34,7 @@ pub fn write(path: &Path, tensors: &BTreeMap<String, HostTensor>) -> Result<()> 
     crate::io::write_atomic(path, &bytes)
 }
 
-/// Reads a dump written by [`write`] (or any safetensors file of float32 tensors).
+/// Reads a dump written by [`write()`] (or any safetensors file of float32 tensors).
 pub fn read(path: &Path) -> Result<BTreeMap<String, HostTensor>> {
     let what =
         |e: &dyn std::fmt::Display| Error::Config(format!("dump: reading {}: {e}", path.display()));

@@ -50,7 +50,7 @@ pub enum Kernel {
     /// `Tiled`, with the reads that a row of 8 invocations shares (Q, and S and P) going
     /// once per 8-wide subgroup and broadcast (`shaders/rows8_broadcast.wgsl`), which
     /// `Auto` takes instead of `Tiled` where subgroups are exactly 8 wide
-    /// ([`gemm::shares_rows8`](super::gemm::shares_rows8)).
+    /// (`gemm::shares_rows8`).
     TiledBroadcast,
     Split,
     /// Flash attention on cooperative matrices (`shaders/attention_coop.wgsl`): CS

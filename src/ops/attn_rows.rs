@@ -11,7 +11,7 @@
 //!
 //! Shapes: `x`, `pos`, `pre.residual` and `y`: [M, W], M <= [`gemm::SKINNY_ROWS`], all M
 //! rows in one workgroup (they attend to each other); `qkv`: [3, W, W] (q, k, v stacked,
-//! Linear layout), its bias [3, W]; `out` and `pre.w`: [W, W], biases [W]; `ffn.fc1`
+//! Linear layout), its bias [3, W]; `out` and `pre.w`: [W, W], biases \[W]; `ffn.fc1`
 //! [F, W], `ffn.fc2` [W, F]; weights of one dtype.
 //! q, k, v and the attention's output are rounded to [`AttnRows::inner`], u, z and the
 //! FFN's hidden rows to `y`'s dtype ([`AttnRows::out`]), as the dispatches they replace

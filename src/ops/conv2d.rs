@@ -1,6 +1,6 @@
 //! 2-D convolution as an implicit GEMM (no im2col buffer), batch 1.
 //!
-//! - `x`: [Cin, H, W]. `w`: [Cout, Cin, kh, kw] (PyTorch's layout). `bias`: [Cout].
+//! - `x`: [Cin, H, W]. `w`: [Cout, Cin, kh, kw] (PyTorch's layout). `bias`: \[Cout].
 //! - Output: [Cout, Ho, Wo], or token-major [Ho*Wo, Cout] with `out_tokens` (the patch
 //!   embedding feeds a transformer). `Ho = (H + 2 pad - kh) / stride + 1`.
 //! - Dtypes: `x`, `w` and `bias` share one; the output (and residual) is `x`'s or f32.

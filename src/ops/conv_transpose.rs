@@ -2,7 +2,7 @@
 //! patch_expand), batch 1, as a GEMM scattered into the upsampled output.
 //!
 //! - `x`: [Cin, H, W]. `w`: [Cin, Cout, s, s] (PyTorch's ConvTranspose2d layout).
-//! - `bias`: [Cout]. Output: [Cout, H*s, W*s].
+//! - `bias`: \[Cout]. Output: [Cout, H*s, W*s].
 
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};

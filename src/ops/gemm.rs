@@ -50,7 +50,7 @@ impl Variant {
     }
 
     /// The tiled core for this context: `TiledBroadcast` where subgroups are exactly 8
-    /// wide ([`shares_rows8`]), else `Tiled`.
+    /// wide (`shares_rows8`), else `Tiled`.
     pub fn tiled(ctx: &GpuContext) -> Variant {
         match shares_rows8(ctx) {
             true => Variant::TiledBroadcast,

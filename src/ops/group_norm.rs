@@ -1,6 +1,6 @@
 //! Group normalisation of a [C, H, W] map (GroupNorm(32) in the pixel decoder), with an
 //! optional fused activation (the FPN's GN + ReLU).
-//! - `x`: [C, H, W]. `gamma`, `beta`: [C]. C must divide by `groups`.
+//! - `x`: [C, H, W]. `gamma`, `beta`: \[C]. C must divide by `groups`.
 //! - Statistics in f32 over each group's C/G channels and all pixels.
 //! - One workgroup per group (`shaders/group_norm.wgsl`), reading four elements at a
 //!   time ([`Reads`], `shaders/group_norm_vec4.wgsl`) where H W is a multiple of 4 and

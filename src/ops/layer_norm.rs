@@ -1,5 +1,5 @@
 //! Layer normalisation over the last axis.
-//! - `x`: [..., dim], f16 or f32. `gamma`, `beta`: [dim]. Output: `x`'s shape, f16 or
+//! - `x`: [..., dim], f16 or f32. `gamma`, `beta`: \[dim]. Output: `x`'s shape, f16 or
 //!   f32 (`out`, default `x`'s dtype).
 //! - Statistics in f32; eps from the config (EVA02 uses 1e-6, PyTorch's default 1e-5).
 //! - [`swiglu_layer_norm`] normalises `silu(x) * gate` (x and gate of one shape and
@@ -10,7 +10,7 @@
 //!   time ([`Reads`], `shaders/layer_norm_vec4.wgsl`) where dim is a multiple of 4 and
 //!   the tensors start 16-byte aligned, with the same statistics and outputs.
 //! - [`swiglu_layer_norm`] on `Subgroup` holds each row in workgroup memory where a
-//!   workgroup's rows fit ([`hold`], `shaders/layer_norm_held.wgsl`): x and the gate are
+//!   workgroup's rows fit (`hold`, `shaders/layer_norm_held.wgsl`): x and the gate are
 //!   read and silu computed once, not three times, with the same output bits.
 
 use super::reads::Reads;

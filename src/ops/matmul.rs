@@ -5,7 +5,7 @@
 //! - `a`: [..., M, K]; the leading dims are the batch.
 //! - `b`: [K, N] shared by every batch, or [batch, K, N]; with `trans_b`, [N, K] or
 //!   [batch, N, K] (PyTorch's Linear weight layout).
-//! - `bias`: [N]. `residual`: the output's shape. Output: [..., M, N].
+//! - `bias`: \[N]. `residual`: the output's shape. Output: [..., M, N].
 
 use super::activation::Activation;
 use super::gemm::{self, Epilogue, Variant};

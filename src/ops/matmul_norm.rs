@@ -19,7 +19,7 @@ pub const STATS_COLS: usize = 64;
 /// (`shaders/matmul_norm.wgsl`, weights at bindings 11 and 12), so that the norm's
 /// output never goes to memory: `layer_norm(A)`, or with `gate` (A's shape)
 /// `layer_norm(silu(A) * gate)`, as [`crate::ops::layer_norm::layer_norm_ref`] and
-/// [`crate::ops::layer_norm::swiglu_layer_norm`] compute them. `gamma`, `beta`: [K], one
+/// [`crate::ops::layer_norm::swiglu_layer_norm`] compute them. `gamma`, `beta`: \[K], one
 /// dtype. Without `partials`, every workgroup computes its own rows' statistics
 /// (`matmul_norm_rows.wgsl`): the rows are read twice more per 64 (or 16) output columns,
 /// against the norm's one write and one read of them. With `partials` (no `gate`), they
@@ -61,7 +61,7 @@ pub fn norm_pays(m: usize) -> bool {
 /// post-norm block's residual branch and its norm as one dispatch
 /// (`shaders/matmul_rows_norm.wgsl`, weights at bindings 11 and 12). Its own kernel
 /// computes whole rows a workgroup instead of the GEMM core's tiles, so it is for few rows
-/// ([`out_norm_fits`]); `gamma`, `beta`: [N], one dtype.
+/// ([`out_norm_fits`]); `gamma`, `beta`: \[N], one dtype.
 #[derive(Clone, Copy, Debug)]
 pub struct OutNorm {
     pub gamma: TensorId,

@@ -4,7 +4,7 @@
 //!
 //! `y = norm_out(act_L(... act_1(norm_in(x) @ W_1^T + b_1) ...) + residual)`:
 //! - `x`: [M, K], M <= [`gemm::SKINNY_ROWS`]; `W_l`: [N_l, N_(l-1)] (Linear layout), `b_l`
-//!   [N_l]; `residual` and `y`: [M, N_L] of the output dtype ([`RowMlp::out`]).
+//!   \[N_l]; `residual` and `y`: [M, N_L] of the output dtype ([`RowMlp::out`]).
 //! - Hidden layers are rounded to the output dtype, as each layer's own output would be.
 //! - `norm_in` over x's rows (not rounded), or `norm_out` over y's (from f32): each
 //!   optional, not both; their weights of the weights' dtype.

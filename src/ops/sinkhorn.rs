@@ -12,7 +12,7 @@
 //! `log(K v + 1e-8)` is a logsumexp with the extra term `log(1e-8)`, so the log form is the
 //! same computation while staying finite where `K` underflows. mu is uniform (1/N).
 //! - `cost`: [N, M] f32 (M <= 8; OT-Drive has M = 2 text anchors), or [B, N, M]: B
-//!   problems sharing `nu` (OT's RGB and normal branches), one workgroup each. `nu`: [M]
+//!   problems sharing `nu` (OT's RGB and normal branches), one workgroup each. `nu`: \[M]
 //!   f32.
 //! - Outputs: `plan` of `cost`'s shape, f32, row-normalised; `state` [(B,) N + M + 1]
 //!   f32 holding each problem's `log u`, `log v` and the number of iterations run.

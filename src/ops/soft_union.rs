@@ -8,7 +8,7 @@
 //! nu  = normalise(sum_pixels softmax_k(l / T))   (+1e-8 in the sum, then +1e-6, renormalised)
 //! ```
 //! - `s_rgb`, `s_sne`: [N, K] f32 score maps (pixels by classes), K <= 8; or both in one
-//!   [2K, N] ([`soft_union_maps`]: RGB's K class maps, then the normals'). Output: [K]
+//!   [2K, N] ([`soft_union_maps`]: RGB's K class maps, then the normals'). Output: \[K]
 //!   f32.
 
 use super::layout::transpose_ref;
