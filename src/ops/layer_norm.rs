@@ -203,7 +203,6 @@ fn record(
         gate_bind.clone(),
     ];
     let kernel = kernel.resolve(pb.ctx(), "layer_norm")?;
-    let mut groups = kernel.groups(pb.ctx(), rows);
     let t = pb.dtype(x);
     // The gated norm holds its rows where they fit, as each pass would compute silu
     // again: at 1025x2048 it went from 56.6 to 49.6 ms on Mesa 22.3's lavapipe and from
@@ -223,16 +222,13 @@ fn record(
             }),
         _ => Take::Read(Reads::Single),
     };
-    match take {
-        Take::Held(h) => {
-            let per = (h.wg / pb.ctx().info.subgroup_max_size).max(1);
-            groups = crate::gpu::grid_1d(pb.ctx(), (rows as u32).div_ceil(per));
-        }
+    let groups = match take {
+        Take::Held(h) => super::subgroup_rows_grid(pb.ctx(), rows, h.wg),
+        Take::Read(_) => kernel.groups(pb.ctx(), rows),
+    };
+    if matches!(take, Take::Read(r) if r != Reads::Single) {
         // x, the gate and y again, as the output pass reads and writes them four at a time.
-        Take::Read(r) if r != Reads::Single => {
-            binds.extend([Bind::Read(x), gate_bind, Bind::Write(y)]);
-        }
-        Take::Read(_) => {}
+        binds.extend([Bind::Read(x), gate_bind, Bind::Write(y)]);
     }
     let src = source(kernel, gate.is_some(), (t, pb.dtype(gamma), ty), take);
     pb.dispatch(&label, src, binds, groups)?;

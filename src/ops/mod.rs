@@ -89,15 +89,11 @@ impl RowKernel {
         }
     }
 
-    /// The grid for `rows` rows: one workgroup each, or, for `Subgroup`, enough for one
-    /// row per subgroup at the largest subgroup size the adapter may pick (surplus
-    /// subgroups write nothing).
+    /// The grid for `rows` rows: one workgroup each, or, for `Subgroup`, one row per
+    /// subgroup in workgroups of [`SUBGROUP_ROWS_WG`] ([`subgroup_rows_grid`]).
     pub(crate) fn groups(self, ctx: &crate::gpu::GpuContext, rows: usize) -> [u32; 3] {
         match self {
-            RowKernel::Subgroup => {
-                let sg = ctx.info.subgroup_max_size.clamp(1, SUBGROUP_ROWS_WG);
-                crate::gpu::grid_1d(ctx, (rows as u32).div_ceil(SUBGROUP_ROWS_WG / sg))
-            }
+            RowKernel::Subgroup => subgroup_rows_grid(ctx, rows, SUBGROUP_ROWS_WG),
             _ => crate::gpu::grid_1d(ctx, rows as u32),
         }
     }
@@ -111,6 +107,13 @@ impl RowKernel {
         }
         k
     }
+}
+
+/// The grid for `rows` rows, one per subgroup, in workgroups of `wg` invocations: enough
+/// at the largest subgroup size the adapter may pick (surplus subgroups write nothing).
+pub(crate) fn subgroup_rows_grid(ctx: &crate::gpu::GpuContext, rows: usize, wg: u32) -> [u32; 3] {
+    let sg = ctx.info.subgroup_max_size.clamp(1, wg);
+    crate::gpu::grid_1d(ctx, (rows as u32).div_ceil(wg / sg))
 }
 
 /// Workgroup sum and max over 256 invocations (`shaders/reduce.wgsl`), a part that
