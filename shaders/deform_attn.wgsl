@@ -1,7 +1,8 @@
 // Multi-scale deformable attention (Deformable DETR), sampling as
 // grid_sample(bilinear, padding zeros, align_corners=False).
-// Defines: HEAD_DIM (a multiple of 4), T (value/offset/logit/output type).
-// One invocation per (query, head):
+// Defines: HEAD_DIM (a multiple of 4), T (value/offset/logit/output type), LANES (the
+// invocations of one query and head, dividing HEAD_DIM / 4).
+// LANES invocations per (query, head), lane l summing channel quads l, l + LANES, ...:
 //   w_j  = softmax_j(logits[q, h, j]) over j = level * points + point
 //   loc  = ref[q] + offsets[q, h, level, point] / (W_l, H_l)
 //   out[q, h] = sum_j w_j * bilinear(value_l[:, h], loc * (W_l, H_l) - 0.5)
@@ -12,6 +13,8 @@
 
 const MAX_LEVELS: u32 = 4u;
 const VEC: u32 = HEAD_DIM / 4u;
+// Channel quads per invocation.
+const PER: u32 = VEC / LANES;
 
 struct Params {
     nq: u32,      // queries
@@ -36,11 +39,12 @@ struct Params {
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
         @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 64u + lid;
-    if (i >= p.nq * p.heads) {
+    if (i >= p.nq * p.heads * LANES) {
         return;
     }
-    let q = i / p.heads;
-    let h = i % p.heads;
+    let lane = i % LANES;
+    let q = i / LANES / p.heads;
+    let h = i / LANES % p.heads;
     let lp = p.levels * p.points;
     let lbase = p.lg.y + q * p.lg.x + h * lp;
     let obase = p.off.y + q * p.off.x + h * lp * 2u;
@@ -53,10 +57,11 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         den += exp(f32(logits[lbase + j]) - mx);
     }
     let row_len = p.heads * HEAD_DIM;
-    let col = h * HEAD_DIM;
+    // This lane's first channel: its quads are LANES apart.
+    let col = h * HEAD_DIM + 4u * lane;
     let rx = refs[2u * q];
     let ry = refs[2u * q + 1u];
-    var acc: array<vec4<f32>, VEC>;
+    var acc: array<vec4<f32>, PER>;
     for (var l = 0u; l < p.levels; l++) {
         let hl = p.lvl[l].x;
         let wl = p.lvl[l].y;
@@ -85,14 +90,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                 let wy = select(1.0 - fy, fy, (c >> 1u) == 1u);
                 let base = (start + u32(cy) * wl + u32(cx)) * row_len + col;
                 let wgt = a * wx * wy;
-                for (var v = 0u; v < VEC; v++) {
-                    acc[v] += wgt * load4(base + 4u * v);
+                for (var v = 0u; v < PER; v++) {
+                    acc[v] += wgt * load4(base + 4u * LANES * v);
                 }
             }
         }
     }
     let ob = q * row_len + col;
-    for (var v = 0u; v < VEC; v++) {
-        store4(ob + 4u * v, acc[v]);
+    for (var v = 0u; v < PER; v++) {
+        store4(ob + 4u * LANES * v, acc[v]);
     }
 }

@@ -5,7 +5,7 @@ use super::inputs::{input, mm, stream, weight};
 use otdrive::gpu::{PlanBuilder, TensorId};
 use otdrive::ops::activation::Activation;
 use otdrive::ops::attention::{attention, Attention, Kernel};
-use otdrive::ops::deform_attn::{deform_attn, reference_points, DeformAttn};
+use otdrive::ops::deform_attn::{deform_attn_with, reference_points, DeformAttn, Lanes};
 use otdrive::ops::elementwise::{binary, Binary};
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
@@ -64,6 +64,26 @@ pub(crate) fn stream_then_norm(pb: &mut PlanBuilder, r: &mut Rng, partials: bool
         (h, Prologue::None)
     };
     linear_planes(pb, h, prologue, w12, None, DType::F32, v, None).unwrap()[1]
+}
+
+/// The deformable attention cases' bytes: value, offsets, logits and output in f16, refs.
+const DEFORM_BYTES: f64 = 5376.0 * (2.0 * (256.0 + 192.0 + 96.0 + 256.0) + 4.0 * 2.0);
+
+/// The pixel decoder's deformable attention on `lanes` (see the cases).
+fn pixel_decoder_deform(pb: &mut PlanBuilder, r: &mut Rng, lanes: Lanes) -> TensorId {
+    let levels = vec![(16, 16), (32, 32), (64, 64)];
+    let geometry = DeformAttn {
+        heads: 8,
+        points: 4,
+        levels: levels.clone(),
+    };
+    let value = input(pb, &[5376, 256]);
+    let offsets = r.tensor(&[5376, 192], 2.0, F16);
+    let offsets = pb.constant("offsets", &offsets, F16);
+    let logits = r.tensor(&[5376, 96], 1.0, F16);
+    let logits = pb.constant("logits", &logits, F16);
+    let refs = pb.constant("refs", &reference_points(&levels), DType::F32);
+    deform_attn_with(pb, [value, offsets, logits, refs], &geometry, lanes).unwrap()
 }
 
 /// EVA02's self-attention: 1025 tokens, 12 heads of 64.
@@ -229,27 +249,21 @@ pub(crate) fn cases() -> Vec<Case> {
         },
         // The pixel decoder's: 5376 queries on 3 levels, 8 heads x 32, 4 points, offsets
         // of a few pixels around each query's own pixel. Bytes: every input and the
-        // output once (the bilinear reads of value hit each row several times).
+        // output once (the bilinear reads of value hit each row several times), on each
+        // lane count.
         Case {
             name: "deform_attn",
             shape: "5376q, 8x32, 3 levels x 4",
             flops: 0.0,
-            bytes: 5376.0 * (2.0 * (256.0 + 192.0 + 96.0 + 256.0) + 4.0 * 2.0),
-            build: |pb, r| {
-                let levels = vec![(16, 16), (32, 32), (64, 64)];
-                let geometry = DeformAttn {
-                    heads: 8,
-                    points: 4,
-                    levels: levels.clone(),
-                };
-                let value = input(pb, &[5376, 256]);
-                let offsets = r.tensor(&[5376, 192], 2.0, F16);
-                let offsets = pb.constant("offsets", &offsets, F16);
-                let logits = r.tensor(&[5376, 96], 1.0, F16);
-                let logits = pb.constant("logits", &logits, F16);
-                let refs = pb.constant("refs", &reference_points(&levels), DType::F32);
-                deform_attn(pb, value, offsets, logits, refs, &geometry).unwrap()
-            },
+            bytes: DEFORM_BYTES,
+            build: |pb, r| pixel_decoder_deform(pb, r, Lanes::One),
+        },
+        Case {
+            name: "deform_attn quads",
+            shape: "5376q, 8x32, 3 levels x 4",
+            flops: 0.0,
+            bytes: DEFORM_BYTES,
+            build: |pb, r| pixel_decoder_deform(pb, r, Lanes::Quads),
         },
         Case {
             name: "layer_norm workgroup",

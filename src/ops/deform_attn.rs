@@ -16,10 +16,10 @@
 //! Sampling location `ref + offset / (W_l, H_l)`, read like `grid_sample(bilinear, zeros,
 //! align_corners=False)`: pixel `loc * (W_l, H_l) - 0.5`, corners outside the map are 0.
 //!
-//! One invocation per query and head (`shaders/deform_attn.wgsl`). `value` is read and
-//! the output written four channels at a time where both start 16-byte aligned
-//! (`deform_attn_vec4.wgsl`, with the [`Reads`] of the adapter), else element by element
-//! (`deform_attn_scalar.wgsl`).
+//! One invocation per query and head, or one per four channels of them ([`Lanes`];
+//! `shaders/deform_attn.wgsl`). `value` is read and the output written four channels at
+//! a time where both start 16-byte aligned (`deform_attn_vec4.wgsl`, with the [`Reads`]
+//! of the adapter), else element by element (`deform_attn_scalar.wgsl`).
 
 use super::reads::Reads;
 use super::rows::for_each_row;
@@ -33,8 +33,37 @@ const VEC4: &str = include_str!("../../shaders/deform_attn_vec4.wgsl");
 
 /// Most levels the kernel takes.
 pub const MAX_LEVELS: usize = 4;
-/// Invocations per workgroup (one per query and head).
+/// Invocations per workgroup.
 const WG: u32 = 64;
+
+/// How many invocations share one query and head.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Lanes {
+    /// One sums all head_dim channels: the default, twice as fast as `Quads` on both
+    /// lavapipes, where the repeated work costs more than the reads (the pixel
+    /// decoder's 5376 queries, 8 heads of 32: Mesa 22.3 160-165 ms against 270-312,
+    /// Mesa 26 66-76 against 133-134; `cargo bench --bench kernels -- deform`).
+    #[default]
+    One,
+    /// One per four channels: neighbouring invocations read neighbouring channels of
+    /// each sampled row, as GPUs coalesce reads, and each repeats the softmax and the
+    /// sampling locations. Unmeasured on a GPU: the micro-benchmark's `deform_attn
+    /// quads` case times it beside `One`.
+    Quads,
+}
+
+impl Lanes {
+    /// Both, for the tests.
+    pub const ALL: [Lanes; 2] = [Lanes::One, Lanes::Quads];
+
+    /// Invocations per query and head at `head_dim`.
+    fn count(self, head_dim: usize) -> usize {
+        match self {
+            Lanes::One => 1,
+            Lanes::Quads => head_dim / 4,
+        }
+    }
+}
 
 /// The geometry of one deformable attention.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -136,12 +165,13 @@ impl DeformAttn {
     }
 }
 
-fn source(head_dim: usize, t: DType, reads: Reads) -> ShaderSource {
+fn source(head_dim: usize, t: DType, reads: Reads, lanes: Lanes) -> ShaderSource {
     match reads.part() {
         Some(part) => ShaderSource::new("deform_attn", "main", &[SHADER, part, VEC4]),
         None => ShaderSource::new("deform_attn", "main", &[SHADER, SCALAR]),
     }
     .u32("HEAD_DIM", head_dim as u32)
+    .u32("LANES", lanes.count(head_dim) as u32)
     .alias("T", t.wgsl())
 }
 
@@ -150,7 +180,9 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     let mut v = Vec::new();
     for d in [16, 32, 64] {
         for t in [DType::F16, DType::F32] {
-            v.extend(Reads::choices(t).iter().map(|&r| source(d, t, r)));
+            for lanes in Lanes::ALL {
+                v.extend(Reads::choices(t).iter().map(|&r| source(d, t, r, lanes)));
+            }
         }
     }
     v
@@ -165,17 +197,22 @@ pub fn deform_attn(
     refs: TensorId,
     opt: &DeformAttn,
 ) -> Result<TensorId> {
+    let ids = [value, offsets, logits, refs];
+    deform_attn_with(pb, ids, opt, Lanes::default())
+}
+
+/// [`deform_attn`] on `lanes` invocations per query and head.
+pub fn deform_attn_with(
+    pb: &mut PlanBuilder,
+    [value, offsets, logits, refs]: [TensorId; 4],
+    opt: &DeformAttn,
+    lanes: Lanes,
+) -> Result<TensorId> {
     let (so, sl) = (pb.shape(offsets).to_vec(), pb.shape(logits).to_vec());
     let (nq, head_dim) = opt.check(pb.shape(value), &so, &sl, pb.shape(refs))?;
     let rows = [(so[1], 0), (sl[1], 0)];
-    record(
-        pb,
-        [value, offsets, logits, refs],
-        (nq, head_dim),
-        rows,
-        opt,
-        None,
-    )
+    let ids = [value, offsets, logits, refs];
+    record(pb, ids, (nq, head_dim), rows, opt, (None, lanes))
 }
 
 /// [`deform_attn`] reading the offsets and logits from one `packed` [Nq, heads * L * P *
@@ -195,19 +232,20 @@ pub fn deform_attn_packed(
         (nq, head_dim),
         rows,
         opt,
-        None,
+        (None, Lanes::default()),
     )
 }
 
-/// [`deform_attn`] of (Nq, head_dim) with `reads` (`None`: [`Reads::pick`]'s), each
-/// query's offsets and logits at `rows` (the row stride and first element of each).
+/// [`deform_attn`] of (Nq, head_dim) with `reads` (`None`: [`Reads::pick`]'s) on
+/// `lanes`, each query's offsets and logits at `rows` (the
+/// row stride and first element of each).
 fn record(
     pb: &mut PlanBuilder,
     [value, offsets, logits, refs]: [TensorId; 4],
     (nq, head_dim): (usize, usize),
     rows: [(usize, usize); 2],
     opt: &DeformAttn,
-    reads: Option<Reads>,
+    (reads, lanes): (Option<Reads>, Lanes),
 ) -> Result<TensorId> {
     let t = pb.dtype(value);
     if pb.dtype(offsets) != t || pb.dtype(logits) != t || pb.dtype(refs) != DType::F32 {
@@ -242,9 +280,10 @@ fn record(
         Bind::Read(refs),
         Bind::Write(out),
     ];
-    let groups = grid_1d(pb.ctx(), ((nq * opt.heads) as u32).div_ceil(WG));
+    let invocations = nq * opt.heads * lanes.count(head_dim);
+    let groups = grid_1d(pb.ctx(), (invocations as u32).div_ceil(WG));
     let reads = reads.unwrap_or_else(|| Reads::pick(pb, t, head_dim, &[value, out]));
-    pb.dispatch(&label, source(head_dim, t, reads), binds, groups)?;
+    pb.dispatch(&label, source(head_dim, t, reads, lanes), binds, groups)?;
     Ok(out)
 }
 

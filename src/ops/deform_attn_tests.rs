@@ -1,5 +1,5 @@
 use super::*;
-use crate::testing::{assert_close, gpu, json_f32s, run_plan, seed, Rng};
+use crate::testing::{assert_close, assert_same_bits, gpu, json_f32s, run_plan, seed, Rng};
 
 /// Random inputs for `opt` with `nq` queries; offsets of `spread` pixels push some
 /// sampling points outside their maps.
@@ -15,8 +15,8 @@ fn inputs(opt: &DeformAttn, nq: usize, head_dim: usize, spread: f32, t: DType) -
     ]
 }
 
-/// `reads`: how the value is read (`None`: the adapter's choice).
-fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, reads: Option<Reads>) -> HostTensor {
+/// `kernel`: how the value is read, and how many lanes share a query and head.
+fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, kernel: (Reads, Lanes)) -> HostTensor {
     let mut pb = PlanBuilder::new(gpu());
     let ids = [
         pb.input("value", &x[0].shape, t),
@@ -27,11 +27,17 @@ fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, reads: Option<Reads>
     let (so, sl) = (&x[1].shape, &x[2].shape);
     let dims = opt.check(&x[0].shape, so, sl, &x[3].shape).unwrap();
     let rows = [(so[1], 0), (sl[1], 0)];
-    let out = record(&mut pb, ids, dims, rows, opt, reads).unwrap();
+    let out = record(&mut pb, ids, dims, rows, opt, (Some(kernel.0), kernel.1)).unwrap();
     pb.keep(out);
     let plan = pb.finish().unwrap();
     let feed: Vec<(TensorId, &HostTensor)> = ids.iter().copied().zip(x.iter()).collect();
     run_plan(&plan, &feed, out)
+}
+
+/// Every read of `t` on every lane count.
+fn kernels(t: DType) -> Vec<(Reads, Lanes)> {
+    let reads = Reads::choices(t).iter();
+    reads.flat_map(|&r| Lanes::ALL.map(|l| (r, l))).collect()
 }
 
 /// Each query's offsets then its logits, one row: the packed layout.
@@ -99,11 +105,11 @@ fn cpu_reference_matches_torch_grid_sample_fixture() {
     let got = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
     // Both f32; the sums run in a different order.
     assert_close("deform_attn_ref vs torch", &got, &want, 1e-5, 1e-5);
-    // The GPU kernel in f32 on the same fixture, with each of its reads.
-    for &r in Reads::choices(DType::F32) {
-        let gpu_out = run_gpu(&opt, &x, DType::F32, Some(r));
+    // The GPU kernel in f32 on the same fixture, with each of its reads and lanes.
+    for k in kernels(DType::F32) {
+        let gpu_out = run_gpu(&opt, &x, DType::F32, k);
         assert_close(
-            &format!("deform_attn gpu f32 {r:?} vs torch"),
+            &format!("deform_attn gpu f32 {k:?} vs torch"),
             &gpu_out,
             &want,
             1e-5,
@@ -141,16 +147,18 @@ fn matches_reference_at_the_pixel_decoders_shapes() {
         let nq = nq.unwrap_or(opt.values());
         let x = inputs(&opt, nq, head_dim, 4.0, DType::F16);
         let want = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
-        for &r in Reads::choices(DType::F16) {
-            let got = run_gpu(&opt, &x, DType::F16, Some(r));
+        let mut one = None;
+        for k in kernels(DType::F16) {
+            let got = run_gpu(&opt, &x, DType::F16, k);
             // f16 output of an f32 sum of a dozen f16 terms.
-            assert_close(
-                &format!("deform_attn {:?} {r:?}", opt.levels),
-                &got,
-                &want,
-                2e-3,
-                1e-2,
-            );
+            let what = format!("deform_attn {:?} {k:?}", opt.levels);
+            assert_close(&what, &got, &want, 2e-3, 1e-2);
+            // Every lane count sums each channel's terms in the same order, so the
+            // outputs agree bit for bit with one lane's of the same read.
+            match k.1 {
+                Lanes::One => one = Some(got),
+                _ => assert_same_bits(&what, &got, one.as_ref().unwrap()),
+            }
         }
         // The same inputs packed into one [Nq, 3 heads L P] (the pixel decoder's layout):
         // the same kernel at other strides, so the same bound; unpacking is exact.
@@ -175,10 +183,10 @@ fn points_far_outside_every_map_give_zero() {
         for v in x[1].data.iter_mut() {
             *v = 1e4 * v.signum();
         }
-        for &r in Reads::choices(t) {
-            let got = run_gpu(&opt, &x, t, Some(r));
+        for k in kernels(t) {
+            let got = run_gpu(&opt, &x, t, k);
             let zero = got.data.iter().all(|&v| v == 0.0);
-            assert!(zero, "{t:?} {r:?}: {:?}", &got.data[..8]);
+            assert!(zero, "{t:?} {k:?}: {:?}", &got.data[..8]);
         }
     }
 }
