@@ -183,9 +183,12 @@ fn run(a: &Args) -> Result<()> {
     for _ in 0..warmup {
         engine.run(&frame)?;
     }
-    // Host cost of a frame: uploads plus encoding, without waiting on the GPU.
-    let mut encode_ms = Vec::new();
-    for _ in 0..5 {
+    // Host cost of a frame's encode: recording every dispatch into a command buffer and
+    // freeing it, without waiting on the GPU. The median of ENCODES: of 5, it moved by
+    // half between runs of one build on lavapipe (0.41 to 0.61 ms), where 300 did not.
+    const ENCODES: usize = 101;
+    let mut encode_ms = Vec::with_capacity(ENCODES);
+    for _ in 0..ENCODES {
         let t = Instant::now();
         engine.model.plan.encode_only(&ctx)?;
         encode_ms.push(t.elapsed().as_secs_f64() * 1e3);
@@ -337,7 +340,8 @@ fn run(a: &Args) -> Result<()> {
         frame_gflops / gemm.gflops
     );
     println!(
-        "host encode per frame: {:.2} ms (recording the commands; uploads are in the frame time)",
+        "host encode per frame: {:.2} ms (median of {ENCODES}, recording the commands; uploads \
+         are in the frame time)",
         percentile(&encode_ms, 0.5)
     );
     if profile {
