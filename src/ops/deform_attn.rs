@@ -201,17 +201,18 @@ pub fn deform_attn(
     deform_attn_with(pb, ids, opt, Lanes::default())
 }
 
-/// [`deform_attn`] on `lanes` invocations per query and head.
+/// [`deform_attn`] of `[value, offsets, logits, refs]` on `lanes` invocations per query
+/// and head.
 pub fn deform_attn_with(
     pb: &mut PlanBuilder,
-    [value, offsets, logits, refs]: [TensorId; 4],
+    ids: [TensorId; 4],
     opt: &DeformAttn,
     lanes: Lanes,
 ) -> Result<TensorId> {
+    let [value, offsets, logits, refs] = ids;
     let (so, sl) = (pb.shape(offsets).to_vec(), pb.shape(logits).to_vec());
     let (nq, head_dim) = opt.check(pb.shape(value), &so, &sl, pb.shape(refs))?;
     let rows = [(so[1], 0), (sl[1], 0)];
-    let ids = [value, offsets, logits, refs];
     record(pb, ids, (nq, head_dim), rows, opt, (None, lanes))
 }
 
@@ -237,8 +238,8 @@ pub fn deform_attn_packed(
 }
 
 /// [`deform_attn`] of (Nq, head_dim) with `reads` (`None`: [`Reads::pick`]'s) on
-/// `lanes`, each query's offsets and logits at `rows` (the
-/// row stride and first element of each).
+/// `lanes`, each query's offsets and logits at `rows` (the row stride and first element
+/// of each).
 fn record(
     pb: &mut PlanBuilder,
     [value, offsets, logits, refs]: [TensorId; 4],
