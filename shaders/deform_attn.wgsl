@@ -43,8 +43,9 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         return;
     }
     let lane = i % LANES;
-    let q = i / LANES / p.heads;
-    let h = i / LANES % p.heads;
+    let qh = i / LANES;
+    let q = qh / p.heads;
+    let h = qh % p.heads;
     let lp = p.levels * p.points;
     let lbase = p.lg.y + q * p.lg.x + h * lp;
     let obase = p.off.y + q * p.off.x + h * lp * 2u;

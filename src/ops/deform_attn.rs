@@ -53,7 +53,7 @@ pub enum Lanes {
 }
 
 impl Lanes {
-    /// Both, for the tests.
+    /// Both, for shader validation and the tests.
     pub const ALL: [Lanes; 2] = [Lanes::One, Lanes::Quads];
 
     /// Invocations per query and head at `head_dim`.
