@@ -19,6 +19,10 @@ pub enum BindKind {
     Write,
     /// `var<uniform>`
     Uniform,
+    /// A `var<storage, read>` slot the variant never reads: left out of the layout and
+    /// the bind group, its declaration made module-private ([`super::shader::unbind`]),
+    /// so each dispatch binds and tracks one buffer fewer.
+    Unused,
 }
 
 /// A compiled pipeline and the bind group layout its dispatches use.
@@ -127,9 +131,18 @@ impl PipelineCache {
             return Ok(p.clone());
         }
         src.validate()?;
+        let unused: Vec<usize> = (0..kinds.len())
+            .filter(|&i| kinds[i] == BindKind::Unused)
+            .collect();
+        let text = super::shader::unbind(&src.render(), &unused).map_err(|message| {
+            crate::Error::Shader {
+                name: src.name.into(),
+                message,
+            }
+        })?;
         let disk = self.disk.as_ref();
         let pipeline = Arc::new(ctx.checked(&format!("compiling `{}`", src.name), || {
-            build(ctx, src, kinds, disk.map(|d| &d.cache))
+            build(ctx, src, text, kinds, disk.map(|d| &d.cache))
         })?);
         if let Some(d) = disk {
             d.fresh.fetch_add(1, Ordering::Relaxed);
@@ -152,33 +165,34 @@ impl PipelineCache {
     }
 }
 
+/// Compiles `text` (`src` rendered, unused slots unbound) with `kinds`' layout.
 fn build(
     ctx: &GpuContext,
     src: &ShaderSource,
+    text: String,
     kinds: &[BindKind],
     cache: Option<&wgpu::PipelineCache>,
 ) -> Pipeline {
     let entries: Vec<wgpu::BindGroupLayoutEntry> = kinds
         .iter()
         .enumerate()
-        .map(|(i, k)| wgpu::BindGroupLayoutEntry {
-            binding: i as u32,
-            visibility: wgpu::ShaderStages::COMPUTE,
-            ty: match k {
-                BindKind::Uniform => wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
+        .filter_map(|(i, k)| {
+            let ty = match k {
+                BindKind::Uniform => wgpu::BufferBindingType::Uniform,
+                BindKind::Read => wgpu::BufferBindingType::Storage { read_only: true },
+                BindKind::Write => wgpu::BufferBindingType::Storage { read_only: false },
+                BindKind::Unused => return None,
+            };
+            Some(wgpu::BindGroupLayoutEntry {
+                binding: i as u32,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty,
                     has_dynamic_offset: false,
                     min_binding_size: None,
                 },
-                BindKind::Read | BindKind::Write => wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Storage {
-                        read_only: *k == BindKind::Read,
-                    },
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
-                },
-            },
-            count: None,
+                count: None,
+            })
         })
         .collect();
     let device = &ctx.device;
@@ -191,7 +205,6 @@ fn build(
         bind_group_layouts: &[Some(&layout)],
         immediate_size: 0,
     });
-    let text = src.render();
     let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
         label: Some(src.name),
         source: wgpu::ShaderSource::Wgsl(text.into()),

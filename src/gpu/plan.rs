@@ -36,7 +36,8 @@ pub enum Bind {
     Write(TensorId),
     /// A uniform block of 32-bit words (u32, or f32 by `to_bits`), padded to 16 bytes.
     Params(Vec<u32>),
-    /// An optional input the variant does not read; a small placeholder is bound.
+    /// An optional input the variant does not read: nothing is bound
+    /// ([`BindKind::Unused`]).
     Unused,
 }
 
@@ -399,15 +400,9 @@ impl<'c> PlanBuilder<'c> {
                 });
             }
         }
-        let needs_placeholder = self
-            .pending
-            .iter()
-            .any(|p| p.binds.iter().any(|b| matches!(b, Bind::Unused)));
-        let placeholder =
-            needs_placeholder.then(|| ctx.create_buffer("unused binding", 16, TENSOR_USAGE));
         let mut steps = Vec::with_capacity(self.pending.len());
         for p in &self.pending {
-            steps.push(self.build_step(p, &tensors, placeholder.as_ref())?);
+            steps.push(self.build_step(p, &tensors)?);
         }
         // The pipelines are compiled now; keep any new ones in the on-disk cache. Best
         // effort: a cache that cannot be written costs the next start time only.
@@ -423,18 +418,14 @@ impl<'c> PlanBuilder<'c> {
         })
     }
 
-    fn build_step(
-        &self,
-        p: &Pending,
-        tensors: &[Option<GpuTensor>],
-        placeholder: Option<&wgpu::Buffer>,
-    ) -> Result<Step> {
+    fn build_step(&self, p: &Pending, tensors: &[Option<GpuTensor>]) -> Result<Step> {
         let ctx = self.ctx;
         let kinds: Vec<BindKind> = p
             .binds
             .iter()
             .map(|b| match b {
-                Bind::Read(_) | Bind::Unused => BindKind::Read,
+                Bind::Read(_) => BindKind::Read,
+                Bind::Unused => BindKind::Unused,
                 Bind::Write(_) => BindKind::Write,
                 Bind::Params(_) => BindKind::Uniform,
             })
@@ -471,14 +462,12 @@ impl<'c> PlanBuilder<'c> {
                         size: NonZeroU64::new(t.bytes()),
                     })
                 }
-                // Both were created above for exactly these cases.
+                // Created above for exactly this case.
                 Bind::Params(_) => uniforms[i]
                     .as_ref()
                     .expect("uniform made above")
                     .as_entire_binding(),
-                Bind::Unused => placeholder
-                    .expect("placeholder made above")
-                    .as_entire_binding(),
+                Bind::Unused => continue,
             };
             entries.push(wgpu::BindGroupEntry {
                 binding: i as u32,

@@ -116,3 +116,94 @@ impl ShaderSource {
         Ok(())
     }
 }
+
+/// `text` with the declarations of the read-only storage bindings `slots` (of group 0)
+/// turned into module-private one-element arrays:
+/// `@group(0) @binding(3) var<storage, read> bias: array<TB>;` becomes
+/// `var<private> bias: array<TB, 1>;`. A variant's references to an input it never
+/// reads (behind a `const` that is false) still compile, and the slot needs no buffer.
+/// A slot may be declared nowhere (a gap a variant leaves); one declared twice, or
+/// other than on a line of its own, is an error.
+pub fn unbind(text: &str, slots: &[usize]) -> std::result::Result<String, String> {
+    if slots.is_empty() {
+        return Ok(text.to_string());
+    }
+    let mut found = vec![0usize; slots.len()];
+    let mut out = String::with_capacity(text.len());
+    let prefixes: Vec<String> = slots
+        .iter()
+        .map(|s| format!("@group(0) @binding({s}) var<storage, read> "))
+        .collect();
+    for line in text.split_inclusive('\n') {
+        let Some(k) = prefixes.iter().position(|p| line.starts_with(p.as_str())) else {
+            out += line;
+            continue;
+        };
+        // `NAME: array<TYPE>` up to the `;`, then any comment.
+        let rest = &line[prefixes[k].len()..];
+        let (decl, tail) = rest
+            .split_once(';')
+            .ok_or_else(|| format!("binding {} is not declared on one line", slots[k]))?;
+        let Some(array) = decl.trim_end().strip_suffix('>') else {
+            return Err(format!("binding {} is not an array: `{decl}`", slots[k]));
+        };
+        out += &format!("var<private> {array}, 1>;{tail}");
+        found[k] += 1;
+    }
+    match slots.iter().zip(&found).find(|(_, &n)| n > 1) {
+        Some((s, n)) => Err(format!("binding {s} is declared {n} times")),
+        None => Ok(out),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const KERNEL: &str = "\
+@group(0) @binding(0) var<storage, read_write> y: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;  // [n / 4]
+@group(0) @binding(2) var<storage, read> bias: array<f32>;  // [n]
+const HAS_BIAS: bool = false;
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) g: vec3<u32>) {
+    var v = x[g.x / 4u][g.x % 4u];
+    if (HAS_BIAS) {
+        v += bias[g.x];
+    }
+    y[g.x] = v;
+}
+";
+
+    #[test]
+    fn an_unbound_slot_becomes_a_private_array_and_the_kernel_still_validates() {
+        let text = unbind(KERNEL, &[2]).unwrap();
+        assert!(text.contains("\nvar<private> bias: array<f32, 1>;  // [n]\n"));
+        assert!(!text.contains("@binding(2)"));
+        // The other declarations, a vec4 array among them, are untouched.
+        assert_eq!(text.lines().count(), KERNEL.lines().count());
+        assert!(text.contains("@binding(1) var<storage, read> x: array<vec4<f32>>;"));
+        let module = naga::front::wgsl::parse_str(&text).unwrap();
+        naga::valid::Validator::new(Default::default(), Default::default())
+            .validate(&module)
+            .unwrap();
+        // A nested element type keeps its closing brackets.
+        let vec4 = unbind(KERNEL, &[1]).unwrap();
+        assert!(vec4.contains("var<private> x: array<vec4<f32>, 1>;  // [n / 4]"));
+    }
+
+    #[test]
+    fn unbinding_leaves_undeclared_slots_and_refuses_what_it_cannot_rewrite() {
+        // Slot 7 is declared nowhere: a gap a variant leaves, nothing to rewrite.
+        assert_eq!(unbind(KERNEL, &[7]).unwrap(), KERNEL);
+        assert_eq!(unbind(KERNEL, &[]).unwrap(), KERNEL);
+        let twice = format!("{KERNEL}@group(0) @binding(2) var<storage, read> b2: array<f32>;\n");
+        assert!(unbind(&twice, &[2])
+            .unwrap_err()
+            .contains("declared 2 times"));
+        let scalar = "@group(0) @binding(3) var<storage, read> s: f32;\n";
+        assert!(unbind(scalar, &[3]).unwrap_err().contains("not an array"));
+        let split = "@group(0) @binding(3) var<storage, read> s:\n    array<f32>;\n";
+        assert!(unbind(split, &[3]).unwrap_err().contains("one line"));
+    }
+}

@@ -166,7 +166,7 @@ pub(crate) fn vec4_choices(v: Variant) -> &'static [bool] {
     }
 }
 
-/// The binding of an operand read four at a time: `t` where it is, else the placeholder
+/// The binding of an operand read four at a time: `t` where it is, else nothing bound
 /// (a vec4 array over a short tensor would be smaller than one element).
 pub(crate) fn vec4_bind(t: TensorId, vec4: bool) -> Bind {
     if vec4 {

@@ -97,7 +97,7 @@ fn more_binds(
         gemm::vec4_bind(a, vec4.0),
         gemm::vec4_bind(b, vec4.1),
     ];
-    // Binding `i` is `bind`, after placeholders for any unused ones before it.
+    // Binding `i` is `bind`, after `Unused` for any slots before it that go unused.
     let mut put = |i: usize, bind: Bind| {
         while binds.len() < i - 6 {
             binds.push(Bind::Unused);

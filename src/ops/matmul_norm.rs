@@ -36,8 +36,8 @@ pub struct RowNorm {
 }
 
 /// Whether a matmul can LayerNorm A in its prologue here: every core can, given the
-/// storage buffers its bindings 1 to 12 take (9 and 10, RoPE's, as placeholders where
-/// it does not rotate).
+/// storage buffers its bindings 1 to 12 take at most (fewer where slots go unused, as
+/// 9 and 10, RoPE's, where it does not rotate).
 pub fn norm_fits(ctx: &crate::gpu::GpuContext) -> bool {
     ctx.limits.max_storage_buffers_per_shader_stage >= 12
 }
