@@ -395,6 +395,12 @@ fn bench_prints_a_complete_report() {
             "{groups}: {sum} != {gflop}"
         );
     }
+    // The encode figure per dispatch is the frame's over the dispatches it counts: f64
+    // rounding only between the two.
+    let encode_ms = json["host_encode_ms"].as_f64().unwrap();
+    let per_dispatch = json["host_encode_us_per_dispatch"].as_f64().unwrap();
+    assert!(encode_ms > 0.0);
+    assert!((per_dispatch * dispatches as f64 - 1e3 * encode_ms).abs() <= 1e-9 * 1e3 * encode_ms);
     let probe = json["gemm_probe"]["gflops"].as_f64().unwrap();
     let effective = json["effective_gflops"].as_f64().unwrap();
     assert!(probe > 0.0 && effective > 0.0);

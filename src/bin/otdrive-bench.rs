@@ -287,6 +287,7 @@ fn run(a: &Args) -> Result<()> {
         "sequential_fps": pipelined.map(|(s, _)| frames as f64 / s),
         "pipelined_fps": pipelined.map(|(_, p)| frames as f64 / p),
         "host_encode_ms": percentile(&encode_ms, 0.5),
+        "host_encode_us_per_dispatch": 1e3 * percentile(&encode_ms, 0.5) / dispatches as f64,
         "stages": groups_json("stage", &stages, profile, dispatches),
         "ops": groups_json("op", &ops, profile, dispatches),
         "work": groups_json("work", &works, profile, dispatches),
@@ -340,9 +341,10 @@ fn run(a: &Args) -> Result<()> {
         frame_gflops / gemm.gflops
     );
     println!(
-        "host encode per frame: {:.2} ms (median of {ENCODES}, recording the commands; uploads \
-         are in the frame time)",
-        percentile(&encode_ms, 0.5)
+        "host encode per frame: {:.2} ms, {:.2} us a dispatch (median of {ENCODES}, recording \
+         the commands; uploads are in the frame time)",
+        percentile(&encode_ms, 0.5),
+        1e3 * percentile(&encode_ms, 0.5) / dispatches as f64
     );
     if profile {
         println!("GPU ms per stage (timestamp queries, one frame; each dispatch in its own pass):");
