@@ -15,6 +15,8 @@
 //! (`layout::copy_of`, run first in every invocation), and the adapter's own buffer
 //! copy is printed above them.
 
+#[path = "shared/adapter.rs"]
+mod adapter;
 #[path = "kernels/cases.rs"]
 mod cases;
 #[path = "kernels/gemm_cases.rs"]
@@ -78,17 +80,7 @@ fn main() {
             other => filter = Some(other.to_string()),
         }
     }
-    let ctx = match GpuContext::new() {
-        Ok(c) => c,
-        Err(e) => {
-            eprintln!("error: {e}");
-            std::process::exit(1);
-        }
-    };
-    println!(
-        "adapter: {} ({:?}, {})",
-        ctx.info.name, ctx.info.backend, ctx.info.driver_info
-    );
+    let ctx = adapter::open();
     println!("timed runs per case: {iters} (median)\n");
     println!(
         "{:<20} {:<26} {:>11} {:>9} {:>9} {:>8}",
