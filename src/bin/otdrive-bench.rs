@@ -248,6 +248,8 @@ fn run(a: &Args) -> Result<()> {
     let p90 = percentile(&frame_s, 0.9);
     let coop_total: usize = stages.iter().map(|s| s.coop).sum();
     let dispatches = engine.model.plan.dispatches();
+    let encode_median_ms = percentile(&encode_ms, 0.5);
+    let encode_us_per_dispatch = 1e3 * encode_median_ms / dispatches as f64;
     // The frame's effective rate against the adapter's GEMM rate on the same path,
     // measured now, in this run.
     let flops = engine.model.plan.flops();
@@ -286,8 +288,8 @@ fn run(a: &Args) -> Result<()> {
         "p90_frame_ms": p90 * 1e3,
         "sequential_fps": pipelined.map(|(s, _)| frames as f64 / s),
         "pipelined_fps": pipelined.map(|(_, p)| frames as f64 / p),
-        "host_encode_ms": percentile(&encode_ms, 0.5),
-        "host_encode_us_per_dispatch": 1e3 * percentile(&encode_ms, 0.5) / dispatches as f64,
+        "host_encode_ms": encode_median_ms,
+        "host_encode_us_per_dispatch": encode_us_per_dispatch,
         "stages": groups_json("stage", &stages, profile, dispatches),
         "ops": groups_json("op", &ops, profile, dispatches),
         "work": groups_json("work", &works, profile, dispatches),
@@ -343,8 +345,7 @@ fn run(a: &Args) -> Result<()> {
     println!(
         "host encode per frame: {:.2} ms, {:.2} us a dispatch (median of {ENCODES}, recording \
          the commands; uploads are in the frame time)",
-        percentile(&encode_ms, 0.5),
-        1e3 * percentile(&encode_ms, 0.5) / dispatches as f64
+        encode_median_ms, encode_us_per_dispatch
     );
     if profile {
         println!("GPU ms per stage (timestamp queries, one frame; each dispatch in its own pass):");
