@@ -4,6 +4,7 @@
 pub mod arena;
 pub mod context;
 pub mod coop;
+pub mod pack;
 pub mod pipeline;
 pub mod plan;
 pub mod shader;

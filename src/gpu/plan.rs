@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use super::arena::{self, Lifetime};
 use super::context::GpuContext;
+use super::pack::Packer;
 use super::pipeline::BindKind;
 use super::shader::ShaderSource;
 use super::tensor::{padded_bytes, GpuTensor, TENSOR_USAGE};
@@ -91,6 +92,8 @@ pub struct PlanBuilder<'c> {
     tensors: Vec<Desc>,
     pending: Vec<Pending>,
     stage: String,
+    /// Where the plan's own constants go: shared buffers, few to bind.
+    constants: Packer,
 }
 
 impl<'c> PlanBuilder<'c> {
@@ -100,6 +103,7 @@ impl<'c> PlanBuilder<'c> {
             tensors: Vec::new(),
             pending: Vec::new(),
             stage: String::new(),
+            constants: Packer::default(),
         }
     }
 
@@ -145,9 +149,10 @@ impl<'c> PlanBuilder<'c> {
         self.add(label, shape, dtype, Kind::Input, None)
     }
 
-    /// A constant (weights, tables), uploaded now and never written by a dispatch.
+    /// A constant (weights, tables), uploaded now into the plan's shared constant buffers
+    /// ([`Packer`]) and never written by a dispatch.
     pub fn constant(&mut self, label: &str, host: &HostTensor, dtype: DType) -> TensorId {
-        let t = GpuTensor::upload(self.ctx, label, host, dtype);
+        let t = self.constants.upload(self.ctx, label, host, dtype);
         self.import(label, t)
     }
 
@@ -400,9 +405,10 @@ impl<'c> PlanBuilder<'c> {
                 });
             }
         }
+        let (params, params_at) = self.params_buffer();
         let mut steps = Vec::with_capacity(self.pending.len());
-        for p in &self.pending {
-            steps.push(self.build_step(p, &tensors)?);
+        for (p, at) in self.pending.iter().zip(&params_at) {
+            steps.push(self.build_step(p, &tensors, params.as_ref().map(|b| (b, at)))?);
         }
         // The pipelines are compiled now; keep any new ones in the on-disk cache. Best
         // effort: a cache that cannot be written costs the next start time only.
@@ -418,7 +424,54 @@ impl<'c> PlanBuilder<'c> {
         })
     }
 
-    fn build_step(&self, p: &Pending, tensors: &[Option<GpuTensor>]) -> Result<Step> {
+    /// Every dispatch's params in one uniform buffer (`None` if no dispatch has any): each
+    /// block padded to 16 bytes and placed at the adapter's uniform-offset alignment, so
+    /// that dispatches bind ranges of one buffer rather than a buffer each. Also returns,
+    /// by dispatch and slot, each block's offset and size (zeros for other slots).
+    fn params_buffer(&self) -> (Option<wgpu::Buffer>, Vec<Vec<(u64, u64)>>) {
+        let align = (self.ctx.limits.min_uniform_buffer_offset_alignment as usize / 4).max(4);
+        let mut words: Vec<u32> = Vec::new();
+        let at = self
+            .pending
+            .iter()
+            .map(|p| {
+                p.binds
+                    .iter()
+                    .map(|b| match b {
+                        Bind::Params(block) => {
+                            words.resize(words.len().next_multiple_of(align), 0);
+                            let start = words.len();
+                            words.extend_from_slice(block);
+                            words.resize(start + block.len().div_ceil(4).max(1) * 4, 0);
+                            (start as u64 * 4, (words.len() - start) as u64 * 4)
+                        }
+                        _ => (0, 0),
+                    })
+                    .collect()
+            })
+            .collect();
+        if words.is_empty() {
+            return (None, at);
+        }
+        let buf = self.ctx.create_buffer(
+            "params",
+            (words.len() * 4) as u64,
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        );
+        self.ctx
+            .queue
+            .write_buffer(&buf, 0, bytemuck::cast_slice(&words));
+        (Some(buf), at)
+    }
+
+    /// The pipeline and bind group of dispatch `p`; `params` is the plan's uniform buffer
+    /// with `p`'s blocks' ranges in it ([`PlanBuilder::params_buffer`]).
+    fn build_step(
+        &self,
+        p: &Pending,
+        tensors: &[Option<GpuTensor>],
+        params: Option<(&wgpu::Buffer, &Vec<(u64, u64)>)>,
+    ) -> Result<Step> {
         let ctx = self.ctx;
         let kinds: Vec<BindKind> = p
             .binds
@@ -431,24 +484,6 @@ impl<'c> PlanBuilder<'c> {
             })
             .collect();
         let pipeline = ctx.pipelines.get(ctx, &p.src, &kinds)?;
-        let uniforms: Vec<Option<wgpu::Buffer>> = p
-            .binds
-            .iter()
-            .map(|b| match b {
-                Bind::Params(words) => {
-                    let mut w = words.clone();
-                    w.resize(words.len().div_ceil(4).max(1) * 4, 0);
-                    let buf = ctx.create_buffer(
-                        &format!("{} params", p.label),
-                        (w.len() * 4) as u64,
-                        wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-                    );
-                    ctx.queue.write_buffer(&buf, 0, bytemuck::cast_slice(&w));
-                    Some(buf)
-                }
-                _ => None,
-            })
-            .collect();
         let mut entries = Vec::with_capacity(p.binds.len());
         for (i, b) in p.binds.iter().enumerate() {
             let resource = match b {
@@ -462,11 +497,16 @@ impl<'c> PlanBuilder<'c> {
                         size: NonZeroU64::new(t.bytes()),
                     })
                 }
-                // Created above for exactly this case.
-                Bind::Params(_) => uniforms[i]
-                    .as_ref()
-                    .expect("uniform made above")
-                    .as_entire_binding(),
+                Bind::Params(_) => {
+                    // `params_buffer` made the buffer and a range for each block.
+                    let (buffer, at) = params.expect("a params block has a buffer");
+                    let (offset, size) = at[i];
+                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer,
+                        offset,
+                        size: NonZeroU64::new(size),
+                    })
+                }
                 Bind::Unused => continue,
             };
             entries.push(wgpu::BindGroupEntry {

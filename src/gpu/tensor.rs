@@ -43,11 +43,16 @@ impl GpuTensor {
     /// Allocates a tensor and uploads `host` into it, converting to `dtype`.
     pub fn upload(ctx: &GpuContext, label: &str, host: &HostTensor, dtype: DType) -> Self {
         let t = GpuTensor::empty(ctx, label, &host.shape, dtype);
-        // Same shape by construction, so the length check cannot fail. (A lost device
-        // shows at the plan's first checked call.)
-        let bytes = t.encoded(&host.data).expect("a tensor of its own shape");
-        ctx.queue.write_buffer(&t.buffer, 0, &bytes);
+        t.fill(ctx, host);
         t
+    }
+
+    /// Queues a write of `host`, a tensor of this one's shape by construction (its
+    /// maker's), so that the length check cannot fail. (A lost device shows at the
+    /// plan's first checked call.)
+    pub(super) fn fill(&self, ctx: &GpuContext, host: &HostTensor) {
+        let bytes = self.encoded(&host.data).expect("a tensor of its own shape");
+        ctx.queue.write_buffer(&self.buffer, self.offset, &bytes);
     }
 
     /// Number of elements.

@@ -7,16 +7,24 @@ use std::sync::{Arc, Mutex};
 
 use super::weights::Weights;
 use crate::error::{Error, Result};
+use crate::gpu::pack::Packer;
 use crate::gpu::tensor::GpuTensor;
 use crate::gpu::GpuContext;
 use crate::tensor::{DType, HostTensor};
 
 /// A weight file's tensors on one device, uploaded (as f16) the first time a plan asks
 /// for each, and shared by every plan built with it: engines of one model on one
-/// device, one per camera, hold one copy of the weights.
+/// device, one per camera, hold one copy of the weights. The tensors are packed into a
+/// few shared buffers ([`Packer`]), which keeps the host's cost of binding them low.
 #[derive(Default)]
 pub struct GpuWeights {
-    uploaded: Mutex<HashMap<String, GpuTensor>>,
+    uploaded: Mutex<Uploaded>,
+}
+
+#[derive(Default)]
+struct Uploaded {
+    tensors: HashMap<String, GpuTensor>,
+    packer: Packer,
 }
 
 impl GpuWeights {
@@ -110,19 +118,20 @@ impl GpuWeights {
         key: &str,
         make: impl FnOnce() -> Result<Cow<'a, HostTensor>>,
     ) -> Result<GpuTensor> {
-        let mut map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(t) = map.get(key) {
+        let mut up = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(t) = up.tensors.get(key) {
             return Ok(t.clone());
         }
-        let t = GpuTensor::upload(ctx, key, &*make()?, DType::F16);
-        map.insert(key.to_string(), t.clone());
+        let t = up.packer.upload(ctx, key, &*make()?, DType::F16);
+        up.tensors.insert(key.to_string(), t.clone());
         Ok(t)
     }
 
-    /// Bytes of the tensors uploaded so far.
+    /// Bytes of device memory the weights uploaded so far hold (their shared buffers
+    /// whole, room not yet taken included).
     pub fn bytes(&self) -> u64 {
-        let map = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
-        map.values().map(|t| t.bytes()).sum()
+        let up = self.uploaded.lock().unwrap_or_else(|p| p.into_inner());
+        up.packer.reserved()
     }
 }
 
