@@ -116,13 +116,13 @@ fn bind_groups(
     how: Reads,
 ) -> Vec<wgpu::BindGroup> {
     let outs = [buffer(ctx, BYTES), buffer(ctx, BYTES)];
+    let ring = k + 2;
     let count = match how {
         Reads::Distinct => DISPATCHES * k,
         Reads::Same => k,
         Reads::Ranges => 0,
-        Reads::Chain => k + 2,
+        Reads::Chain => ring,
     };
-    let ring = k + 2;
     let own: Vec<wgpu::Buffer> = (0..count).map(|_| buffer(ctx, BYTES)).collect();
     let one = buffer(ctx, BYTES * (DISPATCHES * k).max(1) as u64);
     (0..DISPATCHES)

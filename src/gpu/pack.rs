@@ -29,7 +29,6 @@ pub struct Packer {
 
 struct Chunk {
     buffer: Arc<wgpu::Buffer>,
-    size: u64,
     /// Bytes from the start that are taken.
     used: u64,
 }
@@ -69,7 +68,7 @@ impl Packer {
             return GpuTensor::upload(ctx, label, host, dtype);
         }
         let align = u64::from(ctx.limits.min_storage_buffer_offset_alignment).max(4);
-        let fits = |c: &Chunk| c.used.next_multiple_of(align) + bytes <= c.size;
+        let fits = |c: &Chunk| c.used.next_multiple_of(align) + bytes <= c.buffer.size();
         let i = match self.chunks.iter().position(fits) {
             Some(i) => i,
             None => {
@@ -79,11 +78,7 @@ impl Packer {
                 let name = format!("packed constants {}", self.chunks.len());
                 let buffer = Arc::new(ctx.create_buffer(&name, size, TENSOR_USAGE));
                 self.reserved += size;
-                self.chunks.push(Chunk {
-                    buffer,
-                    size,
-                    used: 0,
-                });
+                self.chunks.push(Chunk { buffer, used: 0 });
                 self.chunks.len() - 1
             }
         };
@@ -143,8 +138,11 @@ mod tests {
         // so no second such chunk is made while one holds a single tensor: those chunks
         // hold two tensors each but the last.
         assert!(align <= 256, "alignment {align}");
-        let buffers: std::collections::HashSet<_> =
-            placed.iter().map(|(_, t)| Arc::as_ptr(&t.buffer)).collect();
+        // Each distinct buffer, with its size.
+        let buffers: std::collections::HashMap<_, _> = placed
+            .iter()
+            .map(|(_, t)| (Arc::as_ptr(&t.buffer), t.buffer.size()))
+            .collect();
         assert!(
             buffers.len() <= large + medium + packed.div_ceil(2),
             "{} buffers for {} tensors, {large} of them large and {medium} medium",
@@ -169,16 +167,6 @@ mod tests {
             let want: Vec<f32> = DType::F16.decode(&DType::F16.encode(&host.data));
             assert_eq!(t.download(ctx).unwrap().data, want, "tensor {i}");
         }
-        let bytes: u64 = buffers
-            .iter()
-            .map(|&b| {
-                let (_, t) = placed
-                    .iter()
-                    .find(|(_, t)| Arc::as_ptr(&t.buffer) == b)
-                    .unwrap();
-                t.buffer.size()
-            })
-            .sum();
-        assert_eq!(packer.reserved(), bytes);
+        assert_eq!(packer.reserved(), buffers.values().sum::<u64>());
     }
 }
