@@ -92,13 +92,19 @@ var<workgroup> tile_b: array<vec4<WTB>, 256>; // [TILE_K][TILE_N / 4]
 
 @compute @workgroup_size(8, 8)
 fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_id) wid: vec3<u32>) {
-    let d = dims();
-    let batch = wid.z;
     let m0 = wid.y * TILE_M;
-    let n0 = wid.x * TILE_N;
-    let t = lid.y * 8u + lid.x;
-    begin_rows(batch, m0, TILE_M, t, 64u);
+    begin_rows(wid.z, m0, TILE_M, lid.y * 8u + lid.x, 64u);
     workgroupBarrier();
+    tiled_block(wid.z, m0, wid.x * TILE_N, lid);
+}
+
+// The tiled core's 64x64 block of C at (m0, n0), stored through the epilogue; every
+// invocation of the workgroup calls it, after begin_rows and its barrier
+// (matmul_tiles_norm.wgsl calls it once per block of a row of blocks). The workgroup
+// tiles are free again when it returns.
+fn tiled_block(batch: u32, m0: u32, n0: u32, lid: vec3<u32>) {
+    let d = dims();
+    let t = lid.y * 8u + lid.x;
     let share = rows8_can_share(lid);
     var acc: array<vec4<f32>, 16>; // [row r][half h] = acc[2 r + h]
     for (var k0 = 0u; k0 < d.z; k0 += TILE_K) {

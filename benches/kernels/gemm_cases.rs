@@ -8,7 +8,7 @@ use otdrive::ops::conv2d::{conv2d, Conv2d};
 use otdrive::ops::conv_transpose::conv_transpose;
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::layer_norm::{layer_norm, swiglu_layer_norm};
-use otdrive::ops::matmul::{linear_planes, matmul, Matmul, Prologue, RowNorm};
+use otdrive::ops::matmul::{linear_planes, matmul, Matmul, OutNorm, Prologue, RowNorm};
 use otdrive::ops::RowKernel;
 use otdrive::testing::Rng;
 use otdrive::DType::F16;
@@ -140,6 +140,22 @@ pub(crate) fn gemm_cases() -> Vec<GemmCase> {
                 matmul(pb, h, w, &mm(v)).unwrap()
             },
         },
+        // The pixel decoder's post-norm Linears (out_proj: its 5376 tokens, K = N = 256,
+        // plus the residual): the LayerNorm of the output in the GEMM's dispatch (the
+        // tiles kernel on the tiled cores, the rows kernel on the others) against the
+        // GEMM and then the norm's own dispatch.
+        GemmCase {
+            name: "postnorm fused",
+            shape: "ln(5376x256 @ 256x256 + r)",
+            flops: 2.0 * 5376.0 * 256.0 * 256.0,
+            build: |pb, r, v| post_norm(pb, r, v, true),
+        },
+        GemmCase {
+            name: "postnorm apart",
+            shape: "ln(5376x256 @ 256x256 + r)",
+            flops: 2.0 * 5376.0 * 256.0 * 256.0,
+            build: |pb, r, v| post_norm(pb, r, v, false),
+        },
         GemmCase {
             name: "matmul",
             shape: "5376x256 @ 256x1536",
@@ -210,4 +226,28 @@ pub(crate) fn gemm_cases() -> Vec<GemmCase> {
             },
         },
     ]
+}
+
+/// The pixel decoder's out_proj and its post-norm, `ln(x @ w^T + r)` on 5376 tokens of
+/// 256: the norm in the GEMM's dispatch where `fused`, else its own dispatch after it.
+fn post_norm(pb: &mut PlanBuilder, r: &mut Rng, v: Variant, fused: bool) -> TensorId {
+    let (x, res) = (input(pb, &[5376, 256]), input(pb, &[5376, 256]));
+    let (w, g) = (weight(pb, r, &[256, 256]), weight(pb, r, &[256]));
+    let opt = Matmul {
+        epilogue: Epilogue {
+            residual: Some(res),
+            ..Default::default()
+        },
+        out_norm: fused.then_some(OutNorm {
+            gamma: g,
+            beta: g,
+            eps: 1e-5,
+        }),
+        ..mm(v)
+    };
+    let y = matmul(pb, x, w, &opt).unwrap();
+    if fused {
+        return y;
+    }
+    layer_norm(pb, y, g, g, 1e-5, None).unwrap()
 }

@@ -234,6 +234,16 @@ impl GpuContext {
         self.info.device_type == wgpu::DeviceType::Cpu
     }
 
+    /// Whether a kernel may trade workgroups for a dispatch saved: on CPU adapters, whose
+    /// few cores take the workgroups one after another however many there are, and
+    /// where each dispatch saved is host time saved (some 1.8 µs to encode on Mesa
+    /// 22.3's lavapipe). A GPU runs its workgroups side by side, so a kernel with a
+    /// quarter of them (`ops::matmul::OutNorm`'s tiles kernel) could take up to four
+    /// times as long there; that is unmeasured, so GPUs keep the dispatch.
+    pub fn runs_workgroups_serially(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
     /// Whether subgroup builtins may be used in shaders.
     pub fn has_subgroups(&self) -> bool {
         self.features.contains(wgpu::Features::SUBGROUP)

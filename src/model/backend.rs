@@ -205,8 +205,8 @@ pub trait Backend {
     }
     /// [`Backend::linear`] (output dtype as there with no `out`), then the LayerNorm
     /// `(gamma, beta, eps)` of its output: a post-norm block's residual branch and its
-    /// norm. The GPU plan normalises in the GEMM's epilogue where the rows are few
-    /// ([`crate::ops::matmul::OutNorm`]).
+    /// norm. The GPU plan normalises in the GEMM's dispatch on the tiled cores, and on the
+    /// others where the rows are few ([`crate::ops::matmul::OutNorm`]).
     fn linear_normed(
         &mut self,
         x: &Self::T,

@@ -194,7 +194,9 @@ impl Backend for GpuBackend<'_, '_> {
         residual: Option<&TensorId>,
         (gamma, beta, eps): (&TensorId, &TensorId, f32),
     ) -> Result<TensorId> {
-        if !matmul::out_norm_fits(self.pb.ctx(), self.rows(*x), self.pb.shape(*w)[0]) {
+        let (m, n) = (self.rows(*x), self.pb.shape(*w)[0]);
+        let variant = self.matmul_variant(*x, self.pb.dtype(*x), *w);
+        if !matmul::out_norm_fits(self.pb.ctx(), variant, m, n) {
             return linear_then_norm(self, x, w, (bias, act, residual), (gamma, beta, eps));
         }
         let norm = matmul::OutNorm {

@@ -16,7 +16,7 @@
 //! Maps are [C, H, W]; reference points are the tokens' own pixel centres on every level.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{ffn, kv_projections, linear, linear_to, mha, norm, norm_to, Bias};
+use super::layers::{ffn, kv_projections, linear, linear_normed, linear_to, mha, norm_to, Bias};
 use super::position::sine_position;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -292,8 +292,16 @@ pub fn forward<B: Backend>(
         };
         let sampling = [named("sampling_offsets"), named("attention_weights")];
         let sampled = be.deform_sample(&value, (&query, &pos), &sampling, &refs, &geometry)?;
-        query = lin(be, &sampled, "output_proj", Some(&query))?;
-        query = norm(be, &query, &format!("{ln}.norms.0"), eps)?;
+        let (out, norm0) = (format!("{a0}.output_proj"), format!("{ln}.norms.0"));
+        let none = Activation::None;
+        query = linear_normed(
+            be,
+            &sampled,
+            (&out, Bias::Own),
+            none,
+            Some(&query),
+            (&norm0, eps),
+        )?;
         query = mha(
             be,
             &format!("{ln}.attentions.1"),

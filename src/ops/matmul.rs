@@ -16,7 +16,10 @@ use crate::tensor::{numel, DType, HostTensor};
 
 #[path = "matmul_norm.rs"]
 mod norm;
-use norm::{check_out_norm, check_row_norm, rows_norm_source, OUT_NORM_ROWS};
+use norm::{
+    check_out_norm, check_row_norm, rows_norm_source, tiles_norm_source, OutNormKernel,
+    OUT_NORM_ROWS, TILES_NORM_ROWS,
+};
 pub use norm::{
     norm_fits, norm_pays, out_norm_fits, partials_fit, stats_fit, OutNorm, RowNorm, OUT_NORM_MAX_N,
     STATS_COLS,
@@ -52,7 +55,7 @@ pub struct Matmul {
     /// What the core does to `a` as it reads it.
     pub prologue: Prologue,
     /// A LayerNorm of each output row after the epilogue ([`OutNorm`]), not with a
-    /// [`Prologue::Norm`]; it runs its own kernel, whatever `variant` says.
+    /// [`Prologue::Norm`]: on the tiled core `variant` names, else on the rows kernel.
     pub out_norm: Option<OutNorm>,
 }
 
@@ -211,8 +214,11 @@ fn record(
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
     let (add_below, mut eps) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
-    if let Some(o) = &opt.out_norm {
-        eps = check_out_norm(pb, o, n, &opt.prologue)?;
+    let norm_kernel = opt
+        .out_norm
+        .map(|_| OutNormKernel::for_variant(opt.variant));
+    if let (Some(o), Some(kernel)) = (&opt.out_norm, norm_kernel) {
+        eps = check_out_norm(pb, o, n, &opt.prologue, kernel)?;
     }
     if stats && (opt.out_norm.is_some() || !stats_fit(pb.ctx(), opt.variant)) {
         return Err(shape_err(
@@ -234,11 +240,10 @@ fn record(
             DType::F32,
         )
     });
-    // The output norm's kernel reads singly, as the plain core.
-    let variant = if opt.out_norm.is_some() {
-        Variant::Plain
-    } else {
-        opt.variant
+    // The output norm's rows kernel reads singly, as the plain core.
+    let variant = match norm_kernel {
+        Some(OutNormKernel::Rows) => Variant::Plain,
+        _ => opt.variant,
     };
     let vec4 = reads_vec4(pb, variant, (a, b), (n, k), opt.trans_b);
     let mut src = ep.define(source(
@@ -251,9 +256,19 @@ fn record(
         stats.is_some(),
     ));
     let mut groups = variant.groups(m, n, batch);
-    if let Some(o) = &opt.out_norm {
-        src = rows_norm_source(src, pb.dtype(o.gamma));
-        groups = [1, m.div_ceil(OUT_NORM_ROWS) as u32, batch as u32];
+    if let (Some(o), Some(kernel)) = (&opt.out_norm, norm_kernel) {
+        // The tiles kernel's row blocks go along x (matmul_tiles_norm.wgsl says why).
+        let tw = pb.dtype(o.gamma);
+        (src, groups) = match kernel {
+            OutNormKernel::Rows => (
+                rows_norm_source(src, tw),
+                [1, m.div_ceil(OUT_NORM_ROWS) as u32, batch as u32],
+            ),
+            OutNormKernel::Tiles => (
+                tiles_norm_source(src, tw),
+                [m.div_ceil(TILES_NORM_ROWS) as u32, 1, batch as u32],
+            ),
+        };
     }
     let b_bs = if batched { k * n } else { 0 };
     let params = [m, n, k, m * k, b_bs, m * n, 0, add_below, 0, 0, 0, 0, eps];

@@ -9,8 +9,10 @@ use crate::error::{shape_err, Result};
 use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
 use crate::tensor::{numel, DType};
 
-/// [`OutNorm`]'s kernel, after the parts above and `reduce.wgsl`.
+/// [`OutNorm`]'s kernel for few rows, after the parts above and `reduce.wgsl`.
 const ROWS_NORM: &str = include_str!("../../shaders/matmul_rows_norm.wgsl");
+/// [`OutNorm`]'s kernel on the tiled cores, after the parts above.
+const TILES_NORM: &str = include_str!("../../shaders/matmul_tiles_norm.wgsl");
 
 /// Columns of an output row one partial of [`super::matmul_with_stats`] covers (a tile's).
 pub const STATS_COLS: usize = 64;
@@ -58,10 +60,12 @@ pub fn norm_pays(m: usize) -> bool {
 }
 
 /// A LayerNorm of each output row (its N elements) after [`super::matmul`]'s epilogue, a
-/// post-norm block's residual branch and its norm as one dispatch
-/// (`shaders/matmul_rows_norm.wgsl`, weights at bindings 11 and 12). Its own kernel
-/// computes whole rows a workgroup instead of the GEMM core's tiles, so it is for few rows
-/// ([`out_norm_fits`]); `gamma`, `beta`: \[N], one dtype.
+/// post-norm block's residual branch and its norm as one dispatch (weights at bindings
+/// 11 and 12). Two kernels, by the matmul's variant: on the tiled cores, a workgroup
+/// computes 64 whole rows block by block and normalises them as stored
+/// (`shaders/matmul_tiles_norm.wgsl`), for any N; on the others, a workgroup computes 8
+/// whole rows with every column in workgroup memory (`shaders/matmul_rows_norm.wgsl`),
+/// for few rows of at most [`OUT_NORM_MAX_N`] columns. `gamma`, `beta`: \[N], one dtype.
 #[derive(Clone, Copy, Debug)]
 pub struct OutNorm {
     pub gamma: TensorId,
@@ -69,17 +73,46 @@ pub struct OutNorm {
     pub eps: f32,
 }
 
-/// The widest row [`OutNorm`]'s kernel stages in workgroup memory (`RN_COLS`).
-pub const OUT_NORM_MAX_N: usize = 512;
-/// Rows a workgroup of [`OutNorm`]'s kernel computes (`RN_ROWS`).
-pub(super) const OUT_NORM_ROWS: usize = 8;
+/// Which kernel runs an [`OutNorm`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum OutNormKernel {
+    /// `matmul_rows_norm.wgsl`: 8 rows a workgroup, read singly as the plain core.
+    Rows,
+    /// `matmul_tiles_norm.wgsl` on the tiled core (plain or broadcast) that was asked for.
+    Tiles,
+}
 
-/// Whether [`super::matmul`] can LayerNorm its `m` x `n` output in the epilogue here and should:
-/// rows of at most `n` <= [`OUT_NORM_MAX_N`] columns, at most
-/// [`gemm::SKINNY_ROWS`] of them (its whole-row workgroups read B once per 8 rows where
-/// the tiled core reads it once per 64), and 12 storage buffers.
-pub fn out_norm_fits(ctx: &crate::gpu::GpuContext, m: usize, n: usize) -> bool {
-    norm_fits(ctx) && n <= OUT_NORM_MAX_N && m <= gemm::SKINNY_ROWS
+impl OutNormKernel {
+    /// The tiles kernel where `v` is a tiled core; else the rows kernel (the plain core's
+    /// few rows, and the cooperative core, which has no whole-row form).
+    pub(super) fn for_variant(v: Variant) -> Self {
+        match v {
+            Variant::Tiled | Variant::TiledBroadcast => OutNormKernel::Tiles,
+            Variant::Plain | Variant::Coop(_) => OutNormKernel::Rows,
+        }
+    }
+}
+
+/// The widest row the rows kernel of [`OutNorm`] stages in workgroup memory (`RN_COLS`).
+pub const OUT_NORM_MAX_N: usize = 512;
+/// Rows a workgroup of [`OutNorm`]'s rows kernel computes (`RN_ROWS`).
+pub(super) const OUT_NORM_ROWS: usize = 8;
+/// Rows a workgroup of [`OutNorm`]'s tiles kernel computes (the tiled core's `TILE_M`).
+pub(super) const TILES_NORM_ROWS: usize = 64;
+
+/// Whether [`super::matmul`] on core `v` can LayerNorm its `m` x `n` output in the
+/// epilogue here and should, with 12 storage buffers. On a tiled core, where the adapter
+/// [`runs_workgroups_serially`](crate::gpu::GpuContext::runs_workgroups_serially): the
+/// tiles kernel reads B once per 64 rows, as the tiled GEMM does, and the norm reads the
+/// rows it just wrote, but it has a quarter of the GEMM's workgroups at N = 256. On the
+/// others, rows of at most `n` <= [`OUT_NORM_MAX_N`] columns, at most
+/// [`gemm::SKINNY_ROWS`] of them (the rows kernel reads B once per 8 rows).
+pub fn out_norm_fits(ctx: &crate::gpu::GpuContext, v: Variant, m: usize, n: usize) -> bool {
+    let kernel_fits = match OutNormKernel::for_variant(v) {
+        OutNormKernel::Tiles => ctx.runs_workgroups_serially(),
+        OutNormKernel::Rows => n <= OUT_NORM_MAX_N && m <= gemm::SKINNY_ROWS,
+    };
+    norm_fits(ctx) && kernel_fits
 }
 
 /// Whether [`super::matmul_with_stats`] can run on core `v` here, where [`partials_fit`]:
@@ -101,13 +134,22 @@ pub fn partials_fit(ctx: &crate::gpu::GpuContext) -> bool {
     ctx.limits.max_storage_buffers_per_shader_stage >= 14
 }
 
-/// [`OutNorm`]'s kernel on the operands `source` describes, with its weights of `tw`.
+/// [`OutNorm`]'s rows kernel on the operands `source` describes (on the plain core),
+/// with its weights of `tw`.
 pub(super) fn rows_norm_source(src: ShaderSource, tw: DType) -> ShaderSource {
     let mut src = src
         .part(crate::ops::reduce_shader())
         .part(ROWS_NORM)
         .alias("TW", tw.wgsl());
     src.entry = "matmul_rows_norm";
+    src
+}
+
+/// [`OutNorm`]'s tiles kernel on the operands `source` describes (on a tiled core), with
+/// its weights of `tw`.
+pub(super) fn tiles_norm_source(src: ShaderSource, tw: DType) -> ShaderSource {
+    let mut src = src.part(TILES_NORM).alias("TW", tw.wgsl());
+    src.entry = "matmul_tiles_norm";
     src
 }
 
@@ -120,19 +162,20 @@ pub(super) fn norm_weights_fit(
     pb.shape(gamma) == [len] && pb.shape(beta) == [len] && pb.dtype(gamma) == pb.dtype(beta)
 }
 
-/// Checks an [`OutNorm`] of an output of `n` columns read through `prologue`; returns
-/// its `ln_eps` param (as bits).
+/// Checks an [`OutNorm`] of an output of `n` columns read through `prologue`, run by
+/// `kernel`; returns its `ln_eps` param (as bits).
 pub(super) fn check_out_norm(
     pb: &PlanBuilder,
     o: &OutNorm,
     n: usize,
     prologue: &Prologue,
+    kernel: OutNormKernel,
 ) -> Result<usize> {
     let (sg, sb) = (pb.shape(o.gamma), pb.shape(o.beta));
     let why = if matches!(prologue, Prologue::Norm(_)) {
         "a row norm of A and of the output together".to_string()
-    } else if n > OUT_NORM_MAX_N {
-        format!("an output norm over {n} columns (at most {OUT_NORM_MAX_N})")
+    } else if kernel == OutNormKernel::Rows && n > OUT_NORM_MAX_N {
+        format!("an output norm over {n} columns off the tiled cores (at most {OUT_NORM_MAX_N})")
     } else if !norm_weights_fit(pb, (o.gamma, o.beta), n) {
         format!("output norm weights {sg:?} and {sb:?} (both [{n}], one dtype)")
     } else {

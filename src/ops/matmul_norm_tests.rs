@@ -249,8 +249,15 @@ fn a_row_norm_rejects_weights_or_a_gate_of_the_wrong_shape() {
 
 /// A LayerNorm of the output's rows after the epilogue ([`OutNorm`]) against the
 /// reference matmul (bias, `act`, a residual) then the reference norm: x [batch, M, K] of
-/// dtype `t`, w [N, K] (Linear layout), output of `t`.
-fn check_out_norm(batch: usize, (m, k, n): (usize, usize, usize), t: DType, act: Activation) {
+/// dtype `t`, w [N, K] (Linear layout), output of `t`, on core `v` (the rows kernel
+/// where it is not a tiled one).
+fn check_out_norm(
+    v: Variant,
+    batch: usize,
+    (m, k, n): (usize, usize, usize),
+    t: DType,
+    act: Activation,
+) {
     let mut rng = Rng::new(seed());
     let (xs, ys) = (vec![batch, m, k], vec![batch, m, n]);
     let x = rng.tensor(&xs, 1.0, t);
@@ -278,6 +285,7 @@ fn check_out_norm(batch: usize, (m, k, n): (usize, usize, usize), t: DType, act:
         },
         out: Some(t),
         out_norm: Some(norm),
+        variant: v,
         ..Default::default()
     };
     let y = matmul(&mut pb, xi, wi, &opt).unwrap();
@@ -291,7 +299,7 @@ fn check_out_norm(batch: usize, (m, k, n): (usize, usize, usize), t: DType, act:
     let got = plan.read(gpu(), y).unwrap();
     let lin = matmul_ref(&x, &w, true, Some(&bias), act, Some(&res));
     let want = layer_norm_ref(&lin, &gamma, &beta, eps);
-    let what = format!("output norm of [{batch}, {m}, {k}] {t:?} @ [{n}, {k}]^T, {act:?}");
+    let what = format!("{v:?} output norm of [{batch}, {m}, {k}] {t:?} @ [{n}, {k}]^T, {act:?}");
     // f16 outputs: their rounding dominates (REL). f32 outputs: only the order of the
     // f32 sums differs from the reference (the dot products and the statistics), about
     // 1e-6 relative; the reference also sums in f32.
@@ -307,11 +315,30 @@ fn an_output_row_norm_in_the_epilogue_matches_the_reference_matmul_then_norm() {
     // The mask decoder's two queries (K = 256 and the FFN's 2048, N = 256), rows across
     // two workgroups of 8 (9 and 16), N off 256 and at the 512 limit, K odd, a batch of
     // two, f16 and f32.
+    let rows = Variant::Plain;
     for t in [DType::F32, DType::F16] {
-        check_out_norm(1, (2, 256, 256), t, Activation::None);
-        check_out_norm(1, (2, 2048, 256), t, Activation::None);
-        check_out_norm(2, (9, 37, 45), t, Activation::Gelu);
-        check_out_norm(1, (16, 64, 512), t, Activation::Relu);
+        check_out_norm(rows, 1, (2, 256, 256), t, Activation::None);
+        check_out_norm(rows, 1, (2, 2048, 256), t, Activation::None);
+        check_out_norm(rows, 2, (9, 37, 45), t, Activation::Gelu);
+        check_out_norm(rows, 1, (16, 64, 512), t, Activation::Relu);
+    }
+}
+
+#[test]
+fn an_output_row_norm_on_the_tiled_cores_matches_the_reference_matmul_then_norm() {
+    // The tiles kernel, on each tiled core: rows and columns off the 64 of its blocks
+    // (77 rows, 45 columns: one partial block each way) in a batch of two, K odd; more
+    // columns than the rows kernel holds (600: ten blocks, the last partial); f16 and f32.
+    for v in crate::testing::tiled_gemm_variants() {
+        for t in [DType::F32, DType::F16] {
+            check_out_norm(v, 2, (77, 37, 45), t, Activation::Gelu);
+            check_out_norm(v, 1, (130, 64, 600), t, Activation::Relu);
+        }
+        // The pixel decoder's post-norm Linears at real size, f16 as it runs them: its
+        // 5376 tokens (64^2 + 32^2 + 16^2) through output_proj and out_proj (K = 256) and
+        // the FFN's second layer (K = 1536), N = 256.
+        check_out_norm(v, 1, (5376, 256, 256), DType::F16, Activation::None);
+        check_out_norm(v, 1, (5376, 1536, 256), DType::F16, Activation::None);
     }
 }
 
@@ -345,10 +372,12 @@ fn an_output_row_norm_refuses_wide_rows_and_a_norm_of_a_as_well() {
         ),
     ];
     for (b, prologue, norm, wanted) in cases {
+        // The plain core's rows kernel: the tiles kernel takes any width.
         let opt = Matmul {
             trans_b: true,
             prologue,
             out_norm: Some(norm),
+            variant: Variant::Plain,
             ..Default::default()
         };
         let e = matmul(&mut pb, a, b, &opt).unwrap_err().to_string();

@@ -4,7 +4,7 @@
 //! validation.
 
 use super::gemm::{self, Variant};
-use super::norm::rows_norm_source;
+use super::norm::{rows_norm_source, tiles_norm_source};
 use super::Prologue;
 use crate::gpu::{PlanBuilder, ShaderSource};
 use crate::tensor::DType;
@@ -174,7 +174,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             }
         }
     }
-    // The output row norm's kernel: Linear layout, f16 weights, an f16 or f32 stream.
+    // The output row norm's rows kernel: Linear layout, f16 weights, an f16 or f32 stream.
     for t in [DType::F16, DType::F32] {
         let src = source(
             Variant::Plain,
@@ -187,6 +187,15 @@ pub fn shader_variants() -> Vec<ShaderSource> {
         );
         let variants = gemm::with_every_epilogue(src).into_iter();
         out.extend(variants.map(|s| rows_norm_source(s, DType::F16)));
+        // Its tiles kernel, on the tiled cores.
+        for v in [Variant::Tiled, Variant::TiledBroadcast] {
+            for &va in gemm::vec4_choices(v) {
+                let types = (t, DType::F16, t);
+                let src = source(v, true, ReadsA::default(), types, (va, va), false, false);
+                let variants = gemm::with_every_epilogue(src).into_iter();
+                out.extend(variants.map(|s| tiles_norm_source(s, DType::F16)));
+            }
+        }
     }
     // Partial row statistics of a residual Linear's output (EVA02's f32 stream, under f16
     // or f32 activations) on both tiled cores, and f16 ones on the cooperative core.
