@@ -13,7 +13,6 @@ use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
 use crate::ops::activation::Activation;
-use crate::ops::elementwise::Binary;
 use crate::ops::rope::eva02_tables;
 use crate::tensor::DType;
 
@@ -169,10 +168,9 @@ pub fn forward<B: Backend>(
     };
     let patches = be.conv2d(image, &w, Some(&bias), spec)?;
     let cls = be.weight(&format!("{prefix}.cls_token"))?;
-    let x = be.concat_rows(&[&cls, &patches])?;
     let pos = be.weight(&format!("{prefix}.pos_embed"))?;
-    let x = be.binary(&x, &pos, Binary::Add)?;
-    let mut x = precision::at(be, &x, be.precision().residual)?;
+    let stream = precision::dtype(be.precision().residual);
+    let mut x = be.tokens(&cls, &patches, &pos, stream)?;
     let (cos, sin) = eva02_tables(c.grid(), c.head_dim(), b.rope_pt_seq_len, b.rope_theta)?;
     let rope = (
         be.constant("rope.cos", &cos, DType::F32)?,

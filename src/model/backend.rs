@@ -473,6 +473,20 @@ pub trait Backend {
     /// ([`crate::ops::soft_union::soft_union_maps`]).
     fn soft_union(&mut self, maps: &Self::T, temperature: f32) -> Result<Self::T>;
     fn concat_rows(&mut self, parts: &[&Self::T]) -> Result<Self::T>;
+    /// A ViT's token rows: `cls` [1, C] before `patches` [N, C], plus `pos` [1 + N, C], as
+    /// `out` (the residual stream's dtype). The GPU plan records one dispatch
+    /// ([`crate::ops::tokens`]); by default [`Backend::concat_rows`], the add, the cast.
+    fn tokens(
+        &mut self,
+        cls: &Self::T,
+        patches: &Self::T,
+        pos: &Self::T,
+        out: DType,
+    ) -> Result<Self::T> {
+        let x = self.concat_rows(&[cls, patches])?;
+        let x = self.binary(&x, pos, Binary::Add)?;
+        self.cast(&x, out)
+    }
     /// The tokens of every map [C, ...] stacked, [sum pixels, C]: the GPU plan does it in
     /// one dispatch; by default a transpose of each, then [`Backend::concat_rows`].
     fn concat_tokens(&mut self, maps: &[&Self::T]) -> Result<Self::T> {

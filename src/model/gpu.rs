@@ -28,7 +28,7 @@ use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
     attention, attn_rows, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm,
-    layout, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
+    layout, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax, tokens,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -578,6 +578,16 @@ impl Backend for GpuBackend<'_, '_> {
 
     fn soft_union(&mut self, maps: &TensorId, temperature: f32) -> Result<TensorId> {
         soft_union::soft_union_maps(&mut self.pb, *maps, temperature)
+    }
+
+    fn tokens(
+        &mut self,
+        cls: &TensorId,
+        patches: &TensorId,
+        pos: &TensorId,
+        out: DType,
+    ) -> Result<TensorId> {
+        tokens::tokens(&mut self.pb, *cls, *patches, *pos, out)
     }
 
     fn concat_rows(&mut self, parts: &[&TensorId]) -> Result<TensorId> {

@@ -129,10 +129,19 @@ impl Default for Precision {
     }
 }
 
+/// f32 where `f32` holds, else f16.
+pub fn dtype(f32: bool) -> DType {
+    if f32 {
+        DType::F32
+    } else {
+        DType::F16
+    }
+}
+
 /// `x` as f32 where `f32` holds, else as f16; a cast is recorded only where the dtype
 /// changes.
 pub fn at<B: Backend>(be: &mut B, x: &B::T, f32: bool) -> Result<B::T> {
-    be.cast(x, if f32 { DType::F32 } else { DType::F16 })
+    be.cast(x, dtype(f32))
 }
 
 #[cfg(test)]

@@ -27,6 +27,7 @@ pub mod seg_map;
 pub mod sinkhorn;
 pub mod soft_union;
 pub mod softmax;
+pub mod tokens;
 
 use crate::error::{shape_err, Result};
 use crate::gpu::{PlanBuilder, ShaderSource, TensorId};
@@ -152,6 +153,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(seg_map::shader_variants());
     v.extend(d2nt::shader_variants());
     v.extend(preprocess::shader_variants());
+    v.extend(tokens::shader_variants());
     v
 }
 
