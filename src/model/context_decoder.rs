@@ -14,8 +14,8 @@
 
 use super::backend::{After, Backend};
 use super::layers::{
-    kv_projections, linear, mlp, norm, normed_linear, normed_linears_to, self_attention, Around,
-    Bias, Norm,
+    kv_projections, linear, linear_normed, mlp, norm, normed_linear, normed_linears_to,
+    self_attention, Around, Bias, Norm,
 };
 use super::weights::{linear_specs, norm_specs, Spec};
 use crate::config::Config;
@@ -115,15 +115,13 @@ pub fn forward<B: Backend>(
         format!("{prefix}.text_proj.1"),
         format!("{prefix}.out_proj.1"),
     );
-    let m = normed_linear(
-        be,
-        visual,
-        Norm::named(&m0, eps),
-        (&m1, Bias::Own),
-        none,
-        None,
-    )?;
-    let m = norm(be, &m, &format!("{prefix}.memory_proj.2"), eps)?;
+    // memory_proj: LN, Linear, LN. The first norm's rows are the backbone's 1025 tokens,
+    // too many for the GEMM to normalise as it reads them (matmul::norm_pays), so it runs
+    // first; the Linear and the last norm are one dispatch where the plan can
+    // (Backend::linear_normed).
+    let v = norm(be, visual, &m0, eps)?;
+    let m2 = format!("{prefix}.memory_proj.2");
+    let m = linear_normed(be, &v, (&m1, Bias::Own), none, None, (&m2, eps))?;
     let mem = be.cast(&m, DType::F32)?; // the text side runs in f32
     let mut x = normed_linear(
         be,
