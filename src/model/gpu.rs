@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    attention_apart, layer_by_layer, layer_weights, linear_then_norm, norm_first, one_layer, After,
-    Backend, ConvSpec, MlpLayer, NormIn, Roped, SelfAttn,
+    attention_apart, layer_by_layer, linear_then_norm, After, Backend, ConvSpec, MlpLayer, NormIn,
+    Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_linear.rs"]
@@ -238,41 +238,7 @@ impl Backend for GpuBackend<'_, '_> {
         after: After<'_, TensorId>,
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        // The norm goes into the GEMM where its rows are few, or where the GEMM that
-        // wrote them left their statistics (then no pass over them comes first).
-        let partials = self
-            .row_partials
-            .get(x)
-            .copied()
-            .filter(|_| norm.gate.is_none());
-        if !matmul::norm_fits(self.pb.ctx())
-            || !(matmul::norm_pays(self.rows(*x)) || partials.is_some())
-        {
-            return norm_first(self, x, norm, layers, after, out);
-        }
-        let prologue = Prologue::Norm(matmul::RowNorm {
-            gamma: *norm.gamma,
-            beta: *norm.beta,
-            eps: norm.eps,
-            gate: norm.gate.copied(),
-            partials,
-        });
-        // The GEMM reads what the norm would have written.
-        let reads = norm.out.unwrap_or(self.pb.dtype(*x));
-        let a = (x, prologue, reads);
-        // As Backend::linears: `out`, else what A is read as.
-        let planes_out = out.or(Some(reads));
-        match after {
-            After::Linears => Ok(self.stacked_linears(a, layers, planes_out, None)?.0),
-            After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
-            After::Linear { act, residual } => {
-                let (w, b) = one_layer(layers)?;
-                let (w, bias) = layer_weights(self, w, b)?;
-                let a = (*x, prologue, reads);
-                let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
-                Ok(vec![y])
-            }
-        }
+        self.record_normed_linears(x, norm, layers, after, out)
     }
 
     fn mlp(

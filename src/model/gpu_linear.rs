@@ -1,13 +1,15 @@
 //! The GPU executor's Linear layers: stacked weights as one GEMM, the GEMM core of each,
-//! the GEMM that leaves an f32 stream's row statistics for the norms that read it, and
-//! the few-row self-attention block made of them; `Backend::normed_linears`,
-//! `Backend::mlp` and `Backend::self_attention` (gpu.rs) record through them.
+//! the GEMM that leaves an f32 stream's row statistics for the norms that read it, a
+//! norm in front of Linear layers (`Backend::normed_linears`: in the GEMM or first), and
+//! the few-row self-attention block made of them; `Backend::mlp` and
+//! `Backend::self_attention` (gpu.rs) record through them.
 
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
 use crate::model::backend::{
-    deform_apart, layer_weights, rope_first, Backend, FfnAfter, Roped, SelfAttn,
+    deform_apart, layer_weights, norm_first, one_layer, rope_first, After, Backend, FfnAfter,
+    NormIn, Roped, SelfAttn,
 };
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
@@ -18,6 +20,53 @@ use crate::ops::matmul::{self, Prologue};
 use crate::tensor::DType;
 
 impl GpuBackend<'_, '_> {
+    /// [`Backend::normed_linears`]: the norm in the GEMM's prologue where the rows are
+    /// few or their partial statistics are there, else the norm first.
+    pub(super) fn record_normed_linears(
+        &mut self,
+        x: &TensorId,
+        norm: NormIn<'_, TensorId>,
+        layers: &[(String, Option<String>)],
+        after: After<'_, TensorId>,
+        out: Option<DType>,
+    ) -> Result<Vec<TensorId>> {
+        // The norm goes into the GEMM where its rows are few, or where the GEMM that
+        // wrote them left their statistics (then no pass over them comes first).
+        let partials = self
+            .row_partials
+            .get(x)
+            .copied()
+            .filter(|_| norm.gate.is_none());
+        if !matmul::norm_fits(self.pb.ctx())
+            || !(matmul::norm_pays(self.rows(*x)) || partials.is_some())
+        {
+            return norm_first(self, x, norm, layers, after, out);
+        }
+        let prologue = Prologue::Norm(matmul::RowNorm {
+            gamma: *norm.gamma,
+            beta: *norm.beta,
+            eps: norm.eps,
+            gate: norm.gate.copied(),
+            partials,
+        });
+        // The GEMM reads what the norm would have written.
+        let reads = norm.out.unwrap_or(self.pb.dtype(*x));
+        let a = (x, prologue, reads);
+        // As Backend::linears: `out`, else what A is read as.
+        let planes_out = out.or(Some(reads));
+        match after {
+            After::Linears => Ok(self.stacked_linears(a, layers, planes_out, None)?.0),
+            After::Roped(rope) => self.roped_linears(a, layers, planes_out, rope),
+            After::Linear { act, residual } => {
+                let (w, b) = one_layer(layers)?;
+                let (w, bias) = layer_weights(self, w, b)?;
+                let a = (*x, prologue, reads);
+                let y = self.linear_matmul(a, w, (bias.as_ref(), act, residual), out, None)?;
+                Ok(vec![y])
+            }
+        }
+    }
+
     /// The weights `names` stacked ([`super::GpuWeights::stacked`]) as a constant of the plan
     /// [P, ...]; one weight is its own upload, viewed as [1, ...].
     pub(super) fn stacked_import(&mut self, names: Vec<Option<&str>>) -> Result<TensorId> {
