@@ -92,11 +92,7 @@ fn block<B: Backend>(
     // The stream x may be f32 (Precision::residual) and the branch intermediates too
     // (Precision::branches); the GEMMs read f16 from the norms either way.
     let inner = be.precision().branches.then_some(DType::F32);
-    let gin = Some(if be.precision().gemm_in {
-        DType::F32
-    } else {
-        DType::F16
-    });
+    let gin = Some(precision::dtype(be.precision().gemm_in));
     let (n1, n2) = (format!("{blk}.norm1"), format!("{blk}.norm2"));
     let (inner_ln, ffn_ln) = (
         format!("{blk}.attn.inner_attn_ln"),

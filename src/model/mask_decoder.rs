@@ -103,7 +103,7 @@ fn predict<B: Backend>(
     let cls = format!("{PREFIX}.cls_embed");
     let class = normed_linear(be, query, n, (&cls, Bias::Own), none, None)?;
     let p = be.precision();
-    let out = Some(if p.mask_embed { DType::F32 } else { DType::F16 });
+    let out = Some(precision::dtype(p.mask_embed));
     let embed = |i| format!("{PREFIX}.mask_embed.{i}");
     let relu = Activation::Relu;
     let (e0, e2, e4) = (embed(0), embed(2), embed(4));

@@ -214,11 +214,12 @@ fn record(
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
     let (add_below, mut eps) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
-    let norm_kernel = opt
+    // The output norm with the kernel that runs it.
+    let out_norm = opt
         .out_norm
-        .map(|_| OutNormKernel::for_variant(opt.variant));
-    if let (Some(o), Some(kernel)) = (&opt.out_norm, norm_kernel) {
-        eps = check_out_norm(pb, o, n, &opt.prologue, kernel)?;
+        .map(|o| (o, OutNormKernel::for_variant(opt.variant)));
+    if let Some((o, kernel)) = &out_norm {
+        eps = check_out_norm(pb, o, n, &opt.prologue, *kernel)?;
     }
     if stats && (opt.out_norm.is_some() || !stats_fit(pb.ctx(), opt.variant)) {
         return Err(shape_err(
@@ -241,8 +242,8 @@ fn record(
         )
     });
     // The output norm's rows kernel reads singly, as the plain core.
-    let variant = match norm_kernel {
-        Some(OutNormKernel::Rows) => Variant::Plain,
+    let variant = match out_norm {
+        Some((_, OutNormKernel::Rows)) => Variant::Plain,
         _ => opt.variant,
     };
     let vec4 = reads_vec4(pb, variant, (a, b), (n, k), opt.trans_b);
@@ -256,7 +257,7 @@ fn record(
         stats.is_some(),
     ));
     let mut groups = variant.groups(m, n, batch);
-    if let (Some(o), Some(kernel)) = (&opt.out_norm, norm_kernel) {
+    if let Some((o, kernel)) = out_norm {
         // The tiles kernel's row blocks go along x (matmul_tiles_norm.wgsl says why).
         let tw = pb.dtype(o.gamma);
         (src, groups) = match kernel {
@@ -273,13 +274,12 @@ fn record(
     let b_bs = if batched { k * n } else { 0 };
     let params = [m, n, k, m * k, b_bs, m * n, 0, add_below, 0, 0, 0, 0, eps];
     let mut binds = ep.binds(&params, a, b, c);
-    let out_norm = opt.out_norm.as_ref();
     binds.extend(more_binds(
         &opt.prologue,
         (a, b),
         vec4,
         None,
-        out_norm,
+        opt.out_norm.as_ref(),
         stats,
     ));
     pb.dispatch(&label, src, binds, groups)?;
