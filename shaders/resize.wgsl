@@ -2,6 +2,7 @@
 // - bilinear, align_corners=False: src = max((dst + 0.5) * in/out - 0.5, 0), clamped taps;
 // - nearest: src = min(floor(dst * in/out), in - 1).
 // Then common.wgsl's unary op THEN on each output (OP_CAST: none), with `scale`.
+// The bilinear taps come from resize_taps.wgsl, which follows this file.
 // One invocation per output element (resize_quad.wgsl: four). Defines: BILINEAR,
 // TOKENS: bool; THEN: u32; T (x), TY (y). With TOKENS, y is written [Ho * Wo, C] (a token
 // per pixel) instead.
@@ -18,15 +19,6 @@ struct Params {
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<T>;         // [C, H, W]
 @group(0) @binding(2) var<storage, read_write> y: array<TY>;  // [C, Ho, Wo] or [Ho * Wo, C]
-
-// Source coordinate and the two taps with the weight of the second, along one axis.
-fn taps(dst: u32, n_in: u32, n_out: u32) -> vec3<f32> {
-    let scale = f32(n_in) / f32(n_out);
-    let src = max((f32(dst) + 0.5) * scale - 0.5, 0.0);
-    let i0 = min(u32(floor(src)), n_in - 1u);
-    let i1 = min(i0 + 1u, n_in - 1u);
-    return vec3<f32>(f32(i0), f32(i1), src - f32(i0));
-}
 
 fn nearest(dst: u32, n_in: u32, n_out: u32) -> u32 {
     let scale = f32(n_in) / f32(n_out);

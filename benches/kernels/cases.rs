@@ -6,13 +6,14 @@ use otdrive::gpu::{PlanBuilder, TensorId};
 use otdrive::ops::activation::Activation;
 use otdrive::ops::attention::{attention, Attention, Kernel};
 use otdrive::ops::deform_attn::{deform_attn_with, reference_points, DeformAttn, Lanes};
-use otdrive::ops::elementwise::{binary, Binary};
+use otdrive::ops::elementwise::{binary, Binary, Unary};
 use otdrive::ops::gemm::{Epilogue, Variant};
 use otdrive::ops::group_norm::group_norm;
 use otdrive::ops::layer_norm::{layer_norm, layer_norm_with, swiglu_layer_norm};
-use otdrive::ops::layout::copy_of;
+use otdrive::ops::layout::{copy_of, reshape};
+use otdrive::ops::mask_hide::mask_hide;
 use otdrive::ops::matmul::{linear_planes, matmul, matmul_with_stats, Matmul, Prologue, RowNorm};
-use otdrive::ops::resize::{resize, Mode};
+use otdrive::ops::resize::{resize, resize_to, Mode, ResizeOpt};
 use otdrive::ops::softmax::{softmax, softmax_with};
 use otdrive::ops::RowKernel;
 use otdrive::testing::Rng;
@@ -335,5 +336,48 @@ pub(crate) fn cases() -> Vec<Case> {
                 resize(pb, x, (512, 512), Mode::Bilinear, F16).unwrap()
             },
         },
+        // The decoder's hidden keys at the finest level: the fused kernel against the
+        // f32 mask matmul (the plain core, as the decoder's 2 rows pick) and the resize.
+        // Both are credited the matmul's FLOPs: at 64x64 from 128x128 the fused kernel's
+        // taps are each pixel once, so the same products.
+        Case {
+            name: "mask_hide fused",
+            shape: "2x256 @ 256x128x128 -> 64x64",
+            flops: MASK_FLOPS,
+            bytes: 0.0,
+            build: |pb, _| {
+                let (e, f) = mask_operands(pb);
+                mask_hide(pb, e, f, (64, 64)).unwrap()
+            },
+        },
+        Case {
+            name: "mask_hide apart",
+            shape: "2x256 @ 256x128x128 -> 64x64",
+            flops: MASK_FLOPS,
+            bytes: 0.0,
+            build: |pb, _| {
+                let (e, f) = mask_operands(pb);
+                let flat = reshape(pb, f, &[256, 128 * 128]).unwrap();
+                let opt = Matmul {
+                    variant: Variant::Plain,
+                    ..Default::default()
+                };
+                let l = matmul(pb, e, flat, &opt).unwrap();
+                let l = reshape(pb, l, &[2, 128, 128]).unwrap();
+                let hide = ResizeOpt {
+                    then: Some(Unary::SigmoidBelowHalf),
+                    ..Default::default()
+                };
+                resize_to(pb, l, (64, 64), Mode::Bilinear, DType::F32, hide).unwrap()
+            },
+        },
     ]
+}
+
+/// 2 queries' mask logits over 128 x 128 pixels from 256 channels, 2 FLOPs a product.
+const MASK_FLOPS: f64 = 2.0 * 2.0 * 256.0 * 128.0 * 128.0;
+
+/// The decoder's f32 mask embedding [2, 256] and mask features [256, 128, 128].
+fn mask_operands(pb: &mut PlanBuilder) -> (TensorId, TensorId) {
+    (stream(pb, &[2, 256]), stream(pb, &[256, 128, 128]))
 }

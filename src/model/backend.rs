@@ -17,8 +17,8 @@ use crate::tensor::{DType, HostTensor};
 #[path = "backend_parts.rs"]
 mod parts;
 pub(crate) use parts::{
-    attention_apart, deform_apart, layer_by_layer, layer_weights, linear_then_norm, norm_first,
-    one_layer, rope_first,
+    attention_apart, deform_apart, hidden_apart, layer_by_layer, layer_weights, linear_then_norm,
+    norm_first, one_layer, rope_first,
 };
 
 /// The rotary embedding of [`Backend::linears_roped`]: the first `planes` outputs, with
@@ -457,6 +457,22 @@ pub trait Backend {
             }
             false => Ok(y),
         }
+    }
+    /// The keys a decoder layer hides at the next level, [Q, Ho * Wo]: 1 where
+    /// sigmoid(resize(`logits`)) < 0.5, with `logits` [Q, H, W] the mask logits of
+    /// `name` (`dec.{i}.mask`), `embed` [Q, K] @ `features` [K, H, W]. By default the
+    /// logits' decision values ([`Backend::decision_logits`]) resized in
+    /// [`Precision::mask_resize`]'s dtype, then thresholded; the GPU plan computes the
+    /// resized logits from `embed` and `features` where all three are f32
+    /// ([`crate::ops::mask_hide`]), and the full-size logits are then not read.
+    fn hidden_keys(
+        &mut self,
+        name: &str,
+        logits: &Self::T,
+        _operands: (&Self::T, &Self::T),
+        size: (usize, usize),
+    ) -> Result<Self::T> {
+        hidden_apart(self, name, logits, size)
     }
     /// OT's plans ([`crate::ops::sinkhorn`]): `cost` [N, M], or a batch [B, N, M] of
     /// problems sharing `nu`, solved in one dispatch on the GPU.

@@ -3,8 +3,11 @@
 
 use super::{After, Backend, MlpLayer, NormIn, Roped, SelfAttn};
 use crate::error::Result;
+use crate::model::precision::dtype;
 use crate::ops::activation::Activation;
 use crate::ops::deform_attn::DeformAttn;
+use crate::ops::elementwise::Unary;
+use crate::ops::resize::{Mode, ResizeOpt};
 use crate::tensor::DType;
 
 /// `outs` with its first `rope.planes` tensors rotated by [`Backend::ropes`]: what
@@ -180,4 +183,24 @@ pub(crate) fn attention_apart<B: Backend + ?Sized>(
         Some(f) => be.mlp(&z, None, &f.layers, Some(&z), Some(f.norm)),
         None => Ok(z),
     }
+}
+
+/// [`Backend::hidden_keys`] from the full-size logits [Q, H, W]: their decision values
+/// (the other run's, where the CPU reference follows one) in the precision's dtype for
+/// the resize, resized bilinear to `size` and thresholded at sigmoid 0.5, as [Q, Ho Wo].
+pub(crate) fn hidden_apart<B: Backend + ?Sized>(
+    be: &mut B,
+    name: &str,
+    logits: &B::T,
+    size: (usize, usize),
+) -> Result<B::T> {
+    let mask = be.decision_logits(name, logits)?;
+    let mask = be.cast(&mask, dtype(be.precision().mask_resize))?;
+    let hide = ResizeOpt {
+        then: Some(Unary::SigmoidBelowHalf),
+        ..Default::default()
+    };
+    let small = be.resize_to(&mask, size, Mode::Bilinear, hide)?;
+    let q = be.shape(&small)[0];
+    be.reshape(&small, &[q, size.0 * size.1])
 }

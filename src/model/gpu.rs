@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    attention_apart, layer_by_layer, linear_then_norm, After, Backend, ConvSpec, MlpLayer, NormIn,
-    Roped, SelfAttn,
+    attention_apart, hidden_apart, layer_by_layer, linear_then_norm, After, Backend, ConvSpec,
+    MlpLayer, NormIn, Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_linear.rs"]
@@ -28,7 +28,8 @@ use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
     attention, attn_rows, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm,
-    layout, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax, tokens,
+    layout, mask_hide, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
+    tokens,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -525,6 +526,22 @@ impl Backend for GpuBackend<'_, '_> {
     ) -> Result<TensorId> {
         let dtype = self.pb.dtype(*x);
         resize::resize_to(&mut self.pb, *x, size, mode, dtype, opt)
+    }
+
+    fn hidden_keys(
+        &mut self,
+        name: &str,
+        logits: &TensorId,
+        (embed, features): (&TensorId, &TensorId),
+        size: (usize, usize),
+    ) -> Result<TensorId> {
+        let f32s = [logits, embed, features]
+            .iter()
+            .all(|&&t| self.pb.dtype(t) == DType::F32);
+        match f32s && self.precision.mask_resize && self.rows(*embed) <= mask_hide::MAX_QUERIES {
+            true => mask_hide::mask_hide(&mut self.pb, *embed, *features, size),
+            false => hidden_apart(self, name, logits, size),
+        }
     }
 
     fn sinkhorn(&mut self, cost: &TensorId, nu: &TensorId, opt: &Sinkhorn) -> Result<TensorId> {

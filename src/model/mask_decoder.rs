@@ -27,8 +27,7 @@ use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
 use crate::error::Result;
 use crate::ops::activation::Activation;
-use crate::ops::elementwise::{Binary, Unary};
-use crate::ops::resize::{Mode, ResizeOpt};
+use crate::ops::elementwise::Binary;
 use crate::tensor::DType;
 
 const PREFIX: &str = "decode_head";
@@ -122,15 +121,9 @@ fn predict<B: Backend>(
     let mask = precision::at(be, &mask, p.mask_logits)?;
     let mask = be.reshape(&mask, &[q, fs[1], fs[2]])?;
     let hide = match hide_at {
-        Some((hl, wl)) => {
-            let mask = be.decision_logits(&format!("dec.{i}.mask"), &mask)?;
-            let mask = precision::at(be, &mask, p.mask_resize)?;
-            let hide = ResizeOpt {
-                then: Some(Unary::SigmoidBelowHalf),
-                ..Default::default()
-            };
-            let small = be.resize_to(&mask, (hl, wl), Mode::Bilinear, hide)?;
-            Some(be.reshape(&small, &[q, hl * wl])?)
+        Some(size) => {
+            let name = format!("dec.{i}.mask");
+            Some(be.hidden_keys(&name, &mask, (&m, mask_features), size)?)
         }
         None => None,
     };

@@ -15,6 +15,7 @@ pub mod gemm;
 pub mod group_norm;
 pub mod layer_norm;
 pub mod layout;
+pub mod mask_hide;
 pub mod matmul;
 pub mod mlp_rows;
 pub mod preprocess;
@@ -145,6 +146,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
     v.extend(rope::shader_variants());
     v.extend(attention::shader_variants());
     v.extend(resize::shader_variants());
+    v.extend(mask_hide::shader_variants());
     v.extend(sinkhorn::shader_variants());
     v.extend(barycentric::shader_variants());
     v.extend(layout::shader_variants());

@@ -9,6 +9,8 @@ use crate::tensor::{DType, HostTensor};
 
 const SHADER: &str = include_str!("../../shaders/resize.wgsl");
 const QUAD: &str = include_str!("../../shaders/resize_quad.wgsl");
+/// The bilinear taps, shared with [`super::mask_hide`].
+pub(crate) const TAPS: &str = include_str!("../../shaders/resize_taps.wgsl");
 
 /// Interpolation mode.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -31,8 +33,8 @@ pub struct ResizeOpt {
 /// The kernel: `quad`, four outputs per invocation (`resize_quad.wgsl`), else one.
 fn source(mode: Mode, t: DType, ty: DType, opt: ResizeOpt, quad: bool) -> ShaderSource {
     let src = match quad {
-        true => ShaderSource::new("resize", "main4", &[SHADER, QUAD]),
-        false => ShaderSource::new("resize", "main", &[SHADER]),
+        true => ShaderSource::new("resize", "main4", &[SHADER, TAPS, QUAD]),
+        false => ShaderSource::new("resize", "main", &[SHADER, TAPS]),
     };
     let src = src
         .bool("BILINEAR", mode == Mode::Bilinear)
