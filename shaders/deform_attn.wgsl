@@ -25,11 +25,14 @@ struct Params {
     // tensors of their own rows, or one row holding both (one GEMM's output).
     off: vec2<u32>,
     lg: vec2<u32>,
+    // Value row r's channels start at val.y + r * val.x: a tensor of its own rows, or the
+    // first columns of the GEMM output that holds the offsets and logits too.
+    val: vec2<u32>,
     lvl: array<vec4<u32>, MAX_LEVELS>,  // (H_l, W_l, first value row, 0)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// binding 1: value [sum H_l W_l, heads * HEAD_DIM], in the part
+// binding 1: value, [sum H_l W_l] rows of heads * HEAD_DIM channels at `val`, in the part
 @group(0) @binding(2) var<storage, read> offsets: array<T>;   // per query [heads, levels, points, 2] (x, y)
 @group(0) @binding(3) var<storage, read> logits: array<T>;    // per query [heads, levels * points]
 @group(0) @binding(4) var<storage, read> refs: array<f32>;    // [nq, 2] (x, y) in [0, 1]
@@ -89,7 +92,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
                 }
                 let wx = select(1.0 - fx, fx, (c & 1u) == 1u);
                 let wy = select(1.0 - fy, fy, (c >> 1u) == 1u);
-                let base = (start + u32(cy) * wl + u32(cx)) * row_len + col;
+                let base = p.val.y + (start + u32(cy) * wl + u32(cx)) * p.val.x + col;
                 let wgt = a * wx * wy;
                 for (var v = 0u; v < PER; v++) {
                     acc[v] += wgt * load4(base + 4u * LANES * v);

@@ -1,6 +1,6 @@
 // deform_attn.wgsl's value and output, one element at a time: any dtype, any alignment.
 
-@group(0) @binding(1) var<storage, read> value: array<T>;     // [sum H_l W_l, heads * HEAD_DIM]
+@group(0) @binding(1) var<storage, read> value: array<T>;     // rows of heads * HEAD_DIM at p.val
 @group(0) @binding(5) var<storage, read_write> out: array<T>; // [nq, heads * HEAD_DIM]
 
 // Elements e..e+3.

@@ -56,11 +56,17 @@
 // After this file comes rows8_none.wgsl, or rows8_broadcast.wgsl where the tiled core's
 // 8-wide subgroups share their rows' A values (Variant::TiledBroadcast).
 
+// The first column of the block of C the invocation computes (16 columns wide on the
+// plain core, 64 on the others): each core sets it before its first load, so that what
+// a kernel's loads read may depend on it (matmul.wgsl adds A2 to A from a column on).
+var<private> block_n0: u32;
+
 // Plain: one invocation per output element. Grid: (ceil(N/16), ceil(M/16), batch).
 @compute @workgroup_size(16, 16)
 fn gemm_plain(@builtin(global_invocation_id) gid: vec3<u32>,
               @builtin(workgroup_id) wid: vec3<u32>,
               @builtin(local_invocation_index) t: u32) {
+    block_n0 = wid.x * 16u;
     let d = dims();
     begin_rows(gid.z, wid.y * 16u, 16u, t, 256u);
     workgroupBarrier();
@@ -103,6 +109,7 @@ fn gemm_tiled(@builtin(local_invocation_id) lid: vec3<u32>, @builtin(workgroup_i
 // (matmul_tiles_norm.wgsl calls it once per block of a row of blocks). The workgroup
 // tiles are free again when it returns.
 fn tiled_block(batch: u32, m0: u32, n0: u32, lid: vec3<u32>) {
+    block_n0 = n0;
     let d = dims();
     let t = lid.y * 8u + lid.x;
     let share = rows8_can_share(lid);

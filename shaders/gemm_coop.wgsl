@@ -45,6 +45,7 @@ fn gemm_coop(
     let batch = wid.z;
     let m0 = wid.y * CB_M;
     let n0 = wid.x * CB_N;
+    block_n0 = n0;
     let qm = (sg / 2u) * QUAD;
     let qn = (sg % 2u) * QUAD;
     begin_rows(batch, m0, CB_M, t, WG);

@@ -1,8 +1,9 @@
 // Matmul on the GEMM core: C = act(A' @ B + bias) + R, f32 accumulation. A' is A as the
 // core reads it, in f32: with HAS_ADD, A + A2 (a position embedding) for the batches below
-// add_below (the planes of a stacked Linear that read it); with GATED, silu(A) * A2
-// (SwiGLU's product); then `normed` from the part that follows this file. After the bias
-// (which the GEMM core adds), `rotated` from the part after that. Parts:
+// add_below (the planes of a stacked Linear that read it) and the columns of C from
+// add_from on (Linears concatenated along N, the later ones reading it); with GATED,
+// silu(A) * A2 (SwiGLU's product); then `normed` from the part that follows this file.
+// After the bias (which the GEMM core adds), `rotated` from the part after that. Parts:
 //   matmul_norm.wgsl (each row of A' LayerNorm-ed as it is read) or matmul_no_norm.wgsl;
 //   matmul_rope.wgsl (EVA02's RoPE of q and k) or matmul_no_rope.wgsl;
 //   and, for a LayerNorm of each output row, matmul_rows_norm.wgsl's own kernel.
@@ -23,6 +24,7 @@ struct Params {
     rope_count: u32,  // rows rotated
     head_dim: u32,
     ln_eps: f32,  // the row norm's epsilon (matmul_norm.wgsl)
+    add_from: u32,  // the first column whose blocks read A + A2 (HAS_ADD; a multiple of 64)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -41,11 +43,16 @@ fn dims() -> vec3<u32> {
     return vec3<u32>(p.m, p.n, p.k);
 }
 
+// Whether this batch's A is read with A2 added for the block of C being computed.
+fn adds(batch: u32) -> bool {
+    return HAS_ADD && batch < p.add_below && block_n0 >= p.add_from;
+}
+
 // A[m, k] before the row norm.
 fn raw_a(batch: u32, m: u32, k: u32) -> f32 {
     let i = batch * p.a_bs + m * p.k + k;
     let v = f32(a[i]);
-    if (HAS_ADD && batch < p.add_below) {
+    if (adds(batch)) {
         return v + f32(a2[i]);
     }
     if (GATED) {
@@ -61,7 +68,7 @@ fn raw_a4(batch: u32, m: u32, k: u32) -> vec4<f32> {
     if (GATED) {
         return vec4<f32>(silu(v.x), silu(v.y), silu(v.z), silu(v.w)) * a2_4(i);
     }
-    if (HAS_ADD && batch < p.add_below) {
+    if (adds(batch)) {
         return v + a2_4(i);
     }
     return v;

@@ -295,20 +295,21 @@ pub trait Backend {
         refs: &Self::T,
         opt: &DeformAttn,
     ) -> Result<Self::T>;
-    /// MSDeformAttn's core from its query: the offsets and the attention logits are the
-    /// Linear layers `layers` (weight and bias names: the offsets', then the logits') of
-    /// `query + pos`, then [`Backend::deform_attn`] of `value` at `refs`. The GPU plan
-    /// runs both layers as one GEMM whose packed output the kernel reads in place; by
-    /// default [`Backend::linears`], then the op.
+    /// MSDeformAttn's core from its query, whose tokens are the value's: the value is the
+    /// Linear layer `layers[0]` of `query`, the offsets and the attention logits the
+    /// layers `layers[1]` and `layers[2]` of `query + pos` (weight and bias names), then
+    /// [`Backend::deform_attn`] at `refs`. The GPU plan runs the three layers as one GEMM
+    /// that adds `pos` for the last two's columns only, and the kernel reads its packed
+    /// output in place; by default [`Backend::linear`] and [`Backend::linears`], then the
+    /// op.
     fn deform_sample(
         &mut self,
-        value: &Self::T,
         (query, pos): (&Self::T, &Self::T),
-        layers: &[(String, Option<String>); 2],
+        layers: &[(String, Option<String>); 3],
         refs: &Self::T,
         opt: &DeformAttn,
     ) -> Result<Self::T> {
-        deform_apart(self, value, (query, pos), layers, refs, opt)
+        deform_apart(self, (query, pos), layers, refs, opt)
     }
     /// `softmax(cls)[:, :C] . sigmoid(mask)`: [Q, C+1] x [Q, H, W] -> [C, H, W] f32.
     fn seg_map(&mut self, cls: &Self::T, mask: &Self::T) -> Result<Self::T>;

@@ -126,20 +126,22 @@ pub(crate) fn layer_by_layer<B: Backend + ?Sized>(
     h.ok_or_else(|| crate::error::Error::Plan("an MLP of no layers".into()))
 }
 
-/// [`Backend::deform_sample`] as its parts: the two layers by [`Backend::linears`] (one
-/// GEMM where their shapes match), then [`Backend::deform_attn`].
+/// [`Backend::deform_sample`] as its parts: the value by [`Backend::linear`], the
+/// offsets and logits by [`Backend::linears`] (one GEMM where their shapes match), then
+/// [`Backend::deform_attn`].
 pub(crate) fn deform_apart<B: Backend + ?Sized>(
     be: &mut B,
-    value: &B::T,
     (query, pos): (&B::T, &B::T),
-    layers: &[(String, Option<String>); 2],
+    [value, sampling @ ..]: &[(String, Option<String>); 3],
     refs: &B::T,
     opt: &DeformAttn,
 ) -> Result<B::T> {
-    let mut ow = be.linears(query, Some((pos, 2)), layers, None)?;
+    let (w, b) = layer_weights(be, &value.0, value.1.as_deref())?;
+    let value = be.linear(query, &w, b.as_ref(), Activation::None, None, None)?;
+    let mut ow = be.linears(query, Some((pos, 2)), sampling, None)?;
     let logits = ow.pop().expect("two layers");
     let offsets = ow.pop().expect("two layers");
-    be.deform_attn(value, &offsets, &logits, refs, opt)
+    be.deform_attn(&value, &offsets, &logits, refs, opt)
 }
 
 /// [`Backend::self_attention`] as its parts: the pre layer by [`Backend::linear_normed`];

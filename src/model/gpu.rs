@@ -382,13 +382,12 @@ impl Backend for GpuBackend<'_, '_> {
 
     fn deform_sample(
         &mut self,
-        value: &TensorId,
         (query, pos): (&TensorId, &TensorId),
-        layers: &[(String, Option<String>); 2],
+        layers: &[(String, Option<String>); 3],
         refs: &TensorId,
         opt: &DeformAttn,
     ) -> Result<TensorId> {
-        self.deform_packed(*value, (*query, *pos), layers, *refs, opt)
+        self.deform_packed((*query, *pos), layers, *refs, opt)
     }
 
     fn seg_map(&mut self, cls: &TensorId, mask: &TensorId) -> Result<TensorId> {

@@ -95,26 +95,41 @@ impl GpuBackend<'_, '_> {
             .view(&format!("plane({})", self.pb.short(id)), id, &shape))
     }
 
-    /// [`Backend::deform_sample`]: the offsets' and logits' layers as one GEMM of `query +
-    /// pos` (their weights concatenated), its [Nq, heads L P 3] output read in place by
-    /// [`deform_attn::deform_attn_packed`]. Layers with one bias and not the other run
-    /// apart.
+    /// [`Backend::deform_sample`]: the value's, offsets' and logits' layers as one GEMM
+    /// of `query` (their weights concatenated along N), `pos` added for the offsets' and
+    /// logits' columns only ([`Prologue::AddFrom`]), its [Nq, V + heads L P 3] output read
+    /// in place by [`deform_attn::deform_attn_packed`]. Where the value's columns end off
+    /// a block boundary (narrow configs), the value is a Linear of its own and the GEMM
+    /// is the other two's, of `query + pos`; layers without a bias run apart.
     pub(super) fn deform_packed(
         &mut self,
-        value: TensorId,
         (query, pos): (TensorId, TensorId),
-        layers: &[(String, Option<String>); 2],
+        layers: &[(String, Option<String>); 3],
         refs: TensorId,
         opt: &DeformAttn,
     ) -> Result<TensorId> {
-        let [(ow, Some(ob)), (lw, Some(lb))] = layers else {
-            return deform_apart(self, &value, (&query, &pos), layers, &refs, opt);
+        let [(vw, Some(vb)), (ow, Some(ob)), (lw, Some(lb))] = layers else {
+            return deform_apart(self, (&query, &pos), layers, &refs, opt);
         };
-        let w = self.concat_import(&[ow, lw])?;
-        let b = self.concat_import(&[ob, lb])?;
+        let value_cols = self.weights.get(vw)?.shape[0];
+        if opt.heads == 0 || !value_cols.is_multiple_of(opt.heads) {
+            return deform_apart(self, (&query, &pos), layers, &refs, opt);
+        }
+        let fused = value_cols.is_multiple_of(matmul::ADD_FROM_STEP);
+        let (value, prologue) = match fused {
+            true => (None, Prologue::AddFrom(pos, value_cols)),
+            false => {
+                let (w, b) = layer_weights(self, vw, Some(vb))?;
+                let none = Activation::None;
+                let value = self.linear(&query, &w, b.as_ref(), none, None, None)?;
+                (Some(value), Prologue::Add(pos, 1))
+            }
+        };
+        let first = usize::from(!fused);
+        let w = self.concat_import(&[&vw[..], ow, lw][first..])?;
+        let b = self.concat_import(&[&vb[..], ob, lb][first..])?;
         let reads = self.pb.dtype(query);
         let variant = self.matmul_variant(query, reads, w);
-        let prologue = Prologue::Add(pos, 1);
         let packed = matmul::linear_planes(
             &mut self.pb,
             query,
@@ -125,7 +140,8 @@ impl GpuBackend<'_, '_> {
             variant,
             None,
         )?;
-        deform_attn::deform_attn_packed(&mut self.pb, value, packed[0], refs, opt)
+        let head_dim = value_cols / opt.heads;
+        deform_attn::deform_attn_packed(&mut self.pb, value, packed[0], refs, opt, head_dim)
     }
 
     /// [`Backend::linears`]: layers of one shape as one [`matmul::linear_planes`], reading

@@ -16,7 +16,7 @@
 //! Maps are [C, H, W]; reference points are the tokens' own pixel centres on every level.
 
 use super::backend::{Backend, ConvSpec};
-use super::layers::{ffn, kv_projections, linear, linear_normed, linear_to, mha, norm_to, Bias};
+use super::layers::{ffn, kv_projections, linear_normed, linear_to, mha, norm_to, Bias};
 use super::position::sine_position;
 use super::weights::{linear_specs, norm_specs, Init, Spec};
 use crate::config::Config;
@@ -281,17 +281,18 @@ pub fn forward<B: Backend>(
     for (l, (tk, tv)) in text_kv.iter().enumerate() {
         let ln = layer(l);
         let a0 = format!("{ln}.attentions.0");
-        let lin = |be: &mut B, x: &B::T, n: &str, r: Option<&B::T>| {
-            linear(be, x, &format!("{a0}.{n}"), Bias::Own, Activation::None, r)
-        };
-        let value = lin(be, &query, "value_proj", None)?;
-        // Offsets and weights from query + pos, the sum taken as their GEMMs read it.
+        // The value from the query; offsets and weights from query + pos, the sum taken
+        // as their GEMMs read it.
         let named = |n: &str| {
             let name = format!("{a0}.{n}");
             (format!("{name}.weight"), Some(format!("{name}.bias")))
         };
-        let sampling = [named("sampling_offsets"), named("attention_weights")];
-        let sampled = be.deform_sample(&value, (&query, &pos), &sampling, &refs, &geometry)?;
+        let layers = [
+            named("value_proj"),
+            named("sampling_offsets"),
+            named("attention_weights"),
+        ];
+        let sampled = be.deform_sample((&query, &pos), &layers, &refs, &geometry)?;
         let (out, norm0) = (format!("{a0}.output_proj"), format!("{ln}.norms.0"));
         let none = Activation::None;
         query = linear_normed(

@@ -8,8 +8,11 @@
 //!   (`sampling_offsets` output, viewed as [heads, levels, points, 2]).
 //! - `logits`: [Nq, heads * levels * points] (`attention_weights` output); the softmax
 //!   runs jointly over levels x points, per head.
-//! - Or both as one `packed` [Nq, heads * levels * points * 3], each query's offsets then
-//!   its logits ([`deform_attn_packed`]: the two Linear layers run as one GEMM).
+//! - Or all three as one `packed` [Nq, heads * head_dim + heads * levels * points * 3],
+//!   each row its value, then its offsets, then its logits ([`deform_attn_packed`]: the
+//!   three Linear layers of the pixel decoder's self-attention, whose queries are the
+//!   value's tokens, as one GEMM); or the offsets and logits alone as one packed
+//!   [Nq, heads * levels * points * 3] beside the value.
 //! - `refs`: [Nq, 2] f32, reference points (x, y) normalised to [0, 1].
 //! - Output: [Nq, heads * head_dim], `value`'s dtype.
 //!
@@ -124,44 +127,48 @@ impl DeformAttn {
         Ok((nq, sv[1] / h))
     }
 
-    /// [`Self::check`] with the offsets and logits in one [Nq, heads * L * P * 3]; also
-    /// returns where each starts in a row ((stride, first) of the offsets, the logits).
+    /// [`Self::check`] with the offsets and logits in one `packed` [Nq, V + 3 heads L P],
+    /// after the value's V = heads * head_dim columns (`sv` `None`) or after none (the
+    /// value [sum H_l W_l, V] is `sv`); also returns (Nq, head_dim) and where each starts
+    /// in a row ((stride, first) of the value, the offsets, the logits).
     #[allow(clippy::type_complexity)]
     fn check_packed(
         &self,
-        sv: &[usize],
+        sv: Option<&[usize]>,
         sp: &[usize],
         sr: &[usize],
-    ) -> Result<(usize, usize, [(usize, usize); 2])> {
-        let hs = self.heads * self.samples();
+        head_dim: usize,
+    ) -> Result<((usize, usize), [(usize, usize); 3])> {
+        let (hs, vc) = (self.heads * self.samples(), self.heads * head_dim);
         let nq = sr.first().copied().unwrap_or(0);
-        if sp != [nq, hs * 3] {
+        let (at, width) = match sv {
+            None => (vc, vc + hs * 3),
+            Some(_) => (0, hs * 3),
+        };
+        // In the packed rows, the value's rows are the queries.
+        if sp != [nq, width] || (sv.is_none() && nq != self.values()) {
             return Err(shape_err(
                 "deform_attn",
                 format!(
-                    "packed {sp:?} must be [Nq = {nq}, heads*L*P*3 = {}]",
-                    hs * 3
+                    "packed {sp:?} must be [Nq = {nq}{}, {}heads*L*P*3 = {width}]",
+                    match sv {
+                        None => format!(" = the {} value rows", self.values()),
+                        Some(_) => String::new(),
+                    },
+                    if sv.is_none() {
+                        "heads*head_dim + "
+                    } else {
+                        ""
+                    },
                 ),
             ));
         }
-        let (nq, head_dim) = self.check(sv, &[nq, hs * 2], &[nq, hs], sr)?;
-        Ok((nq, head_dim, [(hs * 3, 0), (hs * 3, hs * 2)]))
-    }
-
-    /// The offsets [Nq, heads * L * P * 2] and logits [Nq, heads * L * P] of a packed
-    /// [Nq, heads * L * P * 3] (the CPU reference of the packed layout).
-    pub fn unpack(&self, packed: &HostTensor) -> (HostTensor, HostTensor) {
-        let hs = self.heads * self.samples();
-        let nq = packed.shape[0];
-        let (mut off, mut lg) = (Vec::with_capacity(nq * hs * 2), Vec::with_capacity(nq * hs));
-        for row in packed.data.chunks(hs * 3) {
-            off.extend_from_slice(&row[..hs * 2]);
-            lg.extend_from_slice(&row[hs * 2..]);
-        }
-        (
-            HostTensor::new(&[nq, hs * 2], off),
-            HostTensor::new(&[nq, hs], lg),
-        )
+        let dims = self.check(sv.unwrap_or(&[nq, vc]), &[nq, hs * 2], &[nq, hs], sr)?;
+        let value = match sv {
+            None => (width, 0),
+            Some(_) => (vc, 0),
+        };
+        Ok((dims, [value, (width, at), (width, at + hs * 2)]))
     }
 }
 
@@ -212,39 +219,49 @@ pub fn deform_attn_with(
     let [value, offsets, logits, refs] = ids;
     let (so, sl) = (pb.shape(offsets).to_vec(), pb.shape(logits).to_vec());
     let (nq, head_dim) = opt.check(pb.shape(value), &so, &sl, pb.shape(refs))?;
-    let rows = [(so[1], 0), (sl[1], 0)];
+    let rows = [(opt.heads * head_dim, 0), (so[1], 0), (sl[1], 0)];
     record(pb, ids, (nq, head_dim), rows, opt, (None, lanes))
 }
 
-/// [`deform_attn`] reading the offsets and logits from one `packed` [Nq, heads * L * P *
-/// 3]: each row's offsets, then its logits.
+/// [`deform_attn`] reading the offsets and logits from one `packed` [Nq, V + heads * L *
+/// P * 3]: each row's value (V = heads * head_dim columns, Nq then the value's rows), its
+/// offsets, then its logits; or, with a `value` of its own, each row's offsets and logits.
 pub fn deform_attn_packed(
     pb: &mut PlanBuilder,
-    value: TensorId,
+    value: Option<TensorId>,
     packed: TensorId,
     refs: TensorId,
     opt: &DeformAttn,
+    head_dim: usize,
 ) -> Result<TensorId> {
-    let (nq, head_dim, rows) =
-        opt.check_packed(pb.shape(value), pb.shape(packed), pb.shape(refs))?;
-    record(
-        pb,
-        [value, packed, packed, refs],
-        (nq, head_dim),
-        rows,
-        opt,
-        (None, Lanes::default()),
-    )
+    let sv = value.map(|v| pb.shape(v).to_vec());
+    let (sp, sr) = (pb.shape(packed), pb.shape(refs));
+    let (dims, rows) = opt.check_packed(sv.as_deref(), sp, sr, head_dim)?;
+    let ids = [value.unwrap_or(packed), packed, packed, refs];
+    record(pb, ids, dims, rows, opt, (None, Lanes::default()))
+}
+
+/// The value [Nq, heads * head_dim], offsets and logits of a `packed` row layout
+/// ([`deform_attn_packed`]'s; the CPU reference of it).
+pub fn unpack(opt: &DeformAttn, packed: &HostTensor, head_dim: usize) -> [HostTensor; 3] {
+    let hs = opt.heads * opt.samples();
+    let mut first = 0;
+    [opt.heads * head_dim, hs * 2, hs].map(|w| {
+        let rows = packed.data.chunks(packed.shape[1]);
+        let d = rows.flat_map(|r| &r[first..first + w]).copied().collect();
+        first += w;
+        HostTensor::new(&[packed.shape[0], w], d)
+    })
 }
 
 /// [`deform_attn`] of (Nq, head_dim) with `reads` (`None`: [`Reads::pick`]'s) on
-/// `lanes`, each query's offsets and logits at `rows` (the row stride and first element
-/// of each).
+/// `lanes`, each value row's and each query's offsets and logits at `rows` (the row
+/// stride and first element of each).
 fn record(
     pb: &mut PlanBuilder,
     [value, offsets, logits, refs]: [TensorId; 4],
     (nq, head_dim): (usize, usize),
-    rows: [(usize, usize); 2],
+    rows: [(usize, usize); 3],
     opt: &DeformAttn,
     (reads, lanes): (Option<Reads>, Lanes),
 ) -> Result<TensorId> {
@@ -264,9 +281,11 @@ fn record(
         opt.points as u32,
     ];
     params.extend(
-        rows.iter()
+        [rows[1], rows[2], rows[0]]
+            .iter()
             .flat_map(|&(stride, first)| [stride as u32, first as u32]),
     );
+    params.extend([0, 0]); // the level table starts 16-byte aligned
     let mut start = 0;
     for l in 0..MAX_LEVELS {
         let (h, w) = opt.levels.get(l).copied().unwrap_or((0, 0));
@@ -283,7 +302,13 @@ fn record(
     ];
     let invocations = nq * opt.heads * lanes.count(head_dim);
     let groups = grid_1d(pb.ctx(), (invocations as u32).div_ceil(WG));
-    let reads = reads.unwrap_or_else(|| Reads::pick(pb, t, head_dim, &[value, out]));
+    // Four channels at a time only where every value row starts at a multiple of 4.
+    let (stride, first) = rows[0];
+    let run = match stride.is_multiple_of(4) && first.is_multiple_of(4) {
+        true => head_dim,
+        false => 1,
+    };
+    let reads = reads.unwrap_or_else(|| Reads::pick(pb, t, run, &[value, out]));
     pb.dispatch(&label, source(head_dim, t, reads, lanes), binds, groups)?;
     Ok(out)
 }

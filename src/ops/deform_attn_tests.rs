@@ -26,7 +26,7 @@ fn run_gpu(opt: &DeformAttn, x: &[HostTensor; 4], t: DType, kernel: (Reads, Lane
     ];
     let (so, sl) = (&x[1].shape, &x[2].shape);
     let dims = opt.check(&x[0].shape, so, sl, &x[3].shape).unwrap();
-    let rows = [(so[1], 0), (sl[1], 0)];
+    let rows = [(x[0].shape[1], 0), (so[1], 0), (sl[1], 0)];
     let out = record(&mut pb, ids, dims, rows, opt, (Some(kernel.0), kernel.1)).unwrap();
     pb.keep(out);
     let plan = pb.finish().unwrap();
@@ -40,30 +40,45 @@ fn kernels(t: DType) -> Vec<(Reads, Lanes)> {
     reads.flat_map(|&r| Lanes::ALL.map(|l| (r, l))).collect()
 }
 
-/// Each query's offsets then its logits, one row: the packed layout.
-fn pack(offsets: &HostTensor, logits: &HostTensor) -> HostTensor {
-    let (nq, no, nl) = (offsets.shape[0], offsets.shape[1], logits.shape[1]);
-    let mut d = Vec::with_capacity(nq * (no + nl));
+/// Each row's value, offsets, then logits, one row: the packed layout (a query per value
+/// row).
+fn pack(parts: &[HostTensor]) -> HostTensor {
+    let nq = parts[0].shape[0];
+    let width: usize = parts.iter().map(|p| p.shape[1]).sum();
+    let mut d = Vec::with_capacity(nq * width);
     for q in 0..nq {
-        d.extend_from_slice(&offsets.data[q * no..][..no]);
-        d.extend_from_slice(&logits.data[q * nl..][..nl]);
+        for p in parts {
+            d.extend_from_slice(&p.data[q * p.shape[1]..][..p.shape[1]]);
+        }
     }
-    HostTensor::new(&[nq, no + nl], d)
+    HostTensor::new(&[nq, width], d)
 }
 
-/// [`run_gpu`] through [`deform_attn_packed`], the adapter's reads.
-fn run_gpu_packed(opt: &DeformAttn, x: &[HostTensor; 4], t: DType) -> HostTensor {
-    let packed = pack(&x[1], &x[2]);
+/// [`run_gpu`] through [`deform_attn_packed`], the adapter's reads: the value packed in
+/// front of the offsets and logits (`in_packed`), or a tensor of its own.
+fn run_gpu_packed(
+    opt: &DeformAttn,
+    x: &[HostTensor; 4],
+    t: DType,
+    head_dim: usize,
+    in_packed: bool,
+) -> HostTensor {
+    let packed = pack(&x[usize::from(!in_packed)..3]);
     let mut pb = PlanBuilder::new(gpu());
     let (vi, pi, ri) = (
         pb.input("value", &x[0].shape, t),
         pb.input("packed", &packed.shape, t),
         pb.input("refs", &x[3].shape, DType::F32),
     );
-    let out = deform_attn_packed(&mut pb, vi, pi, ri, opt).unwrap();
+    let value = (!in_packed).then_some(vi);
+    let out = deform_attn_packed(&mut pb, value, pi, ri, opt, head_dim).unwrap();
     pb.keep(out);
     let plan = pb.finish().unwrap();
-    run_plan(&plan, &[(vi, &x[0]), (pi, &packed), (ri, &x[3])], out)
+    let mut feed = vec![(pi, &packed), (ri, &x[3])];
+    if !in_packed {
+        feed.push((vi, &x[0]));
+    }
+    run_plan(&plan, &feed, out)
 }
 
 #[test]
@@ -160,11 +175,27 @@ fn matches_reference_at_the_pixel_decoders_shapes() {
                 _ => assert_same_bits(&what, &got, one.as_ref().unwrap()),
             }
         }
-        // The same inputs packed into one [Nq, 3 heads L P] (the pixel decoder's layout):
-        // the same kernel at other strides, so the same bound; unpacking is exact.
-        let packed = pack(&x[1], &x[2]);
-        assert_eq!(opt.unpack(&packed), (x[1].clone(), x[2].clone()));
-        let got = run_gpu_packed(&opt, &x, DType::F16);
+        // The offsets and logits packed into one [Nq, 3 heads L P] beside the value: the
+        // same kernel at other strides, so the same bound.
+        let got = run_gpu_packed(&opt, &x, DType::F16, head_dim, false);
+        let what = format!("deform_attn_packed {:?}, value apart", opt.levels);
+        assert_close(&what, &got, &want, 2e-3, 1e-2);
+        // And the value in front of them, one [Nq, heads (head_dim + 3 L P)] (the pixel
+        // decoder's layout, so a query per value row); unpacking is exact.
+        let (x, want) = match nq == opt.values() {
+            true => (x, want),
+            false => {
+                let x = inputs(&opt, opt.values(), head_dim, 4.0, DType::F16);
+                let want = deform_attn_ref(&x[0], &x[1], &x[2], &x[3], &opt).unwrap();
+                (x, want)
+            }
+        };
+        let packed = pack(&x[..3]);
+        assert_eq!(
+            unpack(&opt, &packed, head_dim),
+            [0, 1, 2].map(|i| x[i].clone())
+        );
+        let got = run_gpu_packed(&opt, &x, DType::F16, head_dim, true);
         let what = format!("deform_attn_packed {:?}", opt.levels);
         assert_close(&what, &got, &want, 2e-3, 1e-2);
     }
@@ -221,19 +252,33 @@ fn bad_shapes_are_errors() {
 }
 
 #[test]
-fn a_packed_input_of_the_wrong_width_is_an_error() {
+fn a_packed_input_of_the_wrong_width_or_rows_is_an_error() {
     let opt = DeformAttn {
         heads: 2,
         points: 4,
         levels: vec![(4, 4)],
     };
     let mut pb = PlanBuilder::new(gpu());
-    let v = pb.input("v", &[16, 16], DType::F16);
-    // 2 heads x 4 samples: 16 offsets and 8 logits a query, 24 packed.
-    let packed = pb.input("p", &[3, 23], DType::F16);
-    let r = pb.input("r", &[3, 2], DType::F32);
-    let e = deform_attn_packed(&mut pb, v, packed, r, &opt)
+    // 16 value rows, 2 heads x 8 channels, 4 samples: 16 + 16 offsets + 8 logits a row.
+    let r = pb.input("r", &[16, 2], DType::F32);
+    let narrow = pb.input("p", &[16, 39], DType::F16);
+    let e = deform_attn_packed(&mut pb, None, narrow, r, &opt, 8)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("packed [3, 23]") && e.contains("= 24"), "{e}");
+    assert!(e.contains("packed [16, 39]") && e.contains("= 40"), "{e}");
+    // A query per value row: 3 queries cannot be 16 rows of value.
+    let (r3, few) = (
+        pb.input("r3", &[3, 2], DType::F32),
+        pb.input("f", &[3, 40], DType::F16),
+    );
+    let e = deform_attn_packed(&mut pb, None, few, r3, &opt, 8)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("the 16 value rows"), "{e}");
+    // Beside a value of its own, the packed rows hold the offsets and logits alone.
+    let v = pb.input("v", &[16, 16], DType::F16);
+    let e = deform_attn_packed(&mut pb, Some(v), narrow, r, &opt, 8)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("packed [16, 39]") && e.contains("= 24"), "{e}");
 }

@@ -30,6 +30,10 @@ mod shader;
 pub use shader::shader_variants;
 use shader::{source, ReadsA};
 
+/// [`Prologue::AddFrom`]'s column is a multiple of this: the widest block of columns a
+/// GEMM core computes (the tiled and cooperative cores' 64; the plain core's are 16).
+pub const ADD_FROM_STEP: usize = 64;
+
 /// What the GEMM does to A as it reads it, in f32.
 #[derive(Clone, Copy, Debug, Default)]
 pub enum Prologue {
@@ -39,6 +43,10 @@ pub enum Prologue {
     /// `A + t`, `t` of A's shape (a position embedding), for the batches (a stacked
     /// Linear's planes) below `n`; the others read A.
     Add(TensorId, usize),
+    /// `A + t` for the output columns from `n` on (Linears concatenated along N, the
+    /// later ones reading it), A for those before: `n` a multiple of [`ADD_FROM_STEP`],
+    /// so that every core's blocks of columns lie on one side. Not with an [`OutNorm`].
+    AddFrom(TensorId, usize),
     /// Each row of A LayerNorm-ed ([`RowNorm`]).
     Norm(RowNorm),
 }
@@ -91,7 +99,7 @@ fn more_binds(
     stats: Option<TensorId>,
 ) -> Vec<Bind> {
     let (a2, partials) = match *prologue {
-        Prologue::Add(t, _) => (Some(t), None),
+        Prologue::Add(t, _) | Prologue::AddFrom(t, _) => (Some(t), None),
         Prologue::Norm(n) => (n.gate, n.partials),
         Prologue::None => (None, None),
     };
@@ -213,12 +221,19 @@ fn record(
     let ep = &opt.epilogue;
     let ty = opt.out.unwrap_or(pb.dtype(a));
     ep.check(pb, "matmul", n, pb.dtype(b), &out_shape, ty)?;
-    let (add_below, mut eps) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
+    let (add_below, mut eps, add_from) = check_prologue(pb, "matmul", a, &opt.prologue, batch)?;
     // The output norm with the kernel that runs it.
     let out_norm = opt
         .out_norm
         .map(|o| (o, OutNormKernel::for_variant(opt.variant)));
     if let Some((o, kernel)) = &out_norm {
+        // The rows kernel has no blocks of columns for an add from a column on.
+        if matches!(opt.prologue, Prologue::AddFrom(..)) {
+            return Err(shape_err(
+                "matmul",
+                "an output norm after A + t from a column on",
+            ));
+        }
         eps = check_out_norm(pb, o, n, &opt.prologue, *kernel)?;
     }
     if stats && (opt.out_norm.is_some() || !stats_fit(pb.ctx(), opt.variant)) {
@@ -272,7 +287,22 @@ fn record(
         };
     }
     let b_bs = if batched { k * n } else { 0 };
-    let params = [m, n, k, m * k, b_bs, m * n, 0, add_below, 0, 0, 0, 0, eps];
+    let params = [
+        m,
+        n,
+        k,
+        m * k,
+        b_bs,
+        m * n,
+        0,
+        add_below,
+        0,
+        0,
+        0,
+        0,
+        eps,
+        add_from,
+    ];
     let mut binds = ep.binds(&params, a, b, c);
     binds.extend(more_binds(
         &opt.prologue,
@@ -321,8 +351,8 @@ pub fn linear_planes(
             )));
         }
     }
-    let (added, eps) = check_prologue(pb, "linear_planes", a, &prologue, planes)?;
-    let adds = matches!(prologue, Prologue::Add(..));
+    let (added, eps, add_from) = check_prologue(pb, "linear_planes", a, &prologue, planes)?;
+    let adds = matches!(prologue, Prologue::Add(..) | Prologue::AddFrom(..));
     let rope_params = match rope {
         Some(r) => check_rope(pb, r, (m, n, planes), variant, adds).map_err(|e| bad(&e))?,
         None => [0; 4],
@@ -349,7 +379,7 @@ pub fn linear_planes(
     // A shared by every plane (batch stride 0); w, bias and C one plane per batch.
     let mut params = vec![m, n, k, 0, n * k, mp * n, n, added];
     params.extend(rope_params);
-    params.push(eps);
+    params.extend([eps, add_from]);
     let mut binds = ep.binds(&params, a, w, c);
     binds.extend(more_binds(
         &prologue,
@@ -401,14 +431,15 @@ fn check_rope(
 
 /// Checks `p` against `a` [..., M, K] read in `batch` batches: a tensor added or a gate
 /// of `a`'s shape, norm weights [K] of one dtype. Returns the params `add_below` (the
-/// batches that read the added tensor) and `ln_eps` (as its bits).
+/// batches that read the added tensor), `ln_eps` (as its bits) and `add_from` (the first
+/// column that reads it).
 fn check_prologue(
     pb: &PlanBuilder,
     op: &'static str,
     a: TensorId,
     p: &Prologue,
     batch: usize,
-) -> Result<(usize, usize)> {
+) -> Result<(usize, usize, usize)> {
     let sa = pb.shape(a).to_vec();
     let like_a = |what: &str, t: TensorId| match pb.shape(t) == sa.as_slice() {
         true => Ok(()),
@@ -418,14 +449,24 @@ fn check_prologue(
         )),
     };
     match *p {
-        Prologue::None => Ok((0, 0)),
-        Prologue::Add(t, n) => like_a("added", t).map(|()| (n.min(batch), 0)),
+        Prologue::None => Ok((0, 0, 0)),
+        Prologue::Add(t, n) => like_a("added", t).map(|()| (n.min(batch), 0, 0)),
+        Prologue::AddFrom(t, from) => {
+            like_a("added", t)?;
+            if !from.is_multiple_of(ADD_FROM_STEP) {
+                return Err(shape_err(
+                    op,
+                    format!("A + t from column {from}: not a multiple of {ADD_FROM_STEP}"),
+                ));
+            }
+            Ok((batch, 0, from))
+        }
         Prologue::Norm(n) => {
             if let Some(g) = n.gate {
                 like_a("gate", g)?;
             }
             check_row_norm(pb, op, &sa, &n)?;
-            Ok((0, n.eps.to_bits() as usize))
+            Ok((0, n.eps.to_bits() as usize, 0))
         }
     }
 }

@@ -39,7 +39,7 @@ impl ReadsA {
     pub(super) fn of(pb: &PlanBuilder, p: &Prologue) -> Self {
         match *p {
             Prologue::None => Self::default(),
-            Prologue::Add(t, _) => ReadsA {
+            Prologue::Add(t, _) | Prologue::AddFrom(t, _) => ReadsA {
                 add: Some(pb.dtype(t)),
                 ..Self::default()
             },

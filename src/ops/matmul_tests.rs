@@ -3,7 +3,7 @@
 use super::*;
 use crate::ops::rope::{eva02_tables, rope_ref};
 use crate::testing::{
-    assert_close, f32_gemm_variants, fast_gemm_variants, gpu, run_plan, seed, Rng,
+    assert_close, assert_same_bits, f32_gemm_variants, fast_gemm_variants, gpu, run_plan, seed, Rng,
 };
 
 /// Records, runs and compares one matmul with the reference at relative L2 `rel`.
@@ -272,6 +272,156 @@ fn linear_planes_match_one_matmul_per_plane() {
     for v in fast_gemm_variants() {
         check_planes(v, 1025, 768, 768, 3, None, &mut rng);
     }
+}
+
+/// Two Linear layers of `a` as one [`linear_planes`] over their weights concatenated
+/// along N, the second reading `a + pos` ([`Prologue::AddFrom`] at the first's `cols.0`
+/// columns), against the two as the pixel decoder ran them before (the first by
+/// [`matmul`], the second a plane of its own with [`Prologue::Add`]) bit for bit, and
+/// against the reference.
+fn check_add_from(v: Variant, m: usize, k: usize, cols: (usize, usize), rng: &mut Rng) {
+    let n = cols.0 + cols.1;
+    let a = rng.tensor(&[m, k], 1.0, DType::F16);
+    let pos = rng.tensor(&[m, k], 1.0, DType::F16);
+    let w = rng.tensor(&[n, k], 1.0 / (k as f32).sqrt(), DType::F16);
+    let bias = rng.tensor(&[n], 0.5, DType::F16);
+    let part = |t: &HostTensor, rows: std::ops::Range<usize>, per: usize| {
+        let d = t.data[rows.start * per..rows.end * per].to_vec();
+        HostTensor::new(&[rows.len(), per], d)
+    };
+    let (wv, wr) = (part(&w, 0..cols.0, k), part(&w, cols.0..n, k));
+    let bv = HostTensor::new(&[cols.0], bias.data[..cols.0].to_vec());
+    let br = HostTensor::new(&[cols.1], bias.data[cols.0..].to_vec());
+    let mut pb = PlanBuilder::new(gpu());
+    let ai = pb.input("a", &[m, k], DType::F16);
+    let pi = pb.input("pos", &[m, k], DType::F16);
+    let plane = |pb: &mut PlanBuilder, t: &HostTensor| {
+        pb.constant(
+            "w",
+            &HostTensor::new(&[1, t.shape[0], t.shape[1]], t.data.clone()),
+            DType::F16,
+        )
+    };
+    let bias_plane = |pb: &mut PlanBuilder, t: &HostTensor| {
+        pb.constant(
+            "b",
+            &HostTensor::new(&[1, t.shape[0]], t.data.clone()),
+            DType::F16,
+        )
+    };
+    let (wi, bi) = (plane(&mut pb, &w), bias_plane(&mut pb, &bias));
+    let pro = Prologue::AddFrom(pi, cols.0);
+    let fused = linear_planes(&mut pb, ai, pro, wi, Some(bi), DType::F16, v, None).unwrap()[0];
+    let (wvi, bvi) = (
+        pb.constant("wv", &wv, DType::F16),
+        pb.constant("bv", &bv, DType::F16),
+    );
+    let opt = Matmul {
+        trans_b: true,
+        epilogue: Epilogue {
+            bias: Some(bvi),
+            ..Default::default()
+        },
+        out: Some(DType::F16),
+        variant: v,
+        ..Default::default()
+    };
+    let value = matmul(&mut pb, ai, wvi, &opt).unwrap();
+    let (wri, bri) = (plane(&mut pb, &wr), bias_plane(&mut pb, &br));
+    let pro = Prologue::Add(pi, 1);
+    let rest = linear_planes(&mut pb, ai, pro, wri, Some(bri), DType::F16, v, None).unwrap()[0];
+    [fused, value, rest].iter().for_each(|&o| pb.keep(o));
+    let plan = pb.finish().unwrap();
+    plan.poison(gpu());
+    plan.write(gpu(), ai, &a.data).unwrap();
+    plan.write(gpu(), pi, &pos.data).unwrap();
+    plan.run(gpu()).unwrap();
+    let [fused, value, rest] = [fused, value, rest].map(|o| plan.read(gpu(), o).unwrap());
+    let columns = |t: &HostTensor, c: std::ops::Range<usize>| {
+        let d = t
+            .data
+            .chunks(n)
+            .flat_map(|r| r[c.clone()].to_vec())
+            .collect();
+        HostTensor::new(&[m, c.len()], d)
+    };
+    let what = format!(
+        "{v:?}: [{m}, {k}] @ [{cols:?}, {k}]^T, pos from column {}",
+        cols.0
+    );
+    // The same products in the same order on the same core: the same bits.
+    assert_same_bits(
+        &format!("{what}, the first layer"),
+        &columns(&fused, 0..cols.0),
+        &value,
+    );
+    assert_same_bits(
+        &format!("{what}, the second"),
+        &columns(&fused, cols.0..n),
+        &rest,
+    );
+    let sum = HostTensor::new(
+        &a.shape,
+        a.data.iter().zip(&pos.data).map(|(x, y)| x + y).collect(),
+    );
+    let none = Activation::None;
+    let want = [
+        matmul_ref(&a, &wv, true, Some(&bv), none, None),
+        matmul_ref(&sum, &wr, true, Some(&br), none, None),
+    ];
+    // As the single matmul: f16 output rounding dominates.
+    assert_close(&what, &columns(&fused, 0..cols.0), &want[0], REL, 2e-2);
+    assert_close(&what, &columns(&fused, cols.0..n), &want[1], REL, 2e-2);
+}
+
+#[test]
+fn linear_planes_add_an_input_from_a_column_on() {
+    // Odd M and K, a second layer of a partial block (45, 2 columns) or many (288, the
+    // pixel decoder's offsets and logits), the first of one block or two; and the pixel
+    // decoder's value_proj, sampling_offsets and attention_weights: 5376 tokens, K = 256,
+    // 256 + 288 columns.
+    let mut rng = Rng::new(seed());
+    for v in std::iter::once(Variant::Plain).chain(fast_gemm_variants()) {
+        check_add_from(v, 67, 29, (64, 45), &mut rng);
+        check_add_from(v, 37, 40, (128, 2), &mut rng);
+        check_add_from(v, 5, 64, (64, 288), &mut rng);
+    }
+    for v in fast_gemm_variants() {
+        check_add_from(v, 5376, 256, (256, 288), &mut rng);
+    }
+}
+
+#[test]
+fn an_add_from_a_column_off_a_block_or_before_an_output_norm_is_refused() {
+    let mut pb = PlanBuilder::new(gpu());
+    let a = pb.input("a", &[8, 16], DType::F16);
+    let pos = pb.input("pos", &[8, 16], DType::F16);
+    let w = pb.input("w", &[1, 96, 16], DType::F16);
+    let pro = Prologue::AddFrom(pos, 32);
+    let e = linear_planes(&mut pb, a, pro, w, None, DType::F16, Variant::Plain, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("column 32") && e.contains("multiple of 64"),
+        "{e}"
+    );
+    let (g, b) = (
+        pb.input("g", &[96], DType::F16),
+        pb.input("b", &[96], DType::F16),
+    );
+    let w2 = pb.input("w2", &[96, 16], DType::F16);
+    let opt = Matmul {
+        trans_b: true,
+        prologue: Prologue::AddFrom(pos, 64),
+        out_norm: Some(OutNorm {
+            gamma: g,
+            beta: b,
+            eps: 1e-5,
+        }),
+        ..Default::default()
+    };
+    let e = matmul(&mut pb, a, w2, &opt).unwrap_err().to_string();
+    assert!(e.contains("output norm"), "{e}");
 }
 
 /// EVA02's q, k, v with RoPE in the epilogue: `m` tokens of `heads` x `head_dim`, the
