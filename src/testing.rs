@@ -155,12 +155,31 @@ pub fn run_plan_on(
     inputs: &[(TensorId, &HostTensor)],
     out: TensorId,
 ) -> HostTensor {
+    let [y] = run_plan_outputs_on(ctx, plan, inputs, [out]);
+    y
+}
+
+/// [`run_plan`] reading several outputs of the one run.
+pub fn run_plan_outputs<const N: usize>(
+    plan: &Plan,
+    inputs: &[(TensorId, &HostTensor)],
+    outs: [TensorId; N],
+) -> [HostTensor; N] {
+    run_plan_outputs_on(gpu(), plan, inputs, outs)
+}
+
+fn run_plan_outputs_on<const N: usize>(
+    ctx: &GpuContext,
+    plan: &Plan,
+    inputs: &[(TensorId, &HostTensor)],
+    outs: [TensorId; N],
+) -> [HostTensor; N] {
     plan.poison(ctx);
     for (id, t) in inputs {
         plan.write(ctx, *id, &t.data).expect("writing a test input");
     }
     plan.run(ctx).expect("running the plan");
-    plan.read(ctx, out).expect("reading the output")
+    outs.map(|o| plan.read(ctx, o).expect("reading an output"))
 }
 
 /// A temporary folder for one test, `otdrive-{what}-{pid}`, created; the test removes it.

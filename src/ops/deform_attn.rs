@@ -141,33 +141,23 @@ impl DeformAttn {
     ) -> Result<((usize, usize), [(usize, usize); 3])> {
         let (hs, vc) = (self.heads * self.samples(), self.heads * head_dim);
         let nq = sr.first().copied().unwrap_or(0);
-        let (at, width) = match sv {
-            None => (vc, vc + hs * 3),
-            Some(_) => (0, hs * 3),
+        // (stride, first) of the value, where the offsets start, and the packed width.
+        let (value, at, width) = match sv {
+            None => ((vc + hs * 3, 0), vc, vc + hs * 3),
+            Some(_) => ((vc, 0), 0, hs * 3),
         };
         // In the packed rows, the value's rows are the queries.
         if sp != [nq, width] || (sv.is_none() && nq != self.values()) {
+            let rows = match sv {
+                None => format!(" = the {} value rows, heads*head_dim +", self.values()),
+                Some(_) => ",".into(),
+            };
             return Err(shape_err(
                 "deform_attn",
-                format!(
-                    "packed {sp:?} must be [Nq = {nq}{}, {}heads*L*P*3 = {width}]",
-                    match sv {
-                        None => format!(" = the {} value rows", self.values()),
-                        Some(_) => String::new(),
-                    },
-                    if sv.is_none() {
-                        "heads*head_dim + "
-                    } else {
-                        ""
-                    },
-                ),
+                format!("packed {sp:?} must be [Nq = {nq}{rows} heads*L*P*3 = {width}]"),
             ));
         }
         let dims = self.check(sv.unwrap_or(&[nq, vc]), &[nq, hs * 2], &[nq, hs], sr)?;
-        let value = match sv {
-            None => (width, 0),
-            Some(_) => (vc, 0),
-        };
         Ok((dims, [value, (width, at), (width, at + hs * 2)]))
     }
 }

@@ -1,10 +1,9 @@
 use super::*;
-use crate::gpu::Plan;
 use crate::ops::gemm::Variant;
 use crate::ops::layout::reshape;
 use crate::ops::matmul::{matmul, Matmul};
 use crate::ops::resize::resize_to;
-use crate::testing::{assert_same_bits, gpu, seed, Rng};
+use crate::testing::{assert_same_bits, gpu, run_plan_outputs, seed, Rng};
 
 /// (Q, K, (H, W), (Ho, Wo)).
 type Case = (usize, usize, (usize, usize), (usize, usize));
@@ -28,16 +27,6 @@ fn operands(rng: &mut Rng, q: usize, k: usize, (h, w): (usize, usize)) -> [HostT
         rng.tensor(&[q, k], 1.0, DType::F32),
         rng.tensor(&[k, h, w], 1.0, DType::F32),
     ]
-}
-
-/// Runs `plan` once (poisoned first) on `inputs` and reads `outs`.
-fn run(plan: &Plan, inputs: &[(TensorId, &HostTensor)], outs: &[TensorId]) -> Vec<HostTensor> {
-    plan.poison(gpu());
-    for (id, t) in inputs {
-        plan.write(gpu(), *id, &t.data).unwrap();
-    }
-    plan.run(gpu()).unwrap();
-    outs.iter().map(|&o| plan.read(gpu(), o).unwrap()).collect()
 }
 
 /// The decoder's pair on the GPU beside the fused kernel: the f32 mask matmul on the core
@@ -68,7 +57,7 @@ fn the_fused_kernel_gives_the_bits_of_the_matmul_then_the_resize() {
             pb.keep(fused);
             pb.keep(apart);
             let plan = pb.finish().unwrap();
-            let got = run(&plan, &[(ei, &e), (fi, &f)], &[fused, apart]);
+            let got = run_plan_outputs(&plan, &[(ei, &e), (fi, &f)], [fused, apart]);
             let what = format!("{q}x{k} @ {hw:?} -> {size:?}, then {then:?}");
             // The same f32 operations in the same order: the sum over k, then the mixes.
             assert_same_bits(&what, &got[0], &got[1]);
@@ -89,7 +78,7 @@ fn matches_the_reference_where_rounding_cannot_decide() {
         pb.keep(logits);
         pb.keep(hidden);
         let plan = pb.finish().unwrap();
-        let got = run(&plan, &[(ei, &e), (fi, &f)], &[logits, hidden]);
+        let got = run_plan_outputs(&plan, &[(ei, &e), (fi, &f)], [logits, hidden]);
         let want = resized_logits_ref(&e, &f, size).unwrap();
         let want_hidden = mask_hide_ref(&e, &f, size).unwrap();
         // Each tap is an f32 sum of K products, which the GPU may fuse and the reference

@@ -3,7 +3,8 @@
 use super::*;
 use crate::ops::rope::{eva02_tables, rope_ref};
 use crate::testing::{
-    assert_close, assert_same_bits, f32_gemm_variants, fast_gemm_variants, gpu, run_plan, seed, Rng,
+    assert_close, assert_same_bits, f32_gemm_variants, fast_gemm_variants, gpu, run_plan,
+    run_plan_outputs, seed, Rng,
 };
 
 /// Records, runs and compares one matmul with the reference at relative L2 `rel`.
@@ -332,11 +333,8 @@ fn check_add_from(v: Variant, m: usize, k: usize, cols: (usize, usize), rng: &mu
     let rest = linear_planes(&mut pb, ai, pro, wri, Some(bri), DType::F16, v, None).unwrap()[0];
     [fused, value, rest].iter().for_each(|&o| pb.keep(o));
     let plan = pb.finish().unwrap();
-    plan.poison(gpu());
-    plan.write(gpu(), ai, &a.data).unwrap();
-    plan.write(gpu(), pi, &pos.data).unwrap();
-    plan.run(gpu()).unwrap();
-    let [fused, value, rest] = [fused, value, rest].map(|o| plan.read(gpu(), o).unwrap());
+    let inputs = [(ai, &a), (pi, &pos)];
+    let [fused, value, rest] = run_plan_outputs(&plan, &inputs, [fused, value, rest]);
     let columns = |t: &HostTensor, c: std::ops::Range<usize>| {
         let d = t
             .data
