@@ -5,13 +5,16 @@
 // Defines: HEAD_DIM: u32 (a multiple of 4), HAS_MASK: bool, TQ (q, o), TKV (k, v), TM (mask),
 // Q_HALF: bool (TQ is f16).
 // Followed by attention_stats.wgsl (the rows, tiled and cooperative kernels also write
-// their output rows' statistics) or attention_no_stats.wgsl.
+// their output rows' statistics) or attention_no_stats.wgsl, and by attention_q.wgsl (the
+// split kernel's queries as stored) or attention_q_proj.wgsl (computed in the kernel).
 
 struct Params {
     nq: u32,
     nk: u32,
     heads: u32,
     scale: f32,
+    k: u32,  // the width of the queries' input (attention_q_proj.wgsl)
+    ln_eps: f32,  // its norm's epsilon (attention_q_proj.wgsl)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -164,10 +167,11 @@ fn attn_split(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) 
         workgroupBarrier();
         masked = atomicLoad(&open_row) == 1u;
     }
+    begin_query(i, h, lid);
     var qv: array<vec4<f32>, HD4>;
     var acc: array<vec4<f32>, HD4>;
     for (var c = 0u; c < HD4; c++) {
-        qv[c] = load4_q(i * width + h * HEAD_DIM + 4u * c) * p.scale;
+        qv[c] = query4(i, h, c) * p.scale;
     }
     var m = -3.4e38;
     var l = 0.0;

@@ -18,7 +18,7 @@ use crate::tensor::{DType, HostTensor};
 mod parts;
 pub(crate) use parts::{
     attention_apart, deform_apart, hidden_apart, layer_by_layer, layer_weights, linear_then_norm,
-    norm_first, one_layer, rope_first,
+    norm_first, one_layer, projected_apart, rope_first,
 };
 
 /// The rotary embedding of [`Backend::linears_roped`]: the first `planes` outputs, with
@@ -53,6 +53,24 @@ impl<T> Clone for NormIn<'_, T> {
 }
 
 impl<T> Copy for NormIn<'_, T> {}
+
+/// How the queries' Linear layer of [`Backend::projected_attention`] reads its input: as
+/// it is, plus a tensor of its shape (a position embedding), or LayerNorm-ed.
+#[derive(Debug)]
+pub enum QueryIn<'a, T> {
+    AsIs,
+    Add(&'a T),
+    Norm(NormIn<'a, T>),
+}
+
+// Copy whatever `T` is: it only borrows.
+impl<T> Clone for QueryIn<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+
+impl<T> Copy for QueryIn<'_, T> {}
 
 /// The Linear layers [`Backend::normed_linears`] runs on the normalised input.
 #[derive(Clone, Copy, Debug)]
@@ -276,6 +294,23 @@ pub trait Backend {
         scale: f32,
         mask: Option<&Self::T>,
     ) -> Result<Self::T>;
+    /// [`Backend::attention`] of `q_layer(x')` (names as [`Backend::linears`]), x' the
+    /// queries' input `x` read as `input` says, at scale head_dim^-0.5: a decoder's
+    /// cross-attention of its few queries. The queries are what [`Backend::linears`] (or
+    /// [`Backend::normed_linears`]) writes; the GPU plan computes them in the attention's
+    /// dispatch where that is the plain GEMM core's arithmetic
+    /// ([`crate::ops::attention::projected_attention`]).
+    fn projected_attention(
+        &mut self,
+        x: &Self::T,
+        input: QueryIn<'_, Self::T>,
+        q_layer: &(String, Option<String>),
+        kv: (&Self::T, &Self::T),
+        heads: usize,
+        mask: Option<&Self::T>,
+    ) -> Result<Self::T> {
+        projected_apart(self, (x, input), q_layer, kv, heads, mask)
+    }
     /// `act(GroupNorm(groups)(x))` of a [C, H, W] map.
     fn group_norm(
         &mut self,

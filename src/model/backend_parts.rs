@@ -1,7 +1,7 @@
 //! The compositions [`super::Backend`]'s default methods run, and the GPU plan falls back
 //! to where a fused kernel does not fit: each fused step as the ops it stands for.
 
-use super::{After, Backend, MlpLayer, NormIn, Roped, SelfAttn};
+use super::{After, Backend, MlpLayer, NormIn, QueryIn, Roped, SelfAttn};
 use crate::error::Result;
 use crate::model::precision::dtype;
 use crate::ops::activation::Activation;
@@ -21,6 +21,28 @@ pub(crate) fn rope_first<B: Backend + ?Sized>(
     let rotated = be.ropes(&xs, rope.cos, rope.sin, rope.heads, rope.start)?;
     outs.splice(..rope.planes, rotated);
     Ok(outs)
+}
+
+/// The queries' Linear layer, then the attention: what [`Backend::projected_attention`]
+/// does where the plan does not compute the queries in the attention's dispatch.
+pub(crate) fn projected_apart<B: Backend + ?Sized>(
+    be: &mut B,
+    (x, input): (&B::T, QueryIn<'_, B::T>),
+    q_layer: &(String, Option<String>),
+    (k, v): (&B::T, &B::T),
+    heads: usize,
+    mask: Option<&B::T>,
+) -> Result<B::T> {
+    let layers = std::slice::from_ref(q_layer);
+    let mut q = match input {
+        QueryIn::AsIs => be.linears(x, None, layers, None)?,
+        QueryIn::Add(a) => be.linears(x, Some((a, 1)), layers, None)?,
+        QueryIn::Norm(n) => be.normed_linears(x, n, layers, After::Linears, None)?,
+    };
+    let q = q.remove(0);
+    let width = be.shape(&q)[1];
+    let scale = ((width / heads.max(1)) as f32).powf(-0.5);
+    be.attention(&q, k, v, heads, scale, mask)
 }
 
 /// The norm, then the layers: what [`Backend::normed_linears`] does where the norm is not

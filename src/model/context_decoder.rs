@@ -12,9 +12,9 @@
 //! Attention: q/k/v projections without bias, `proj` with bias, scale head_dim^-0.5.
 //! - `text`: [anchors, E] f32. `visual`: [1 + G*G, E]. Output: [anchors, E] f32.
 
-use super::backend::{After, Backend};
+use super::backend::Backend;
 use super::layers::{
-    kv_projections, linear, linear_normed, mlp, norm, normed_linear, normed_linears_to,
+    kv_projections, linear, linear_normed, mlp, norm, normed_cross_attention, normed_linear,
     self_attention, Around, Bias, Norm,
 };
 use super::weights::{linear_specs, norm_specs, Spec};
@@ -76,15 +76,7 @@ fn attend<B: Backend>(
     };
     let q_proj = format!("{name}.q_proj");
     let q = (&q_proj[..], Bias::None);
-    let qp = normed_linears_to(be, x, n, &[q], After::Linears, None)?.remove(0);
-    let a = be.attention(
-        &qp,
-        kp,
-        vp,
-        cd.heads,
-        ((cd.width / cd.heads) as f32).powf(-0.5),
-        None,
-    )?;
+    let a = normed_cross_attention(be, q, x, n, (kp, vp), cd.heads)?;
     linear(
         be,
         &a,

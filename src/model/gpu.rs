@@ -6,9 +6,11 @@ use std::sync::Arc;
 
 use super::backend::{
     attention_apart, hidden_apart, layer_by_layer, linear_then_norm, After, Backend, ConvSpec,
-    MlpLayer, NormIn, Roped, SelfAttn,
+    MlpLayer, NormIn, QueryIn, Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
+#[path = "gpu_attention.rs"]
+mod attend;
 #[path = "gpu_linear.rs"]
 mod linear;
 pub use super::gpu_weights::GpuWeights;
@@ -27,9 +29,8 @@ use crate::ops::preprocess::{self, NormalLayout};
 use crate::ops::resize::{Mode, ResizeOpt};
 use crate::ops::sinkhorn::Sinkhorn;
 use crate::ops::{
-    attention, attn_rows, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm,
-    layout, mask_hide, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax,
-    tokens,
+    attn_rows, barycentric, conv2d, conv_transpose, cosine, group_norm, layer_norm, layout,
+    mask_hide, matmul, mlp_rows, resize, rope, seg_map, sinkhorn, soft_union, softmax, tokens,
 };
 use crate::tensor::{DType, HostTensor};
 
@@ -336,25 +337,19 @@ impl Backend for GpuBackend<'_, '_> {
         scale: f32,
         mask: Option<&TensorId>,
     ) -> Result<TensorId> {
-        let opt = attention::Attention {
-            heads,
-            scale,
-            mask: mask.copied(),
-            kernel: attention::Kernel::Auto,
-        };
-        // Many queries (EVA02's, which inner_attn_ln reads) leave their rows' statistics
-        // where the kernel can, for the GEMM that normalises the output as it reads it.
-        let nq = self.rows(*q);
-        let head_dim = self.pb.shape(*q)[1] / heads.max(1);
-        if !matmul::norm_pays(nq)
-            && matmul::partials_fit(self.pb.ctx())
-            && attention::stats_fit(&self.pb, opt.kernel, (nq, self.rows(*k)), head_dim)
-        {
-            let (o, stats) = attention::attention_with_stats(&mut self.pb, *q, *k, *v, &opt)?;
-            self.row_partials.insert(o, stats);
-            return Ok(o);
-        }
-        attention::attention(&mut self.pb, *q, *k, *v, &opt)
+        self.record_attention((q, k, v), heads, scale, mask)
+    }
+
+    fn projected_attention(
+        &mut self,
+        x: &TensorId,
+        input: QueryIn<'_, TensorId>,
+        q_layer: &(String, Option<String>),
+        kv: (&TensorId, &TensorId),
+        heads: usize,
+        mask: Option<&TensorId>,
+    ) -> Result<TensorId> {
+        self.record_projected_attention((x, input), q_layer, kv, heads, mask)
     }
 
     fn group_norm(

@@ -1,6 +1,6 @@
 //! Named layers on top of [`Backend`]: a LayerNorm or Linear found by its weights' names.
 
-use super::backend::{After, Backend, FfnAfter, MlpLayer, NormIn, PreLinear, SelfAttn};
+use super::backend::{After, Backend, FfnAfter, MlpLayer, NormIn, PreLinear, QueryIn, SelfAttn};
 use crate::error::Result;
 use crate::ops::activation::Activation;
 use crate::tensor::DType;
@@ -221,11 +221,25 @@ pub fn cross_attention<B: Backend>(
     mask: Option<&B::T>,
 ) -> Result<B::T> {
     let qn = format!("{name}.q_proj");
-    let add = q_add.map(|a| (a, 1));
-    let qp = linears_to(be, q, add, &[(&qn[..], Bias::Own)], None)?.remove(0);
-    let width = be.shape(&qp)[1];
-    let scale = ((width / heads) as f32).powf(-0.5);
-    be.attention(&qp, k, v, heads, scale, mask)
+    let layer = &weight_names(&[(&qn[..], Bias::Own)])[0];
+    let input = q_add.map_or(QueryIn::AsIs, QueryIn::Add);
+    be.projected_attention(q, input, layer, (k, v), heads, mask)
+}
+
+/// `attention(q_proj(norm(x)), k, v)`, the queries' Linear layer `name` (with `bias`) of
+/// the norm `n` of `x`, k and v already projected, scale head_dim^-0.5, no mask: a
+/// pre-norm decoder's cross-attention up to its output projection.
+pub fn normed_cross_attention<B: Backend>(
+    be: &mut B,
+    (name, bias): (&str, Bias),
+    x: &B::T,
+    n: Norm<'_, B::T>,
+    kv: (&B::T, &B::T),
+    heads: usize,
+) -> Result<B::T> {
+    let weights = norm_weights(be, n.name)?;
+    let layer = &weight_names(&[(name, bias)])[0];
+    be.projected_attention(x, QueryIn::Norm(n.with(&weights)), layer, kv, heads, None)
 }
 
 /// [`cross_attention`], then `{name}.out_proj` plus `residual`, then the LayerNorm `norm`

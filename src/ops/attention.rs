@@ -15,6 +15,8 @@
 //! - [`attention_with_stats`]: at head dim 64, every kernel but `Split` can also write
 //!   the statistics of its output rows per head (`shaders/attention_stats.wgsl`), which
 //!   the GEMM reading the output normalises it from (EVA02's inner_attn_ln before proj).
+//! - [`projected_attention`] (attention_proj.rs): the split kernel computing its queries
+//!   from their Linear layer's input, the decoders' cross-attention of a few queries.
 
 use super::reduce_shader;
 use super::rows::{dot, for_each_row};
@@ -28,6 +30,11 @@ const COOP_SHADER: &str = include_str!("../../shaders/attention_coop.wgsl");
 const TILED_SHADER: &str = include_str!("../../shaders/attention_tiled.wgsl");
 const STATS_SHADER: &str = include_str!("../../shaders/attention_stats.wgsl");
 const NO_STATS_SHADER: &str = include_str!("../../shaders/attention_no_stats.wgsl");
+const Q_SHADER: &str = include_str!("../../shaders/attention_q.wgsl");
+
+#[path = "attention_proj.rs"]
+mod proj;
+pub use proj::{projected_attention, projected_fits, QueryInput, QueryProj};
 
 /// Largest head dimension the kernels hold in registers.
 pub const MAX_HEAD_DIM: usize = 128;
@@ -105,8 +112,16 @@ struct Types {
     mask: DType,
 }
 
-/// The kernel, writing its output rows' statistics where `stats` (binding 6).
-fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types, stats: bool) -> ShaderSource {
+/// The kernel, writing its output rows' statistics where `stats` (binding 6), its
+/// queries read as stored unless `proj` computes them (the split kernel only).
+fn source(
+    kernel: Kernel,
+    head_dim: usize,
+    has_mask: bool,
+    t: Types,
+    stats: bool,
+    proj: Option<proj::Defines>,
+) -> ShaderSource {
     let src = match kernel {
         Kernel::Split => ShaderSource::new("attention", "attn_split", &[reduce_shader(), SHADER]),
         Kernel::Coop(c) => c.define(ShaderSource::new(
@@ -127,8 +142,12 @@ fn source(kernel: Kernel, head_dim: usize, has_mask: bool, t: Types, stats: bool
         }
         _ => ShaderSource::new("attention", "attn_rows", &[reduce_shader(), SHADER]),
     };
-    src.part(if stats { STATS_SHADER } else { NO_STATS_SHADER })
-        .u32("HEAD_DIM", head_dim as u32)
+    let src = src.part(if stats { STATS_SHADER } else { NO_STATS_SHADER });
+    let src = match proj {
+        Some(d) => d.define(src),
+        None => src.part(Q_SHADER),
+    };
+    src.u32("HEAD_DIM", head_dim as u32)
         .bool("HAS_MASK", has_mask)
         .alias("TQ", t.q.wgsl())
         .bool("Q_HALF", t.q == DType::F16)
@@ -148,10 +167,11 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                     for kv in ts {
                         for m in if mask { &ts[..] } else { &ts[..1] } {
                             let t = Types { q, kv, mask: *m };
-                            v.push(source(kernel, hd, mask, t, false));
+                            v.push(source(kernel, hd, mask, t, false, None));
                             if tiled_bytes(hd).is_some() && kernel == Kernel::Rows {
-                                v.push(source(Kernel::Tiled, hd, mask, t, false));
-                                v.push(source(Kernel::TiledBroadcast, hd, mask, t, false));
+                                v.push(source(Kernel::Tiled, hd, mask, t, false, None));
+                                let tb = Kernel::TiledBroadcast;
+                                v.push(source(tb, hd, mask, t, false, None));
                             }
                         }
                     }
@@ -167,7 +187,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                 kv: t,
                 mask: DType::F16,
             };
-            v.push(source(kernel, STATS_HEAD_DIM, false, t, true));
+            v.push(source(kernel, STATS_HEAD_DIM, false, t, true, None));
         }
     }
     // Cooperative (q, k, v of either dtype, staged as f16), at lavapipe's and NVIDIA's
@@ -191,15 +211,16 @@ pub fn shader_variants() -> Vec<ShaderSource> {
                             kv: t,
                             mask: DType::F16,
                         };
-                        v.push(source(Kernel::Coop(c), hd, mask, t, false));
+                        v.push(source(Kernel::Coop(c), hd, mask, t, false, None));
                         if hd == STATS_HEAD_DIM {
-                            v.push(source(Kernel::Coop(c), hd, mask, t, true));
+                            v.push(source(Kernel::Coop(c), hd, mask, t, true, None));
                         }
                     }
                 }
             }
         }
     }
+    v.extend(proj::shader_variants());
     v
 }
 
@@ -291,7 +312,7 @@ pub fn attention(
     v: TensorId,
     opt: &Attention,
 ) -> Result<TensorId> {
-    Ok(record(pb, [q, k, v], opt, false)?.0)
+    Ok(record(pb, Query::Stored(q), [k, v], opt, false)?.0)
 }
 
 /// [`attention`], also writing the statistics of its output rows per head, [Nq, heads, 2]
@@ -305,22 +326,32 @@ pub fn attention_with_stats(
     v: TensorId,
     opt: &Attention,
 ) -> Result<(TensorId, TensorId)> {
-    let (o, stats) = record(pb, [q, k, v], opt, true)?;
+    let (o, stats) = record(pb, Query::Stored(q), [k, v], opt, true)?;
     Ok((o, stats.expect("record writes statistics when asked")))
+}
+
+/// What the kernel takes its queries from.
+#[derive(Clone, Copy)]
+enum Query<'a> {
+    /// A tensor of queries.
+    Stored(TensorId),
+    /// The input of the queries' Linear layer, which the split kernel runs.
+    Projected(TensorId, &'a QueryProj),
 }
 
 /// [`attention`], with the statistics where `stats`.
 fn record(
     pb: &mut PlanBuilder,
-    [q, k, v]: [TensorId; 3],
+    query: Query<'_>,
+    [k, v]: [TensorId; 2],
     opt: &Attention,
     stats: bool,
 ) -> Result<(TensorId, Option<TensorId>)> {
-    let (sq, sk, sv) = (
-        pb.shape(q).to_vec(),
-        pb.shape(k).to_vec(),
-        pb.shape(v).to_vec(),
-    );
+    let (q, sq, proj) = match query {
+        Query::Stored(q) => (q, pb.shape(q).to_vec(), None),
+        Query::Projected(x, p) => (x, p.check(pb, x)?, Some(p)),
+    };
+    let (sk, sv) = (pb.shape(k).to_vec(), pb.shape(v).to_vec());
     let h = opt.heads;
     let bad = |d: String| {
         shape_err(
@@ -354,26 +385,32 @@ fn record(
         }
     }
     let kernel = pick(pb, opt.kernel, (sq[0], sk[0]), head_dim).map_err(bad)?;
+    if proj.is_some() && kernel != Kernel::Split {
+        return Err(bad(format!(
+            "queries projected in the kernel need the split kernel, got {kernel:?}"
+        )));
+    }
     if stats && !stats_fit(pb, kernel, (sq[0], sk[0]), head_dim) {
         return Err(bad(format!(
             "statistics need head_dim {STATS_HEAD_DIM} and a kernel other than split, \
              got {head_dim} and {kernel:?}"
         )));
     }
-    let label = format!(
-        "attention({}, {}, {})",
-        pb.short(q),
-        pb.short(k),
-        pb.short(v)
-    );
+    let query = match proj {
+        Some(_) => format!("proj({})", pb.short(q)),
+        None => pb.short(q),
+    };
+    let label = format!("attention({query}, {}, {})", pb.short(k), pb.short(v));
     let o = pb.temp(&label, &sq, tq);
     let types = Types {
         q: tq,
         kv: tkv,
         mask: opt.mask.map_or(DType::F16, |m| pb.dtype(m)),
     };
-    let src = source(kernel, head_dim, opt.mask.is_some(), types, stats);
-    let params = vec![sq[0] as u32, sk[0] as u32, h as u32, opt.scale.to_bits()];
+    let defines = proj.map(|p| p.defines(pb));
+    let src = source(kernel, head_dim, opt.mask.is_some(), types, stats, defines);
+    let mut params = vec![sq[0] as u32, sk[0] as u32, h as u32, opt.scale.to_bits()];
+    params.extend(proj.map_or([0; 2], |p| p.params(pb, q)));
     let mut binds = vec![
         Bind::Params(params),
         Bind::Read(q),
@@ -387,6 +424,10 @@ fn record(
         binds.push(Bind::Write(t));
         t
     });
+    if let Some(p) = proj {
+        binds.push(Bind::Unused); // no statistics: the split kernel
+        binds.extend(p.binds());
+    }
     let groups = match kernel {
         Kernel::Split => [sq[0] as u32, h as u32, 1],
         Kernel::Coop(c) => [sq[0].div_ceil(c.size as usize) as u32, h as u32, 1],
@@ -394,8 +435,9 @@ fn record(
         _ => [sq[0].div_ceil(64) as u32, h as u32, 1],
     };
     pb.dispatch(&label, src, binds, groups)?;
-    // q . k and p . v over every head, hidden keys included.
-    pb.count_flops(4 * sq[0] * sk[0] * sq[1]);
+    // q . k and p . v over every head, hidden keys included; and the queries' Linear.
+    let proj_flops = proj.map_or(0, |_| 2 * sq[0] * sq[1] * pb.shape(q)[1]);
+    pb.count_flops(4 * sq[0] * sk[0] * sq[1] + proj_flops);
     Ok((o, partials))
 }
 
