@@ -8,9 +8,13 @@
 // between. Invocation t computes columns t, t + 256, ... of each layer over all of K, one
 // load of W per k for the workgroup's rows. Norm statistics in f32 and in two passes, as
 // the CPU reference (wg_rows.wgsl). Follows reduce.wgsl and wg_rows.wgsl.
+// With PRE, the chain's input is h = x + pre_a @ pre_w^T (+ pre_b), x the residual stream:
+// the plain GEMM core's arithmetic in its order (gemm.wgsl's gemm_plain: products summed
+// one k at a time in f32, then the bias, then the residual), rounded to TY as that GEMM
+// stores it, so h is its bits; y holds h until the last layer, which adds it (HAS_RES).
 // Defines: TX (x), TY (res, y, the rounding of hidden layers), TW (weights, biases, norm
-// weights); LAYERS: u32 (1 to 3); BIAS0, BIAS1, BIAS2, NORM_IN, NORM_OUT, HAS_RES, Y_HALF
-// (TY is f16): bool;
+// weights), TP (pre_a); LAYERS: u32 (1 to 3); BIAS0, BIAS1, BIAS2, NORM_IN, NORM_OUT,
+// HAS_RES, PRE, PRE_BIAS, Y_HALF (TY is f16): bool;
 // ACT0, ACT1, ACT2: u32 (ACT_*); RN, HW: u32 (HW >= every layer's width, RN x HW fits).
 // Grid: (ceil(M / RN), 1, 1).
 
@@ -21,6 +25,7 @@ struct Params {
     n1: u32,
     n2: u32,
     eps: f32,  // both norms' epsilon (only one is ever used)
+    kp: u32,  // pre_a's width (PRE)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -35,6 +40,9 @@ struct Params {
 @group(0) @binding(9) var<storage, read_write> y: array<TY>;  // [M, last width]
 @group(0) @binding(10) var<storage, read> gamma: array<TW>;   // the norm's, [k0] or [last]
 @group(0) @binding(11) var<storage, read> beta: array<TW>;
+@group(0) @binding(12) var<storage, read> pre_a: array<TP>;   // [M, kp] (PRE)
+@group(0) @binding(13) var<storage, read> pre_w: array<TW>;   // [k0, kp]
+@group(0) @binding(14) var<storage, read> pre_b: array<TW>;   // [k0] (PRE_BIAS)
 
 // Two halves [half][row][column], at offsets A and B (WGSL passes no workgroup pointers).
 var<workgroup> h: array<f32, 2u * RN * HW>;
@@ -71,6 +79,26 @@ fn width(l: u32) -> u32 {
         case 1u: { return p.n1; }
         default: { return p.n2; }
     }
+}
+
+// With PRE, h[m, n] before it is stored.
+fn pre_out(m: u32, n: u32) -> f32 {
+    var acc = 0.0;
+    for (var k = 0u; k < p.kp; k++) {
+        acc += f32(pre_a[m * p.kp + k]) * f32(pre_w[n * p.kp + k]);
+    }
+    if (PRE_BIAS) {
+        acc = acc + f32(pre_b[n]);
+    }
+    return acc + f32(x[m * p.k0 + n]);
+}
+
+// The last layer's residual at i: res's, or with PRE h's from y.
+fn residual_at(i: u32) -> f32 {
+    if (PRE) {
+        return f32(y[i]);
+    }
+    return f32(res[i]);
 }
 
 // LayerNorm of the first `rows` rows of the half at `at` (width n) in place.
@@ -110,7 +138,7 @@ fn layer(l: u32, src: u32, dst: u32, k: u32, m0: u32, rows: u32, t: u32) {
                 continue;
             }
             if (HAS_RES) {
-                v += f32(res[(m0 + r) * n + col]);
+                v += residual_at((m0 + r) * n + col);
             }
             if (NORM_OUT) {
                 h[dst + r * HW + col] = v;  // normalised from f32, as matmul's OutNorm
@@ -126,9 +154,25 @@ fn layer(l: u32, src: u32, dst: u32, k: u32, m0: u32, rows: u32, t: u32) {
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) t: u32) {
     let m0 = wid.x * RN;
     let rows = min(RN, p.m - m0);
+    if (PRE) {
+        // h as the GEMM stores it, then read back from memory: f32(TY(v)) in registers is
+        // another operation (lavapipe's Mesa 26 rounds it otherwise than a store's
+        // conversion).
+        for (var r = 0u; r < rows; r++) {
+            for (var i = t; i < p.k0; i += 256u) {
+                y[(m0 + r) * p.k0 + i] = TY(pre_out(m0 + r, i));
+            }
+        }
+        storageBarrier();
+    }
     for (var r = 0u; r < rows; r++) {
         for (var i = t; i < p.k0; i += 256u) {
-            h[A + r * HW + i] = f32(x[(m0 + r) * p.k0 + i]);
+            let at = (m0 + r) * p.k0 + i;
+            if (PRE) {
+                h[A + r * HW + i] = f32(y[at]);
+            } else {
+                h[A + r * HW + i] = f32(x[at]);
+            }
         }
     }
     workgroupBarrier();

@@ -17,8 +17,8 @@ use crate::tensor::{DType, HostTensor};
 #[path = "backend_parts.rs"]
 mod parts;
 pub(crate) use parts::{
-    attention_apart, deform_apart, hidden_apart, layer_by_layer, layer_weights, linear_then_norm,
-    norm_first, one_layer, projected_apart, rope_first,
+    attention_apart, deform_apart, hidden_apart, layer_by_layer, layer_weights, linear_then_mlp,
+    linear_then_norm, norm_first, one_layer, projected_apart, rope_first,
 };
 
 /// The rotary embedding of [`Backend::linears_roped`]: the first `planes` outputs, with
@@ -251,6 +251,20 @@ pub trait Backend {
         norm_out: Option<(&Self::T, &Self::T, f32)>,
     ) -> Result<Self::T> {
         layer_by_layer(self, x, norm_in, layers, residual, norm_out)
+    }
+    /// `h + mlp(norm_in(h))` with `h = x + pre(a)`, `pre` a Linear layer's weight and
+    /// bias names: a pre-norm block's residual Linear (the context decoders' cross-attention
+    /// output projection) and the MLP after it, [`Backend::linear`] then [`Backend::mlp`]
+    /// with h its residual (so h and the output are of x's dtype on the GPU). The GPU plan
+    /// runs few rows as one dispatch ([`crate::ops::mlp_rows::RowMlp::pre`]).
+    fn linear_mlp(
+        &mut self,
+        (a, pre): (&Self::T, &(String, Option<String>)),
+        x: &Self::T,
+        norm_in: Option<NormIn<'_, Self::T>>,
+        layers: &[MlpLayer],
+    ) -> Result<Self::T> {
+        linear_then_mlp(self, (a, pre), x, norm_in, layers)
     }
     /// The self-attention block `a` of `x` (see [`SelfAttn`]): the decoders' self-attention
     /// among their queries. The GPU plan runs few rows as one dispatch

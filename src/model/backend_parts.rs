@@ -80,6 +80,20 @@ pub(crate) fn layer_weights<B: Backend + ?Sized>(
     Ok((w, b.map(|b| be.weight(b)).transpose()?))
 }
 
+/// The residual Linear, then the MLP with its output as the residual: what
+/// [`Backend::linear_mlp`] does where the plan does not run them as one dispatch.
+pub(crate) fn linear_then_mlp<B: Backend + ?Sized>(
+    be: &mut B,
+    (a, (w, b)): (&B::T, &(String, Option<String>)),
+    x: &B::T,
+    norm_in: Option<NormIn<'_, B::T>>,
+    layers: &[MlpLayer],
+) -> Result<B::T> {
+    let (w, b) = layer_weights(be, w, b.as_deref())?;
+    let h = be.linear(a, &w, b.as_ref(), Activation::None, Some(x), None)?;
+    be.mlp(&h, norm_in, layers, Some(&h), None)
+}
+
 /// The weight and bias names of [`After::Linear`]'s one layer, an error for any other
 /// count.
 pub(crate) fn one_layer(layers: &[(String, Option<String>)]) -> Result<(&str, Option<&str>)> {

@@ -14,7 +14,7 @@
 
 use super::backend::Backend;
 use super::layers::{
-    kv_projections, linear, linear_normed, mlp, norm, normed_cross_attention, normed_linear,
+    kv_projections, linear_mlp, linear_normed, norm, normed_cross_attention, normed_linear,
     self_attention, Around, Bias, Norm,
 };
 use super::weights::{linear_specs, norm_specs, Spec};
@@ -52,41 +52,6 @@ pub fn specs(c: &Config, prefix: &str) -> Vec<Spec> {
     s
 }
 
-/// `x + proj(attention(q_proj(h), k, v))`, `h` the norm `n` of `x`; `kv`: `None` for
-/// self-attention ([`self_attention`]: k and v projected from `h` with q), else the keys
-/// and values already projected ([`kv_projections`]).
-fn attend<B: Backend>(
-    be: &mut B,
-    c: &Config,
-    name: &str,
-    n: Norm<'_, B::T>,
-    kv: Option<(&B::T, &B::T)>,
-    x: &B::T,
-) -> Result<B::T> {
-    let cd = &c.context;
-    let Some((kp, vp)) = kv else {
-        let around = Around {
-            pre: None,
-            norm_in: Some(n),
-            pos: None,
-            norm_out: None,
-            ffn: None,
-        };
-        return self_attention(be, x, (name, Bias::None, "proj"), cd.heads, around);
-    };
-    let q_proj = format!("{name}.q_proj");
-    let q = (&q_proj[..], Bias::None);
-    let a = normed_cross_attention(be, q, x, n, (kp, vp), cd.heads)?;
-    linear(
-        be,
-        &a,
-        &format!("{name}.proj"),
-        Bias::Own,
-        Activation::None,
-        Some(x),
-    )
-}
-
 /// Runs the decoder under `prefix`: the text update CD(text, visual).
 pub fn forward<B: Backend>(
     be: &mut B,
@@ -95,7 +60,7 @@ pub fn forward<B: Backend>(
     text: &B::T,
     visual: &B::T,
 ) -> Result<B::T> {
-    let eps = c.context.ln_eps;
+    let (cd, eps) = (&c.context, c.context.ln_eps);
     let none = Activation::None;
     let (m0, t0, o0) = (
         format!("{prefix}.memory_proj.0"),
@@ -137,13 +102,28 @@ pub fn forward<B: Backend>(
             format!("{l}.norm3"),
         );
         let sa = format!("{l}.self_attn");
-        x = attend(be, c, &sa, Norm::named(&n1, eps), None, &x)?;
-        let ca = format!("{l}.cross_attn");
-        x = attend(be, c, &ca, Norm::named(&n2, eps), Some((mk, mv)), &x)?;
-        let (fc, proj) = (format!("{l}.mlp.0"), format!("{l}.mlp.3"));
-        let gelu = Activation::Gelu;
-        let layers = [(&fc[..], Bias::Own, gelu), (&proj[..], Bias::Own, none)];
-        x = mlp(be, &x, Some(Norm::named(&n3, eps)), &layers, Some(&x), None)?;
+        let around = Around {
+            pre: None,
+            norm_in: Some(Norm::named(&n1, eps)),
+            pos: None,
+            norm_out: None,
+            ffn: None,
+        };
+        x = self_attention(be, &x, (&sa, Bias::None, "proj"), cd.heads, around)?;
+        // x + proj(cross_attn(LN2(x), mem, mem)), then that plus mlp(LN3(it)).
+        let (q, proj) = (
+            format!("{l}.cross_attn.q_proj"),
+            format!("{l}.cross_attn.proj"),
+        );
+        let n = Norm::named(&n2, eps);
+        let a = normed_cross_attention(be, (&q, Bias::None), &x, n, (mk, mv), cd.heads)?;
+        let (fc, fc2) = (format!("{l}.mlp.0"), format!("{l}.mlp.3"));
+        let layers = [
+            (&fc[..], Bias::Own, Activation::Gelu),
+            (&fc2[..], Bias::Own, none),
+        ];
+        let pre = (&proj[..], Bias::Own);
+        x = linear_mlp(be, (&a, pre), &x, Some(Norm::named(&n3, eps)), &layers)?;
     }
     normed_linear(be, &x, Norm::named(&o0, eps), (&o1, Bias::Own), none, None)
 }

@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    attention_apart, hidden_apart, layer_by_layer, linear_then_norm, After, Backend, ConvSpec,
-    MlpLayer, NormIn, QueryIn, Roped, SelfAttn,
+    attention_apart, hidden_apart, layer_by_layer, linear_then_mlp, linear_then_norm, After,
+    Backend, ConvSpec, MlpLayer, NormIn, QueryIn, Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_attention.rs"]
@@ -251,39 +251,24 @@ impl Backend for GpuBackend<'_, '_> {
         residual: Option<&TensorId>,
         norm_out: Option<(&TensorId, &TensorId, f32)>,
     ) -> Result<TensorId> {
-        // The dtype each layer's own GEMM would write: the norm's where the first reads
-        // one, else x's; the chain runs as one dispatch only where that is every layer's
-        // and the residual's.
-        let out = norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(*x));
-        let mut mlp = mlp_rows::RowMlp {
-            residual: residual.copied(),
-            out: Some(out),
-            ..Default::default()
-        };
-        for (w, b, act) in layers {
-            let bias = b.as_ref().map(|b| self.weight(b)).transpose()?;
-            let w = self.weight(w)?;
-            mlp.layers.push(mlp_rows::RowLayer { w, bias, act: *act });
-        }
-        let mut widths = vec![*self.pb.shape(*x).last().unwrap_or(&0)];
-        widths.extend(mlp.layers.iter().map(|l| self.pb.shape(l.w)[0]));
-        let one = self.pb.shape(*x).len() == 2
-            && norm_in.is_none_or(|n| n.gate.is_none())
-            && (norm_in.is_none() || norm_out.is_none())
-            && residual.is_none_or(|r| self.pb.dtype(*r) == out)
-            && mlp_rows::fits(self.pb.ctx(), self.rows(*x), &widths);
-        if !one {
+        match self.row_mlp(x, norm_in, layers, residual, norm_out)? {
+            Some(mlp) => mlp_rows::mlp_rows(&mut self.pb, *x, &mlp),
             // It imports the same weights by name and finds them imported.
-            return layer_by_layer(self, x, norm_in, layers, residual, norm_out);
+            None => layer_by_layer(self, x, norm_in, layers, residual, norm_out),
         }
-        let norm = |gamma: &TensorId, beta: &TensorId, eps| matmul::OutNorm {
-            gamma: *gamma,
-            beta: *beta,
-            eps,
-        };
-        mlp.norm_in = norm_in.map(|n| norm(n.gamma, n.beta, n.eps));
-        mlp.norm_out = norm_out.map(|(g, b, eps)| norm(g, b, eps));
-        mlp_rows::mlp_rows(&mut self.pb, *x, &mlp)
+    }
+
+    fn linear_mlp(
+        &mut self,
+        (a, pre): (&TensorId, &(String, Option<String>)),
+        x: &TensorId,
+        norm_in: Option<NormIn<'_, TensorId>>,
+        layers: &[MlpLayer],
+    ) -> Result<TensorId> {
+        match self.row_mlp_after(a, pre, x, norm_in, layers)? {
+            Some(mlp) => mlp_rows::mlp_rows(&mut self.pb, *x, &mlp),
+            None => linear_then_mlp(self, (a, pre), x, norm_in, layers),
+        }
     }
 
     fn self_attention(&mut self, x: &TensorId, a: &SelfAttn<'_, TensorId>) -> Result<TensorId> {

@@ -9,7 +9,7 @@ use crate::error::Result;
 use crate::gpu::TensorId;
 use crate::model::backend::{
     deform_apart, layer_weights, norm_first, one_layer, rope_first, After, Backend, FfnAfter,
-    NormIn, Roped, SelfAttn,
+    MlpLayer, NormIn, Roped, SelfAttn,
 };
 use crate::model::gpu_weights::stack_key;
 use crate::ops::activation::Activation;
@@ -17,6 +17,7 @@ use crate::ops::attn_rows::{self, AttnRows};
 use crate::ops::deform_attn::{self, DeformAttn};
 use crate::ops::gemm::{Epilogue, Variant};
 use crate::ops::matmul::{self, Prologue};
+use crate::ops::mlp_rows::{self, RowLayer, RowMlp, RowPre};
 use crate::tensor::DType;
 
 impl GpuBackend<'_, '_> {
@@ -258,6 +259,72 @@ impl GpuBackend<'_, '_> {
             return Ok(y);
         }
         matmul::matmul(&mut self.pb, x, w, &opt)
+    }
+
+    /// The one dispatch [`Backend::mlp`]'s chain runs as ([`mlp_rows`]), or `None` where it
+    /// cannot: each output must be of the dtype each layer's own GEMM would write (the
+    /// norm's where the first reads one, else x's) and the residual's, without a SwiGLU
+    /// norm or both norms, on rows [`mlp_rows::fits`] takes.
+    pub(super) fn row_mlp(
+        &mut self,
+        x: &TensorId,
+        norm_in: Option<NormIn<'_, TensorId>>,
+        layers: &[MlpLayer],
+        residual: Option<&TensorId>,
+        norm_out: Option<(&TensorId, &TensorId, f32)>,
+    ) -> Result<Option<RowMlp>> {
+        let out = norm_in.and_then(|n| n.out).unwrap_or(self.pb.dtype(*x));
+        let mut mlp = RowMlp {
+            residual: residual.copied(),
+            out: Some(out),
+            ..Default::default()
+        };
+        for (w, b, act) in layers {
+            let (w, bias) = layer_weights(self, w, b.as_deref())?;
+            mlp.layers.push(RowLayer { w, bias, act: *act });
+        }
+        let mut widths = vec![*self.pb.shape(*x).last().unwrap_or(&0)];
+        widths.extend(mlp.layers.iter().map(|l| self.pb.shape(l.w)[0]));
+        let one = self.pb.shape(*x).len() == 2
+            && norm_in.is_none_or(|n| n.gate.is_none())
+            && (norm_in.is_none() || norm_out.is_none())
+            && residual.is_none_or(|r| self.pb.dtype(*r) == out)
+            && mlp_rows::fits(self.pb.ctx(), self.rows(*x), &widths);
+        let norm = |(gamma, beta, eps): (&TensorId, &TensorId, f32)| matmul::OutNorm {
+            gamma: *gamma,
+            beta: *beta,
+            eps,
+        };
+        mlp.norm_in = norm_in.map(|n| norm((n.gamma, n.beta, n.eps)));
+        mlp.norm_out = norm_out.map(norm);
+        Ok(one.then_some(mlp))
+    }
+
+    /// [`Backend::linear_mlp`]'s one dispatch ([`mlp_rows::RowMlp::pre`]): where the
+    /// residual Linear's GEMM would run on the plain core (whose arithmetic the kernel's
+    /// Linear is), the adapter binds its buffers, and the MLP after it is one dispatch
+    /// with its output of x's dtype; else `None`.
+    pub(super) fn row_mlp_after(
+        &mut self,
+        a: &TensorId,
+        (w, b): &(String, Option<String>),
+        x: &TensorId,
+        norm_in: Option<NormIn<'_, TensorId>>,
+        layers: &[MlpLayer],
+    ) -> Result<Option<RowMlp>> {
+        let (w, bias) = layer_weights(self, w, b.as_deref())?;
+        let dtype = self.pb.dtype(*x);
+        if self.matmul_variant(*a, self.pb.dtype(*a), w) != Variant::Plain
+            || !mlp_rows::pre_fits(self.pb.ctx())
+            || norm_in.is_some_and(|n| n.out.is_some_and(|o| o != dtype))
+        {
+            return Ok(None);
+        }
+        let mlp = self.row_mlp(x, norm_in, layers, None, None)?;
+        Ok(mlp.map(|m| RowMlp {
+            pre: Some(RowPre { a: *a, w, bias }),
+            ..m
+        }))
     }
 
     /// [`Self::stacked_linears`] with `rope` on the first outputs: in the GEMM's epilogue

@@ -355,10 +355,7 @@ pub fn mlp<B: Backend>(
     residual: Option<&B::T>,
     norm_out: Option<(&str, f32)>,
 ) -> Result<B::T> {
-    let named: Vec<MlpLayer> = layers
-        .iter()
-        .map(|&(name, bias, act)| mlp_layer(name, bias, act))
-        .collect();
+    let named = mlp_layers(layers);
     let weights_in = norm_in.map(|n| norm_weights(be, n.name)).transpose()?;
     let weights_out = norm_out.map(|(n, _)| norm_weights(be, n)).transpose()?;
     let norm_in = norm_in.zip(weights_in.as_ref()).map(|(n, w)| n.with(w));
@@ -366,4 +363,27 @@ pub fn mlp<B: Backend>(
         .zip(weights_out.as_ref())
         .map(|((_, eps), (g, b))| (g, b, eps));
     be.mlp(x, norm_in, &named, residual, norm_out)
+}
+
+/// The [`MlpLayer`]s of the Linear layers `{name}`.
+fn mlp_layers(layers: &[(&str, Bias, Activation)]) -> Vec<MlpLayer> {
+    layers
+        .iter()
+        .map(|&(name, bias, act)| mlp_layer(name, bias, act))
+        .collect()
+}
+
+/// [`Backend::linear_mlp`] by names: `h + mlp(norm_in(h))`, `h = x + pre(a)` with `pre`
+/// the Linear layer `{name}` (with its bias), the MLP's layers and norm as [`mlp`]'s.
+pub fn linear_mlp<B: Backend>(
+    be: &mut B,
+    (a, pre): (&B::T, (&str, Bias)),
+    x: &B::T,
+    norm_in: Option<Norm<'_, B::T>>,
+    layers: &[(&str, Bias, Activation)],
+) -> Result<B::T> {
+    let pre = &weight_names(&[pre])[0];
+    let weights_in = norm_in.map(|n| norm_weights(be, n.name)).transpose()?;
+    let norm_in = norm_in.zip(weights_in.as_ref()).map(|(n, w)| n.with(w));
+    be.linear_mlp((a, pre), x, norm_in, &mlp_layers(layers))
 }

@@ -8,6 +8,9 @@
 //! - Hidden layers are rounded to the output dtype, as each layer's own output would be.
 //! - `norm_in` over x's rows (not rounded), or `norm_out` over y's (from f32): each
 //!   optional, not both; their weights of the weights' dtype.
+//! - [`RowMlp::pre`]: a residual Linear layer first, `h = x + a @ W_p^T + b_p` (the GEMM's
+//!   bits), the chain then run on h with h as its residual: a pre-norm block's
+//!   cross-attention output projection and its FFN.
 
 use super::activation::Activation;
 use super::gemm;
@@ -33,6 +36,14 @@ pub struct RowLayer {
     pub act: Activation,
 }
 
+/// [`RowMlp::pre`]: `h = x + a @ w^T + bias`, `a` [M, KP], `w` [K, KP], `bias` \[K].
+#[derive(Clone, Copy, Debug)]
+pub struct RowPre {
+    pub a: TensorId,
+    pub w: TensorId,
+    pub bias: Option<TensorId>,
+}
+
 /// What [`mlp_rows`] runs on `x`: its layers, and what comes before and after them.
 #[derive(Clone, Debug, Default)]
 pub struct RowMlp {
@@ -45,6 +56,13 @@ pub struct RowMlp {
     pub norm_out: Option<OutNorm>,
     /// The output's and hidden layers' dtype; `None` keeps x's.
     pub out: Option<DType>,
+    /// A residual Linear layer before the chain (a pre-norm block's cross-attention output
+    /// projection): the chain runs on `h = x + a @ w^T + bias`, x being that layer's
+    /// residual, and its last layer adds h (a pre-norm block's FFN). h is rounded to x's
+    /// dtype, which the output must have, and computed with the plain GEMM core's
+    /// arithmetic in its order: the bits that GEMM stores. Not with `residual`; the last
+    /// layer's width is x's.
+    pub pre: Option<RowPre>,
 }
 
 /// Rows per workgroup for rows of at most `widest` f32 in two buffers of `budget` bytes of
@@ -66,13 +84,23 @@ pub fn fits(ctx: &GpuContext, m: usize, widths: &[usize]) -> bool {
         && rows_per_group(ctx.limits.max_compute_workgroup_storage_size, widest).is_some()
 }
 
+/// Storage buffers [`RowMlp::pre`] needs bound: bindings 1 to 14.
+const PRE_BUFFERS: u32 = 14;
+
+/// Whether the adapter binds the storage buffers a chain with [`RowMlp::pre`] needs.
+pub fn pre_fits(ctx: &GpuContext) -> bool {
+    ctx.limits.max_storage_buffers_per_shader_stage >= PRE_BUFFERS
+}
+
 /// The kernel for `layers` (their activations and biases), dtypes (x, weights, output),
-/// norms and residual as flags, and its row shape.
+/// norms and residual as flags, the pre-layer's input dtype and bias where there is one,
+/// and its row shape.
 fn source(
     (tx, tw, ty): (DType, DType, DType),
     acts: &[Activation],
     biases: &[bool],
     (norm_in, norm_out, res): (bool, bool, bool),
+    pre: Option<(DType, bool)>,
     (rn, hw): (usize, usize),
 ) -> ShaderSource {
     let parts = [super::reduce_shader(), super::wg_rows_shader(), SHADER];
@@ -84,7 +112,10 @@ fn source(
         .u32("LAYERS", acts.len() as u32)
         .bool("NORM_IN", norm_in)
         .bool("NORM_OUT", norm_out)
-        .bool("HAS_RES", res)
+        .bool("HAS_RES", res || pre.is_some())
+        .bool("PRE", pre.is_some())
+        .bool("PRE_BIAS", pre.is_some_and(|p| p.1))
+        .alias("TP", pre.map_or(DType::F16, |p| p.0).wgsl())
         .u32("RN", rn as u32)
         .u32("HW", hw as u32);
     for l in 0..MAX_LAYERS {
@@ -112,6 +143,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             &[relu, relu, none],
             &[true; 3],
             (true, false, false),
+            None,
             (7, 256),
         ));
         out.push(source(
@@ -119,6 +151,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             &[relu, none],
             &[true; 2],
             (false, true, true),
+            None,
             (1, 1536),
         ));
         out.push(source(
@@ -126,6 +159,16 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             &[gelu, none],
             &[true; 2],
             (true, false, true),
+            None,
+            (1, 1024),
+        ));
+        // The context decoders' cross-attention projection and MLP.
+        out.push(source(
+            (ty, DType::F16, ty),
+            &[gelu, none],
+            &[true; 2],
+            (true, false, false),
+            Some((tx, true)),
             (1, 1024),
         ));
         out.push(source(
@@ -133,6 +176,7 @@ pub fn shader_variants() -> Vec<ShaderSource> {
             &[none],
             &[false],
             (false, false, false),
+            Some((tx, false)),
             (8, 64),
         ));
     }
@@ -176,6 +220,10 @@ pub fn mlp_rows(pb: &mut PlanBuilder, x: TensorId, mlp: &RowMlp) -> Result<Tenso
             return Err(bad(format!("the residual must be [{m}, {n}], {ty:?}")));
         }
     }
+    if let Some(pre) = &mlp.pre {
+        let out = (n, ty, mlp.residual.is_some());
+        check_pre(pb, pre, (m, k, pb.dtype(x)), out).map_err(bad)?;
+    }
     let norm = mlp.norm_in.or(mlp.norm_out);
     if let Some(o) = norm {
         let len = if mlp.norm_in.is_some() { k } else { n };
@@ -204,6 +252,7 @@ pub fn mlp_rows(pb: &mut PlanBuilder, x: TensorId, mlp: &RowMlp) -> Result<Tenso
             width(1),
             width(2),
             eps.to_bits(),
+            mlp.pre.map_or(0, |p| pb.shape(p.a)[1] as u32),
         ]),
         Bind::Read(x),
     ];
@@ -216,6 +265,10 @@ pub fn mlp_rows(pb: &mut PlanBuilder, x: TensorId, mlp: &RowMlp) -> Result<Tenso
     binds.push(Bind::Write(y));
     binds.push(norm.map_or(Bind::Unused, |o| Bind::Read(o.gamma)));
     binds.push(norm.map_or(Bind::Unused, |o| Bind::Read(o.beta)));
+    let pre = mlp.pre.as_ref();
+    binds.push(pre.map_or(Bind::Unused, |p| Bind::Read(p.a)));
+    binds.push(pre.map_or(Bind::Unused, |p| Bind::Read(p.w)));
+    binds.push(pre.and_then(|p| p.bias).map_or(Bind::Unused, Bind::Read));
     let acts: Vec<Activation> = layers.iter().map(|l| l.act).collect();
     let biases: Vec<bool> = layers.iter().map(|l| l.bias.is_some()).collect();
     let flags = (
@@ -223,10 +276,49 @@ pub fn mlp_rows(pb: &mut PlanBuilder, x: TensorId, mlp: &RowMlp) -> Result<Tenso
         mlp.norm_out.is_some(),
         mlp.residual.is_some(),
     );
-    let src = source((pb.dtype(x), tw, ty), &acts, &biases, flags, (rn, hw));
+    let pre = mlp.pre.map(|p| (pb.dtype(p.a), p.bias.is_some()));
+    let src = source((pb.dtype(x), tw, ty), &acts, &biases, flags, pre, (rn, hw));
     pb.dispatch(&label, src, binds, [m.div_ceil(rn) as u32, 1, 1])?;
-    pb.count_flops(2 * m * widths.windows(2).map(|w| w[0] * w[1]).sum::<usize>());
+    let pre_flops = mlp.pre.map_or(0, |p| 2 * m * k * pb.shape(p.a)[1]);
+    pb.count_flops(2 * m * widths.windows(2).map(|w| w[0] * w[1]).sum::<usize>() + pre_flops);
     Ok(y)
+}
+
+/// Checks [`RowMlp::pre`] against x [M, K] of `tx` and the chain's output [M, N] of `ty`
+/// (with a residual of its own or not).
+fn check_pre(
+    pb: &PlanBuilder,
+    pre: &RowPre,
+    (m, k, tx): (usize, usize, DType),
+    (n, ty, residual): (usize, DType, bool),
+) -> std::result::Result<(), String> {
+    let (sa, sw) = (pb.shape(pre.a), pb.shape(pre.w));
+    let tw = pb.dtype(pre.w);
+    if !pre_fits(pb.ctx()) {
+        return Err(format!(
+            "a Linear before the chain needs {PRE_BUFFERS} storage buffers"
+        ));
+    }
+    if sa.len() != 2 || sa[0] != m || sw != [k, sa[1]] {
+        return Err(format!(
+            "the Linear before the chain: a {sa:?} must be [{m}, KP] and w {sw:?} [{k}, KP]"
+        ));
+    }
+    if pre
+        .bias
+        .is_some_and(|b| pb.shape(b) != [k] || pb.dtype(b) != tw)
+    {
+        return Err(format!(
+            "the Linear before the chain: bias must be [{k}], {tw:?}"
+        ));
+    }
+    if residual || n != k || ty != tx {
+        return Err(format!(
+            "after a Linear before the chain, the last layer adds its output: no residual \
+             of its own, and {n} columns of {ty:?} as x's {k} of {tx:?}"
+        ));
+    }
+    Ok(())
 }
 
 /// The host tensors of one [`RowLayer`] for [`mlp_rows_ref`]: `w`, `bias`, `act`.
