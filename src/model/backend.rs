@@ -402,6 +402,22 @@ pub trait Backend {
             .map(|x| self.rope(x, cos, sin, heads, start))
             .collect()
     }
+    /// [`Backend::linears`] of `x` cast to `dtype` (the context decoders' f16 memory for
+    /// their f32 text side): by default the cast, then the layers. Every GEMM core reads A
+    /// in f32, so where the cast only widens, the GPU plan records no cast: its GEMM reads
+    /// `x` as it is, with the core and the output dtype it would take for the cast's
+    /// output.
+    fn linears_as(
+        &mut self,
+        x: &Self::T,
+        dtype: DType,
+        add: Option<(&Self::T, usize)>,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+    ) -> Result<Vec<Self::T>> {
+        let x = self.cast(x, dtype)?;
+        self.linears(&x, add, layers, out)
+    }
     /// [`Backend::linears`] of `x` (no position embedding), then [`Backend::ropes`] of the
     /// first `rope.planes` outputs (EVA02's q and k of q, k, v); the GPU plan rotates in
     /// the GEMM's epilogue where its core has each column's partner, one dispatch.

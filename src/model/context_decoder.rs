@@ -79,7 +79,6 @@ pub fn forward<B: Backend>(
     let v = norm(be, visual, &m0, eps)?;
     let m2 = format!("{prefix}.memory_proj.2");
     let m = linear_normed(be, &v, (&m1, Bias::Own), none, None, (&m2, eps))?;
-    let mem = be.cast(&m, DType::F32)?; // the text side runs in f32
     let mut x = normed_linear(
         be,
         text,
@@ -89,11 +88,12 @@ pub fn forward<B: Backend>(
         None,
     )?;
     let layer = |i: usize| format!("{prefix}.decoder.{i}");
-    // Every layer's cross-attention keys and values at once: they all read `mem`.
+    // Every layer's cross-attention keys and values at once: they all read the memory, in
+    // f32 as the text side runs.
     let names: Vec<String> = (0..c.context.layers)
         .map(|i| format!("{}.cross_attn", layer(i)))
         .collect();
-    let mem_kv = kv_projections(be, &names, Bias::None, &mem, None)?;
+    let mem_kv = kv_projections(be, &names, Bias::None, (&m, Some(DType::F32)), None)?;
     for (i, (mk, mv)) in mem_kv.iter().enumerate() {
         let l = layer(i);
         let (n1, n2, n3) = (

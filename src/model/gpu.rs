@@ -222,6 +222,25 @@ impl Backend for GpuBackend<'_, '_> {
         Ok(self.stacked_linears(reads, layers, out, None)?.0)
     }
 
+    fn linears_as(
+        &mut self,
+        x: &TensorId,
+        dtype: DType,
+        add: Option<(&TensorId, usize)>,
+        layers: &[(String, Option<String>)],
+        out: Option<DType>,
+    ) -> Result<Vec<TensorId>> {
+        if dtype != DType::F32 && dtype != self.pb.dtype(*x) {
+            let x = self.cast(x, dtype)?;
+            return self.linears(&x, add, layers, out);
+        }
+        let prologue = add.map_or(Prologue::None, |(a, n)| Prologue::Add(*a, n));
+        let out = Some(out.unwrap_or(dtype));
+        Ok(self
+            .stacked_linears((x, prologue, dtype), layers, out, None)?
+            .0)
+    }
+
     fn linears_roped(
         &mut self,
         x: &TensorId,

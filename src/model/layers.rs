@@ -190,19 +190,24 @@ fn weight_names(layers: &[(&str, Bias)]) -> Vec<(String, Option<String>)> {
 /// The keys and values of the attentions `names` (`{name}.k_proj`, `{name}.v_proj`, with
 /// biases `bias`) over one input, for all of them at once: k_proj of `v + k_add` (added as
 /// the GEMM reads `v`) and v_proj of `v`, as one [`Backend::linears`], which the GPU plan
-/// runs as one GEMM (layers of one input and shape). Returns `(k, v)` per name, in order:
-/// the cross-attentions of a decoder's layers that read the same memory.
+/// runs as one GEMM (layers of one input and shape). `cast`: `v` cast to this dtype first
+/// ([`Backend::linears_as`]). Returns `(k, v)` per name, in order: the cross-attentions
+/// of a decoder's layers that read the same memory.
 pub fn kv_projections<B: Backend>(
     be: &mut B,
     names: &[String],
     bias: Bias,
-    v: &B::T,
+    (v, cast): (&B::T, Option<DType>),
     k_add: Option<&B::T>,
 ) -> Result<Vec<(B::T, B::T)>> {
     let ks: Vec<String> = names.iter().map(|n| format!("{n}.k_proj")).collect();
     let vs: Vec<String> = names.iter().map(|n| format!("{n}.v_proj")).collect();
     let layers: Vec<(&str, Bias)> = ks.iter().chain(&vs).map(|n| (&n[..], bias)).collect();
-    let mut keys = linears_to(be, v, k_add.map(|a| (a, names.len())), &layers, None)?;
+    let add = k_add.map(|a| (a, names.len()));
+    let mut keys = match cast {
+        Some(t) => be.linears_as(v, t, add, &weight_names(&layers), None)?,
+        None => linears_to(be, v, add, &layers, None)?,
+    };
     let values = keys.split_off(names.len());
     Ok(keys.into_iter().zip(values).collect())
 }

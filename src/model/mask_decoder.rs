@@ -190,7 +190,7 @@ pub fn forward<B: Backend>(
                 be,
                 &names,
                 Bias::Own,
-                &src[l],
+                (&src[l], None),
                 Some(&pos[l]),
             )?);
         }

@@ -277,7 +277,7 @@ pub fn forward<B: Backend>(
     let names: Vec<String> = (0..d.pixel_layers)
         .map(|l| format!("{}.attentions.1", layer(l)))
         .collect();
-    let text_kv = kv_projections(be, &names, Bias::Own, &text_k, Some(&text_pos))?;
+    let text_kv = kv_projections(be, &names, Bias::Own, (&text_k, None), Some(&text_pos))?;
     for (l, (tk, tv)) in text_kv.iter().enumerate() {
         let ln = layer(l);
         let a0 = format!("{ln}.attentions.0");

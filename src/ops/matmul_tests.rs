@@ -506,6 +506,46 @@ fn linear_planes_rotate_q_and_k_in_the_epilogue() {
     assert!(e.contains("RoPE") && e.contains("Plain"), "{e}");
 }
 
+/// On every core that takes f32 operands, `linear_planes` of an f16 A gives the bits of
+/// the same GEMM of A's f32 cast: what `Backend::linears_as` relies on to record no cast.
+fn check_read_as_cast(v: Variant, (m, k, n, planes): (usize, usize, usize, usize), rng: &mut Rng) {
+    use crate::ops::elementwise::{unary, Unary};
+    let a = rng.tensor(&[m, k], 1.0, DType::F16);
+    let w = rng.tensor(&[planes, n, k], 1.0 / (k as f32).sqrt(), DType::F16);
+    let mut pb = PlanBuilder::new(gpu());
+    let ai = pb.input("a", &[m, k], DType::F16);
+    let wi = pb.constant("w", &w, DType::F16);
+    let a32 = unary(&mut pb, ai, Unary::Cast, DType::F32).unwrap();
+    let f32_out = DType::F32;
+    let cast = linear_planes(&mut pb, a32, Prologue::None, wi, None, f32_out, v, None).unwrap();
+    let read = linear_planes(&mut pb, ai, Prologue::None, wi, None, f32_out, v, None).unwrap();
+    cast.iter().chain(&read).for_each(|&o| pb.keep(o));
+    let plan = pb.finish().unwrap();
+    plan.poison(gpu());
+    plan.write(gpu(), ai, &a.data).unwrap();
+    plan.run(gpu()).unwrap();
+    for (p, (&c, &r)) in cast.iter().zip(&read).enumerate() {
+        let what = format!("{v:?} plane {p}: [{m}, {k}] f16 @ [{n}, {k}]^T against its f32 cast");
+        let (c, r) = (plan.read(gpu(), c).unwrap(), plan.read(gpu(), r).unwrap());
+        assert_same_bits(&what, &r, &c);
+    }
+}
+
+#[test]
+fn linear_planes_read_an_f16_a_as_its_f32_cast() {
+    // Odd shapes (off the tiles, the vec4 reads and the binding alignment) on every such
+    // core; the context decoders' keys and values of their memory (1025 tokens of 256, the
+    // k and v of three layers) on the tiled ones, which that GEMM takes.
+    let mut rng = Rng::new(seed());
+    for v in f32_gemm_variants() {
+        check_read_as_cast(v, (77, 45, 33, 3), &mut rng);
+        check_read_as_cast(v, (5, 12, 7, 1), &mut rng);
+    }
+    for v in crate::testing::tiled_gemm_variants() {
+        check_read_as_cast(v, (1025, 256, 256, 6), &mut rng);
+    }
+}
+
 #[test]
 fn mismatched_inner_dims_are_an_error_naming_op_and_shapes() {
     let mut pb = PlanBuilder::new(gpu());
