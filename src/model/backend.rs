@@ -17,8 +17,9 @@ use crate::tensor::{DType, HostTensor};
 #[path = "backend_parts.rs"]
 mod parts;
 pub(crate) use parts::{
-    attention_apart, deform_apart, hidden_apart, layer_by_layer, layer_weights, linear_then_mlp,
-    linear_then_norm, norm_first, one_layer, projected_apart, rope_first,
+    attention_apart, cast_then_linears, deform_apart, head_scale, hidden_apart, layer_by_layer,
+    layer_weights, linear_then_mlp, linear_then_norm, norm_first, one_layer, projected_apart,
+    rope_first,
 };
 
 /// The rotary embedding of [`Backend::linears_roped`]: the first `planes` outputs, with
@@ -415,8 +416,7 @@ pub trait Backend {
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<Self::T>> {
-        let x = self.cast(x, dtype)?;
-        self.linears(&x, add, layers, out)
+        cast_then_linears(self, x, dtype, add, layers, out)
     }
     /// [`Backend::linears`] of `x` (no position embedding), then [`Backend::ropes`] of the
     /// first `rope.planes` outputs (EVA02's q and k of q, k, v); the GPU plan rotates in

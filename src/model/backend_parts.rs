@@ -40,9 +40,28 @@ pub(crate) fn projected_apart<B: Backend + ?Sized>(
         QueryIn::Norm(n) => be.normed_linears(x, n, layers, After::Linears, None)?,
     };
     let q = q.remove(0);
-    let width = be.shape(&q)[1];
-    let scale = ((width / heads.max(1)) as f32).powf(-0.5);
+    let scale = head_scale(be.shape(&q)[1], heads);
     be.attention(&q, k, v, heads, scale, mask)
+}
+
+/// head_dim^-0.5 for queries `width` wide in `heads` heads: the attention scale of
+/// [`Backend::projected_attention`].
+pub(crate) fn head_scale(width: usize, heads: usize) -> f32 {
+    ((width / heads.max(1)) as f32).powf(-0.5)
+}
+
+/// The cast, then the layers: what [`Backend::linears_as`] does where the plan cannot
+/// read `x` as it is.
+pub(crate) fn cast_then_linears<B: Backend + ?Sized>(
+    be: &mut B,
+    x: &B::T,
+    dtype: DType,
+    add: Option<(&B::T, usize)>,
+    layers: &[(String, Option<String>)],
+    out: Option<DType>,
+) -> Result<Vec<B::T>> {
+    let x = be.cast(x, dtype)?;
+    be.linears(&x, add, layers, out)
 }
 
 /// The norm, then the layers: what [`Backend::normed_linears`] does where the norm is not

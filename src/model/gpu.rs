@@ -5,8 +5,8 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use super::backend::{
-    attention_apart, hidden_apart, layer_by_layer, linear_then_mlp, linear_then_norm, After,
-    Backend, ConvSpec, MlpLayer, NormIn, QueryIn, Roped, SelfAttn,
+    attention_apart, cast_then_linears, hidden_apart, layer_by_layer, linear_then_mlp,
+    linear_then_norm, After, Backend, ConvSpec, MlpLayer, NormIn, QueryIn, Roped, SelfAttn,
 };
 pub use super::gpu_model::GpuModel;
 #[path = "gpu_attention.rs"]
@@ -217,9 +217,7 @@ impl Backend for GpuBackend<'_, '_> {
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
-        let prologue = add.map_or(Prologue::None, |(a, n)| Prologue::Add(*a, n));
-        let reads = (x, prologue, self.pb.dtype(*x));
-        Ok(self.stacked_linears(reads, layers, out, None)?.0)
+        self.linears_as(x, self.pb.dtype(*x), add, layers, out)
     }
 
     fn linears_as(
@@ -230,9 +228,9 @@ impl Backend for GpuBackend<'_, '_> {
         layers: &[(String, Option<String>)],
         out: Option<DType>,
     ) -> Result<Vec<TensorId>> {
+        // Only a narrowing cast changes what the GEMM reads.
         if dtype != DType::F32 && dtype != self.pb.dtype(*x) {
-            let x = self.cast(x, dtype)?;
-            return self.linears(&x, add, layers, out);
+            return cast_then_linears(self, x, dtype, add, layers, out);
         }
         let prologue = add.map_or(Prologue::None, |(a, n)| Prologue::Add(*a, n));
         let out = Some(out.unwrap_or(dtype));

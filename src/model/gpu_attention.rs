@@ -6,7 +6,7 @@
 use super::GpuBackend;
 use crate::error::Result;
 use crate::gpu::TensorId;
-use crate::model::backend::{layer_weights, projected_apart, QueryIn};
+use crate::model::backend::{head_scale, layer_weights, projected_apart, QueryIn};
 use crate::ops::attention::{self, Attention, Kernel, QueryInput, QueryProj};
 use crate::ops::gemm::Variant;
 use crate::ops::matmul;
@@ -77,10 +77,9 @@ impl GpuBackend<'_, '_> {
         match in_kernel.filter(|_| fits) {
             Some(input) => {
                 let proj = QueryProj { w, bias, input };
-                let width = self.pb.shape(w)[0];
                 let opt = Attention {
                     heads,
-                    scale: ((width / heads.max(1)) as f32).powf(-0.5),
+                    scale: head_scale(self.pb.shape(w)[0], heads),
                     mask: mask.copied(),
                     kernel: Kernel::Auto,
                 };
